@@ -1,0 +1,1 @@
+"""The `qbjax` command line (host side: may import pandas and matplotlib)."""

@@ -1,0 +1,44 @@
+"""`qbjax <command>`: each command lives in its own module of `qbjax.cli`.
+
+A command module defines ``add_parser(subparsers)`` (registering its arguments and setting
+``func``) and is listed in `COMMANDS`; it is imported only when the CLI starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from qbjax.errors import ConfigError
+
+COMMANDS: tuple[str, ...] = ("simulate",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="qbjax",
+        description="Monte Carlo robustness studies of Qball-X4 quadrotor controllers.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(f"qbjax.cli.{name}").add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except ConfigError as exc:
+        print(f"qbjax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"qbjax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""Sliding mode control (thesis §4.2, eq. 4-14..4-25).
+
+Per channel i in (x, y, z, theta, phi, psi) an integral sliding surface
+``s_i = de_i + lambda_i e_i + kp_i int(e_i)`` with ``e_i = ref_i - measured_i``. The
+equivalent control cancels the nominal model and carries the thesis' second proportional
+term (eq. 4-16, 4-21, 4-24), e.g.
+
+    u1 = (zdd_d + g + dz zd + lambda_z de_z + 2 kp_z e_z) / (cos phi cos theta) + ks_z sw(s_z)
+    ux = (xdd_d + dx xd + lambda_x de_x + 2 kp_x e_x) / u1 + ks_x sw(s_x)
+
+so that without uncertainty ``s_dot = -kp e - (gain) ks sw(s)``: the error obeys
+``e'' + lambda e' + 2 kp e = -(gain) ks sw(s)``. The position loop gives u1 and the virtual
+inputs (ux, uy); the desired pitch and roll follow from them (`desired_attitude`), and the
+attitude loop tracks them (desired attitude rates taken as zero, as the thesis' SMC does not
+differentiate the commanded angles). `sw` is sign(s) (eq. 4-25) or the boundary layer
+sat(s/delta) (eq. 5-3), chosen per channel by delta.
+
+Default gains: pole placement of ``e'' + lambda e' + 2 kp e`` with time-scale separation —
+critically damped at 1 rad/s for x and y, 2 rad/s for z, 4 rad/s for pitch and roll (well
+below the 15 rad/s rotor lag the controller does not model) and 2 rad/s for yaw. The switching
+gains add a loop gain ``K = b ks / delta`` (b the channel's input gain: u1, 1, l, c) of about
+2-3 per channel, keeping each closed loop's bandwidth under the next faster loop. Boundary
+layers are on by default: at a 200 Hz control rate pure sign switching chatters the rotors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from qbjax.controllers.base import Controller, desired_attitude, gyro_coupling, switch
+from qbjax.params import Params
+from qbjax.plant import mixer_inv
+
+CHANNELS = ("x", "y", "z", "theta", "phi", "psi")
+TILT_CMD_MAX = 0.5  # rad; largest pitch/roll the position loop may ask for (~29 deg)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SMCGains:
+    """Sliding-mode gains, each (6,) over channels (x, y, z, theta, phi, psi).
+
+    Attributes:
+        lam: surface slope lambda_i [1/s].
+        kp: integral weight kp_i of the surface [1/s^2] (also the doubled proportional term).
+        ks: switching gain ks_i, in the units of the channel's control input.
+        delta: boundary-layer width delta_i of sat(s/delta); <= 0 selects sign(s).
+    """
+
+    lam: jax.Array
+    kp: jax.Array
+    ks: jax.Array
+    delta: jax.Array
+
+
+def default_gains() -> SMCGains:
+    return SMCGains(
+        lam=jnp.array([2.0, 2.0, 4.0, 8.0, 8.0, 4.0]),
+        kp=jnp.array([0.5, 0.5, 2.0, 8.0, 8.0, 2.0]),
+        ks=jnp.array([0.01, 0.01, 0.3, 1.0, 1.0, 10.0]),
+        delta=jnp.array([0.05, 0.05, 0.1, 0.1, 0.1, 0.1]),
+    )
+
+
+class SMCState(NamedTuple):
+    """Integral of each channel's tracking error (6,) [m s or rad s]."""
+
+    int_e: jnp.ndarray
+
+
+def init_state(gains: SMCGains, nominal: Params, scenario=None) -> SMCState:
+    return SMCState(int_e=jnp.zeros(6, jnp.result_type(nominal.m, jnp.float32)))
+
+
+def smc_inputs(gains: SMCGains, nominal: Params, meas, ref, int_e, dt, smooth=False):
+    """The SMC law: (u1, u2, u3, u4) and the updated error integral.
+
+    Shared by SMC, PFTC and AFTC, which differ in gains, switching law and allocation.
+    """
+    p = nominal
+    pos = meas[jnp.array([0, 2, 4])]
+    vel = meas[jnp.array([1, 3, 5])]
+    th, ph, ps = meas[6], meas[8], meas[10]
+    rates = meas[jnp.array([7, 9, 11])]
+
+    e_p = ref.pos - pos
+    de_p = ref.vel - vel
+    lam, kp, ks, delta = gains.lam, gains.kp, gains.ks, gains.delta
+    drag_p = jnp.stack([p.dx, p.dy, p.dz])
+
+    # Position loop (eq. 4-16, 4-21, 4-24 for z).
+    int_p = int_e[:3] + e_p * dt
+    s_p = de_p + lam[:3] * e_p + kp[:3] * int_p
+    sw_p = switch(s_p, delta[:3], smooth)
+    a_p = ref.acc + drag_p * vel + lam[:3] * de_p + 2.0 * kp[:3] * e_p  # desired accelerations
+    tilt = jnp.maximum(jnp.cos(ph) * jnp.cos(th), 0.5)
+    u1 = (a_p[2] + p.g) / tilt + ks[2] * sw_p[2]
+    u1 = jnp.maximum(u1, 0.0)
+    u1_div = jnp.maximum(u1, 0.25 * p.g)  # u1 "as a constant" in eq. 4-16; floored at take-off
+    ux = a_p[0] / u1_div + ks[0] * sw_p[0]
+    uy = a_p[1] / u1_div + ks[1] * sw_p[1]
+    th_d, ph_d = desired_attitude(ux, uy, ps, TILT_CMD_MAX)
+
+    # Attitude loop (eq. 4-24): cancel the inertia coupling and the drag, divide by l or c.
+    att = jnp.stack([th, ph, ps])
+    e_a = jnp.stack([th_d, ph_d, ref.psi]) - att
+    de_a = -rates
+    int_a = int_e[3:] + e_a * dt
+    s_a = de_a + lam[3:] * e_a + kp[3:] * int_a
+    sw_a = switch(s_a, delta[3:], smooth)
+    drag_a = jnp.stack([p.dtheta, p.dphi, p.dpsi])
+    acc_a = -gyro_coupling(p, meas) + drag_a * rates + lam[3:] * de_a + 2.0 * kp[3:] * e_a
+    b_a = jnp.stack([p.l, p.l, p.c])
+    u234 = acc_a / b_a + ks[3:] * sw_a
+
+    U = jnp.concatenate([u1[None], u234])
+    return U, jnp.concatenate([int_p, int_a])
+
+
+def control(gains: SMCGains, nominal: Params, meas, ref, state: SMCState, t, dt, smooth=False):
+    U, int_e = smc_inputs(gains, nominal, meas, ref, state.int_e, dt, smooth)
+    return mixer_inv(nominal, U), SMCState(int_e)
+
+
+def diagnostics(state: SMCState) -> dict[str, jnp.ndarray]:
+    return {}
+
+
+CONTROLLER = Controller(
+    name="smc",
+    gains_type=SMCGains,
+    default_gains=default_gains,
+    init_state=init_state,
+    control=control,
+    diagnostics=diagnostics,
+)

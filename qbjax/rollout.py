@@ -1,0 +1,328 @@
+"""The batched closed-loop rollout: plant + controller + sensors + faults, metrics in the scan.
+
+One call of the function `make_rollout` returns flies a whole batch of scenarios:
+
+    rollout = make_rollout(SimConfig(), "smc")
+    out = rollout(gains, nominal, scenarios)      # jit + vmap over the scenarios' batch axis
+
+Time advances in `lax.scan` over control periods; inside each, the held (zero-order-hold)
+rotor commands drive `substeps` RK4 steps of the plant. The metrics of the thesis' tables
+and the robustness statistics accumulate in the scan carry, so a batch of thousands never
+holds whole trajectories; a decimated trajectory comes back only when `record_every` asks.
+
+Physics step: 2.5 ms RK4, control at 200 Hz (2 substeps). `studies/convergence.py` halves the
+step: the SMC square then moves by under 1e-6 m (float64), far below sensor noise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qbjax import plant
+from qbjax.controllers import get_controller
+from qbjax.errors import ConfigError
+from qbjax.integrators import INTEGRATORS
+from qbjax.params import Params
+from qbjax.reference import Square, reference, reference_window_stats, window_masks
+from qbjax.scenario import Scenario, effectiveness, gyro_speed, wind_accel
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings of a rollout (hashable: one compiled function per config).
+
+    Attributes:
+        square: the reference trajectory (altitude, timing, corner smoothing, duration).
+        dt: physics step [s].
+        substeps: physics steps per control period (control period = dt * substeps).
+        integrator: "rk4" or "euler".
+        noise: generate sensor noise (False skips the random numbers entirely).
+        max_delay: longest sensor delay a scenario may ask for [control periods].
+        record_every: keep the trajectory every this many control periods (0: none).
+        tilt_crash: |pitch| or |roll| beyond this ends the flight as a crash [rad].
+        touchdown_crash: touching the ground faster than this is a crash [m/s].
+        flyaway: a position error beyond this is a crash (lost vehicle) [m].
+        recovery_tol: position error a faulty flight must return under to count as
+            recovered [m].
+        dtype: "float32" or "float64".
+        smooth: 0 for the true control laws; > 0 replaces sign / saturation by tanh of that
+            relative width (only while tuning gains by gradient).
+    """
+
+    square: Square = Square()
+    dt: float = 0.0025
+    substeps: int = 2
+    integrator: str = "rk4"
+    noise: bool = True
+    max_delay: int = 0
+    record_every: int = 0
+    tilt_crash: float = math.radians(60.0)
+    touchdown_crash: float = 1.0
+    flyaway: float = 3.0
+    recovery_tol: float = 0.05
+    dtype: str = "float32"
+    smooth: float = 0.0
+
+    def __post_init__(self):
+        if not self.dt > 0:
+            raise ConfigError(f"dt: must be > 0, got {self.dt}")
+        if self.substeps < 1:
+            raise ConfigError(f"substeps: must be >= 1, got {self.substeps}")
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError(f"integrator: must be one of {sorted(INTEGRATORS)}")
+        if self.dtype not in ("float32", "float64"):
+            raise ConfigError(f"dtype: must be float32 or float64, got {self.dtype!r}")
+        if self.max_delay < 0 or self.record_every < 0:
+            raise ConfigError("max_delay and record_every must be >= 0")
+        n = self.n_control
+        if abs(n * self.dt_control - self.square.duration) > 1e-9 * max(1.0, n):
+            raise ConfigError(
+                f"duration: {self.square.duration} s is not a whole number of control "
+                f"periods of {self.dt_control} s"
+            )
+        if self.record_every and n % self.record_every:
+            raise ConfigError(
+                f"record_every: {self.record_every} does not divide the {n} control periods"
+            )
+
+    @property
+    def dt_control(self) -> float:
+        return self.dt * self.substeps
+
+    @property
+    def n_control(self) -> int:
+        return int(round(self.square.duration / self.dt_control))
+
+    @property
+    def n_physics(self) -> int:
+        return self.n_control * self.substeps
+
+    def replace(self, **changes) -> SimConfig:
+        return dataclasses.replace(self, **changes)
+
+
+class Acc(NamedTuple):
+    """Metric accumulators carried through the scan (one rollout)."""
+
+    win_n: jnp.ndarray  # (6,) samples in each window
+    win_sum: jnp.ndarray  # (6, 3) sum of (pos - shift)
+    win_sq: jnp.ndarray  # (6, 3) sum of (pos - shift)^2
+    n: jnp.ndarray  # samples flown before any crash
+    err_sq: jnp.ndarray  # sum |e|^2
+    err_sq_xyz: jnp.ndarray  # (3,) sum e_i^2
+    err_max: jnp.ndarray  # max |e|
+    effort: jnp.ndarray  # sum of sum_i F_i^2 (saturated commands)
+    sat: jnp.ndarray  # control periods with some rotor at a thrust limit
+    pf_n: jnp.ndarray  # samples after the fault onset
+    pf_err_sq: jnp.ndarray
+    pf_z_sq: jnp.ndarray
+    pf_err_max: jnp.ndarray
+    last_above: jnp.ndarray  # last time after onset with |e| > recovery_tol
+    crashed: jnp.ndarray
+    crash_time: jnp.ndarray
+    crash_cause: jnp.ndarray  # 0 none, 1 tilt, 2 hard touchdown, 3 fly-away, 4 non-finite
+
+
+CRASH_CAUSES = ("none", "tilt", "touchdown", "flyaway", "nonfinite")
+
+
+class Carry(NamedTuple):
+    x: jnp.ndarray  # (16,) plant state
+    cstate: Any  # controller state
+    acc: Acc
+    buf: jnp.ndarray  # (max_delay + 1, 12) measurement history (newest first)
+
+
+def _init_acc(dtype) -> Acc:
+    z = jnp.zeros((), dtype)
+    return Acc(
+        win_n=jnp.zeros(6, dtype), win_sum=jnp.zeros((6, 3), dtype),
+        win_sq=jnp.zeros((6, 3), dtype), n=z, err_sq=z, err_sq_xyz=jnp.zeros(3, dtype),
+        err_max=z, effort=z, sat=z, pf_n=z, pf_err_sq=z, pf_z_sq=z, pf_err_max=z,
+        last_above=jnp.asarray(-jnp.inf, dtype), crashed=jnp.asarray(False),
+        crash_time=jnp.asarray(jnp.inf, dtype), crash_cause=jnp.asarray(0, jnp.int32),
+    )
+
+
+def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
+    dtype = jnp.dtype(cfg.dtype)
+    step = INTEGRATORS[cfg.integrator]
+    dt, dtc = cfg.dt, cfg.dt_control
+    p = sc.params
+    key = jax.random.wrap_key_data(sc.key)
+    shift_np, _ = reference_window_stats(cfg.square, dtc)
+    shift = jnp.asarray(shift_np, dtype)  # centre window sums on the reference (precision)
+
+    x0 = jnp.concatenate([sc.init.astype(dtype), jnp.zeros(4, dtype)])
+    buf0 = jnp.broadcast_to(sc.init.astype(dtype), (cfg.max_delay + 1, plant.N_RIGID))
+    carry0 = Carry(x0, ctrl.init_state(gains, nominal, sc), _init_acc(dtype), buf0)
+
+    def physics(x, F_cmd, eff, Omega, wind):
+        def sub(carry, _):
+            x, hit = carry
+            x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind)
+            hard = (x_new[plant.Z] < 0.0) & (x_new[plant.ZD] < -cfg.touchdown_crash)
+            x_new = plant.ground_contact(x_new)
+            return (x_new, hit | hard), None
+
+        (x, hard), _ = jax.lax.scan(sub, (x, jnp.asarray(False)), None, length=cfg.substeps)
+        return x, hard
+
+    def control_step(carry: Carry, k):
+        x, cstate, acc, buf = carry
+        t = k.astype(dtype) * dtc
+        alive = ~acc.crashed
+
+        # Sensors: noise, bias and delay on the rigid-body state.
+        meas_now = x[: plant.N_RIGID] + sc.noise.bias
+        if cfg.noise:
+            w = jax.random.normal(jax.random.fold_in(key, k), (plant.N_RIGID,), dtype)
+            meas_now = meas_now + sc.noise.sigma * w
+        if cfg.max_delay:
+            buf = jnp.concatenate([meas_now[None], buf[:-1]])
+            meas = buf[jnp.clip(sc.noise.delay, 0, cfg.max_delay)]
+        else:
+            meas = meas_now
+
+        ref = reference(t, cfg.square)
+        F_cmd, cstate_new = ctrl.control(gains, nominal, meas, ref, cstate, t, dtc,
+                                         **({"smooth": cfg.smooth} if cfg.smooth else {}))
+        F_sat = plant.saturate(p, F_cmd)
+        eff = effectiveness(sc.fault, t)
+
+        # Metrics of the state at t, before it is advanced.
+        pos = x[plant.POS]
+        e = ref.pos - pos
+        e2 = jnp.sum(e * e)
+        en = jnp.sqrt(e2)
+        a = alive.astype(dtype)
+        wm = window_masks(t, cfg.square.duration).astype(dtype) * a
+        d = pos[None, :] - shift
+        after = (t >= sc.fault.onset) & alive
+        af = after.astype(dtype)
+        at_limit = jnp.any((F_cmd <= 0.0) | (F_cmd >= p.F_max))
+        acc = acc._replace(
+            win_n=acc.win_n + wm,
+            win_sum=acc.win_sum + wm[:, None] * d,
+            win_sq=acc.win_sq + wm[:, None] * d * d,
+            n=acc.n + a,
+            err_sq=acc.err_sq + a * e2,
+            err_sq_xyz=acc.err_sq_xyz + a * e * e,
+            err_max=jnp.where(alive, jnp.maximum(acc.err_max, en), acc.err_max),
+            effort=acc.effort + a * jnp.sum(F_sat * F_sat),
+            sat=acc.sat + a * at_limit.astype(dtype),
+            pf_n=acc.pf_n + af,
+            pf_err_sq=acc.pf_err_sq + af * e2,
+            pf_z_sq=acc.pf_z_sq + af * e[2] * e[2],
+            pf_err_max=jnp.where(after, jnp.maximum(acc.pf_err_max, en), acc.pf_err_max),
+            last_above=jnp.where(after & (en > cfg.recovery_tol), t, acc.last_above),
+        )
+
+        # Advance the plant over one control period with the command held.
+        x_new, hard = physics(x, F_sat, eff, gyro_speed(sc.dist, t), wind_accel(sc.dist, t))
+        tilt = jnp.maximum(jnp.abs(x_new[plant.TH]), jnp.abs(x_new[plant.PH])) > cfg.tilt_crash
+        away = en > cfg.flyaway
+        bad = ~jnp.all(jnp.isfinite(x_new))
+        cause = jnp.where(bad, 4, jnp.where(tilt, 1, jnp.where(hard, 2, jnp.where(away, 3, 0))))
+        crash_now = alive & (cause > 0)
+        acc = acc._replace(
+            crashed=acc.crashed | crash_now,
+            crash_time=jnp.where(crash_now, t + dtc, acc.crash_time),
+            crash_cause=jnp.where(crash_now, cause, acc.crash_cause),
+        )
+        # A crashed vehicle stays where it crashed: no NaN or runaway ever reaches the metrics.
+        keep = acc.crashed
+        x_next = jnp.where(keep, x, x_new)
+        cstate_next = jax.tree.map(lambda o, n: jnp.where(keep, o, n), cstate, cstate_new)
+
+        sample = None
+        if cfg.record_every:
+            U = plant.mixer(nominal, F_cmd)
+            sample = {
+                "t": t, "state": x[: plant.N_RIGID], "ref": ref.pos, "meas": meas,
+                "U": U, "F_cmd": F_sat, "F": eff * x[plant.F_SLICE],
+            }
+        return Carry(x_next, cstate_next, acc, buf), sample
+
+    ks = jnp.arange(cfg.n_control, dtype=jnp.int32)
+    if cfg.record_every:
+        blocks = ks.reshape(-1, cfg.record_every)
+
+        def block(carry, kb):
+            carry, samples = jax.lax.scan(control_step, carry, kb)
+            return carry, jax.tree.map(lambda s: s[0], samples)
+
+        carry, record = jax.lax.scan(block, carry0, blocks)
+    else:
+        carry, _ = jax.lax.scan(lambda c, k: (control_step(c, k)[0], None), carry0, ks)
+        record = None
+
+    out = finalize(carry.acc, cfg, sc, shift)
+    out["ctrl"] = ctrl.diagnostics(carry.cstate)
+    if record is not None:
+        out["record"] = record
+    return out
+
+
+def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
+    """Per-rollout metrics from the accumulators (inside jit; pure arithmetic)."""
+    dtc = cfg.dt_control
+    wn = jnp.maximum(acc.win_n, 1.0)[:, None]
+    m = acc.win_sum / wn
+    var = jnp.maximum(acc.win_sq / wn - m * m, 0.0)
+    n = jnp.maximum(acc.n, 1.0)
+    pfn = jnp.maximum(acc.pf_n, 1.0)
+    has_fault = jnp.isfinite(sc.fault.onset) & (acc.pf_n > 0)
+    recovery = jnp.where(
+        acc.last_above >= sc.fault.onset, acc.last_above + dtc - sc.fault.onset, 0.0
+    )
+    return {
+        "win_mean": m + shift,  # (6, 3) per-window mean of x, y, z [m]
+        "win_var": var,  # (6, 3) per-window variance [m^2]
+        "rmse": jnp.sqrt(acc.err_sq / n),
+        "rmse_xyz": jnp.sqrt(acc.err_sq_xyz / n),
+        "max_err": acc.err_max,
+        "effort": acc.effort / n,  # mean sum_i F_i^2 [N^2]
+        "sat_time": acc.sat * dtc,
+        "flight_time": acc.n * dtc,
+        "crashed": acc.crashed,
+        "crash_time": acc.crash_time,
+        "crash_cause": acc.crash_cause,
+        "has_fault": has_fault,
+        "pf_rmse": jnp.where(has_fault, jnp.sqrt(acc.pf_err_sq / pfn), jnp.nan),
+        "pf_z_rmse": jnp.where(has_fault, jnp.sqrt(acc.pf_z_sq / pfn), jnp.nan),
+        "pf_max_err": jnp.where(has_fault, acc.pf_err_max, jnp.nan),
+        "recovery_time": jnp.where(has_fault & ~acc.crashed, recovery, jnp.nan),
+    }
+
+
+@functools.lru_cache(maxsize=64)
+def make_rollout(cfg: SimConfig, controller: str):
+    """The jitted, vmapped rollout of `controller` under `cfg`.
+
+    Returns:
+        ``rollout(gains, nominal, scenarios) -> dict`` of per-rollout arrays with the batch
+        axis first; `gains` and `nominal` are shared by the whole batch (and differentiable).
+    """
+    ctrl = get_controller(controller)
+    single = functools.partial(_single_rollout, cfg, ctrl)
+    return jax.jit(jax.vmap(single, in_axes=(None, None, 0)))
+
+
+def rollout_one(cfg: SimConfig, controller: str, gains, nominal: Params, scenario: Scenario):
+    """One scenario (no batch axis) through the batched rollout; returns unbatched outputs."""
+    batch = jax.tree.map(lambda v: v[None], scenario)
+    out = make_rollout(cfg, controller)(gains, nominal, batch)
+    return jax.tree.map(lambda v: v[0], out)
+
+
+def reference_rows(cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's per-window mean and variance (6, 3), the tables' "Ref" rows."""
+    return reference_window_stats(cfg.square, cfg.dt_control)

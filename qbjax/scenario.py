@@ -1,0 +1,197 @@
+"""What one rollout flies: true parameters, sensors, faults and disturbances, as pytrees.
+
+A batch of scenarios is the same pytree with a leading batch axis on every leaf; the rollout
+vmaps over it. Faults and noise are data, not code, so magnitude, rotor and timing can be
+swept under one compiled function.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from qbjax.params import Params
+from qbjax.plant import N_RIGID
+
+ABRUPT, INCIPIENT, INTERMITTENT = 0, 1, 2
+FAULT_SHAPES = {"abrupt": ABRUPT, "incipient": INCIPIENT, "intermittent": INTERMITTENT}
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Fault:
+    """Loss of effectiveness of the rotors: delivered force (1 - k_i(t)) F_i.
+
+    Attributes:
+        k: (4,) loss of each rotor once fully developed, 0 healthy .. 1 lost.
+        onset: time the fault begins [s]; +inf for none.
+        shape: 0 abrupt (step), 1 incipient (linear ramp over `ramp`), 2 intermittent
+            (present for a fraction `duty` of every `period`, starting at onset).
+        ramp: ramp duration of an incipient fault [s].
+        period: period of an intermittent fault [s].
+        duty: fraction of each period an intermittent fault is present, in [0, 1].
+    """
+
+    k: jax.Array
+    onset: jax.Array
+    shape: jax.Array
+    ramp: jax.Array
+    period: jax.Array
+    duty: jax.Array
+
+
+def no_fault(dtype=jnp.float32) -> Fault:
+    return Fault(
+        k=jnp.zeros(4, dtype),
+        onset=jnp.asarray(jnp.inf, dtype),
+        shape=jnp.asarray(ABRUPT, jnp.int32),
+        ramp=jnp.asarray(1.0, dtype),
+        period=jnp.asarray(1.0, dtype),
+        duty=jnp.asarray(0.5, dtype),
+    )
+
+
+def rotor_fault(rotor: int, k: float, onset: float, shape: str = "abrupt", ramp: float = 1.0,
+                period: float = 1.0, duty: float = 0.5, dtype=jnp.float32) -> Fault:
+    """A loss `k` of one rotor (1-based, as in the thesis: rotor 4 is index 3)."""
+    if not 1 <= rotor <= 4:
+        raise ValueError(f"rotor must be 1..4, got {rotor}")
+    return Fault(
+        k=jnp.zeros(4, dtype).at[rotor - 1].set(k),
+        onset=jnp.asarray(onset, dtype),
+        shape=jnp.asarray(FAULT_SHAPES[shape], jnp.int32),
+        ramp=jnp.asarray(ramp, dtype),
+        period=jnp.asarray(period, dtype),
+        duty=jnp.asarray(duty, dtype),
+    )
+
+
+def fault_profile(fault: Fault, t: jnp.ndarray) -> jnp.ndarray:
+    """How much of the fault is present at time t, in [0, 1] (scalar)."""
+    since = t - fault.onset
+    on = since >= 0.0
+    ramp = jnp.clip(since / jnp.maximum(fault.ramp, 1e-9), 0.0, 1.0)
+    period = jnp.maximum(fault.period, 1e-9)
+    phase = jnp.mod(jnp.maximum(since, 0.0), period) / period
+    inter = phase < fault.duty
+    level = jnp.where(
+        fault.shape == INCIPIENT, ramp, jnp.where(fault.shape == INTERMITTENT, inter, 1.0)
+    )
+    return jnp.where(on, level, 0.0).astype(t.dtype)
+
+
+def effectiveness(fault: Fault, t: jnp.ndarray) -> jnp.ndarray:
+    """(4,) effectiveness 1 - k_i(t) of each rotor at time t."""
+    return 1.0 - fault.k * fault_profile(fault, t)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Noise:
+    """Sensor model: measured = true(t - delay) + bias + sigma * N(0, 1), per channel.
+
+    Attributes:
+        sigma: (12,) noise standard deviation of each rigid-body state [m, m/s, rad, rad/s].
+        bias: (12,) constant measurement bias, same units.
+        delay: measurement delay in control periods (int, at most the rollout's max_delay).
+    """
+
+    sigma: jax.Array
+    bias: jax.Array
+    delay: jax.Array
+
+
+def no_noise(dtype=jnp.float32) -> Noise:
+    return Noise(jnp.zeros(N_RIGID, dtype), jnp.zeros(N_RIGID, dtype), jnp.asarray(0, jnp.int32))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Disturbance:
+    """Gyroscopic and wind disturbances.
+
+    Attributes:
+        gyro_mean: mean net rotor speed Omega = Omega1 + Omega2 - Omega3 - Omega4 [rad/s]
+            of the gyroscopic term (thesis §4.1.2: "added randomly").
+        gyro_amp: amplitude of its sinusoidal variation [rad/s].
+        gyro_freq: frequency of that variation [Hz].
+        gyro_phase: phase of that variation [rad].
+        wind_mean: (3,) steady wind acceleration on the vehicle [m/s^2], earth frame.
+        gust_amp: (3,) amplitude of a sinusoidal gust [m/s^2].
+        gust_freq: gust frequency [Hz].
+        gust_phase: gust phase [rad].
+    """
+
+    gyro_mean: jax.Array
+    gyro_amp: jax.Array
+    gyro_freq: jax.Array
+    gyro_phase: jax.Array
+    wind_mean: jax.Array
+    gust_amp: jax.Array
+    gust_freq: jax.Array
+    gust_phase: jax.Array
+
+
+def no_disturbance(dtype=jnp.float32) -> Disturbance:
+    z = jnp.zeros((), dtype)
+    return Disturbance(z, z, z, z, jnp.zeros(3, dtype), jnp.zeros(3, dtype), z, z)
+
+
+def gyro_speed(d: Disturbance, t: jnp.ndarray) -> jnp.ndarray:
+    return d.gyro_mean + d.gyro_amp * jnp.sin(2.0 * jnp.pi * d.gyro_freq * t + d.gyro_phase)
+
+
+def wind_accel(d: Disturbance, t: jnp.ndarray) -> jnp.ndarray:
+    return d.wind_mean + d.gust_amp * jnp.sin(2.0 * jnp.pi * d.gust_freq * t + d.gust_phase)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Everything one rollout flies.
+
+    Attributes:
+        params: the true (sampled) plant parameters.
+        fault: actuator faults.
+        noise: sensor model.
+        dist: gyroscopic and wind disturbances.
+        init: (12,) initial rigid-body state; zeros = resting on the ground at the origin.
+        key: PRNG key of the sensor noise.
+    """
+
+    params: Params
+    fault: Fault
+    noise: Noise
+    dist: Disturbance
+    init: jax.Array
+    key: jax.Array
+
+    def replace(self, **changes) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+
+def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
+                  noise: Noise | None = None, dist: Disturbance | None = None,
+                  init=None, seed: int = 0, dtype=jnp.float32) -> Scenario:
+    """One scenario, healthy, noiseless and undisturbed unless told otherwise."""
+    params = (params if params is not None else Params()).astype(dtype)
+    return Scenario(
+        params=params,
+        fault=fault if fault is not None else no_fault(dtype),
+        noise=noise if noise is not None else no_noise(dtype),
+        dist=dist if dist is not None else no_disturbance(dtype),
+        init=jnp.zeros(N_RIGID, dtype) if init is None else jnp.asarray(init, dtype),
+        key=jax.random.key_data(jax.random.key(seed)),
+    )
+
+
+def stack(scenarios: list[Scenario]) -> Scenario:
+    """A batch from a list of scenarios (leading axis on every leaf)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
+
+
+def index(batch: Scenario, i) -> Scenario:
+    """Scenario i of a batch."""
+    return jax.tree.map(lambda x: x[i], batch)
