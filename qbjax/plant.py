@@ -104,7 +104,11 @@ def vector_field(
         + p.Jr / p.Jy * thd * Omega
         - p.dphi * phd
     )
-    psdd = (p.Jx - p.Jy) / p.Jz * thd * phd + p.c * (F[0] + F[1] - F[2] - F[3]) / p.Jz - p.dpsi * psd
+    psdd = (
+        (p.Jx - p.Jy) / p.Jz * thd * phd
+        + p.c * (F[0] + F[1] - F[2] - F[3]) / p.Jz
+        - p.dpsi * psd
+    )
     F_dot = p.omega_act * (F_cmd - F_lag)  # eq. 3-7: F = Ka w/(s + w) W
 
     return jnp.concatenate(

@@ -154,7 +154,9 @@ def reference_window_stats(sq: Square, dt: float) -> tuple[np.ndarray, np.ndarra
     with jax.ensure_compile_time_eval():  # host constants, also when called while tracing
         pos = np.asarray(reference(jnp.asarray(t), sq).pos, dtype=np.float64)
         mask = np.asarray(window_masks(jnp.asarray(t)[:, None], sq.duration))
-    means = np.stack([pos[mask[:, k]].mean(axis=0) for k in range(mask.shape[1])])
-    vars_ = np.stack([pos[mask[:, k]].var(axis=0) for k in range(mask.shape[1])])
+    nan = np.full(3, np.nan)
+    sel = [pos[mask[:, k]] for k in range(mask.shape[1])]
+    means = np.stack([s.mean(axis=0) if len(s) else nan for s in sel])  # NaN: window not flown
+    vars_ = np.stack([s.var(axis=0) if len(s) else nan for s in sel])
     return means, vars_
 

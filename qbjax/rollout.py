@@ -158,7 +158,8 @@ def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
     p = sc.params
     key = jax.random.wrap_key_data(sc.key)
     shift_np, _ = reference_window_stats(cfg.square, dtc)
-    shift = jnp.asarray(shift_np, dtype)  # centre window sums on the reference (precision)
+    # Window sums are centred on the reference's window means, for float32 precision.
+    shift = jnp.asarray(np.nan_to_num(shift_np), dtype)
 
     x0 = jnp.concatenate([sc.init.astype(dtype), jnp.zeros(4, dtype)])
     buf0 = jnp.broadcast_to(sc.init.astype(dtype), (cfg.max_delay + 1, plant.N_RIGID))
@@ -284,8 +285,9 @@ def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
         acc.last_above >= sc.fault.onset, acc.last_above + dtc - sc.fault.onset, 0.0
     )
     return {
-        "win_mean": m + shift,  # (6, 3) per-window mean of x, y, z [m]
-        "win_var": var,  # (6, 3) per-window variance [m^2]
+        # (6, 3) per-window mean and variance of x, y, z [m, m^2]; NaN where not flown.
+        "win_mean": jnp.where(acc.win_n[:, None] > 0, m + shift, jnp.nan),
+        "win_var": jnp.where(acc.win_n[:, None] > 0, var, jnp.nan),
         "rmse": jnp.sqrt(acc.err_sq / n),
         "rmse_xyz": jnp.sqrt(acc.err_sq_xyz / n),
         "max_err": acc.err_max,
