@@ -103,6 +103,23 @@ class Noise:
     delay: jax.Array
 
 
+DEFAULT_SENSOR_SIGMA: tuple[float, ...] = (
+    2e-3, 1e-2, 2e-3, 1e-2, 2e-3, 1e-2, 5e-3, 2e-2, 5e-3, 2e-2, 5e-3, 2e-2,
+)
+"""Default sensor noise sigma per channel (x, xd, y, yd, z, zd, theta, ... psid).
+
+2 mm on position and 1 cm/s on velocity are the order of an indoor motion-capture system
+(the Qball-X4's position source); 5 mrad (0.3 deg) on attitude and 0.02 rad/s on rates are
+those of a MEMS IMU after the usual complementary filtering.
+"""
+
+
+def default_noise(scale: float = 1.0, dtype=jnp.float32) -> Noise:
+    """`DEFAULT_SENSOR_SIGMA` times `scale`, no bias, no delay."""
+    sigma = jnp.asarray(DEFAULT_SENSOR_SIGMA, dtype) * scale
+    return Noise(sigma, jnp.zeros(N_RIGID, dtype), jnp.asarray(0, jnp.int32))
+
+
 def no_noise(dtype=jnp.float32) -> Noise:
     return Noise(jnp.zeros(N_RIGID, dtype), jnp.zeros(N_RIGID, dtype), jnp.asarray(0, jnp.int32))
 
