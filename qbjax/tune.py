@@ -1,0 +1,726 @@
+"""Gain tuning by differentiating through the batched rollout, and a gradient-free baseline.
+
+The tuner minimises a robust tracking cost over batches of sampled scenarios:
+
+    per rollout   c = rmse + w_effort * (effort / effort_hover - 1)
+                      + w_env * s * softplus((max_err - envelope) / s)
+                      + w_crash * (1 - flight_time / duration)
+    over a batch  L = mean(c)            or   CVaR_alpha(c) = mean of the worst ceil(alpha n)
+
+`rmse`, `effort`, `max_err` and `flight_time` are the rollout's own metrics, so the cost is a
+function of the accumulators of one `lax.scan` and `jax.grad` reaches the gains through the
+whole flight. The crash term is piecewise constant in the gains (it carries no gradient, but it
+makes the reported loss honest); the envelope term is the smooth surrogate that keeps the
+gradient away from crashes.
+
+Gains are parametrised in an unconstrained space `z` (`GainSpace`): every tuned entry is
+``g = lo * (hi / lo) ** sigmoid(z + z0)``, positive and inside ``[lo, hi]`` for every `z`,
+with ``z = 0`` at the hand-chosen default. Entries whose default is not positive (e.g. a
+``delta <= 0`` that selects sign switching) and integer leaves are held fixed.
+
+Sign and saturation inside the controllers are replaced by tanh only while tuning
+(`SimConfig.smooth`, annealed by the schedule `smooth`); validation, best-gain selection and
+every reported number use the true control laws (``smooth = 0``) on the full flight.
+
+Everything here is host-side orchestration of jitted JAX functions and NumPy; the history is a
+list of plain dicts (`qbjax.tune_io` turns it into a dataframe).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+import pickle
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from qbjax.controllers import get_controller
+from qbjax.errors import ConfigError
+from qbjax.params import Params, hover_force
+from qbjax.rollout import SimConfig, make_rollout
+from qbjax.scenario import Scenario
+
+Sampler = Callable[[jax.Array, int], Scenario]
+"""``sampler(key, n) -> Scenario`` batch of n scenarios (leading axis), pure in `key`."""
+
+
+# --- Gain parametrisation ----------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class GainSpace:
+    """Bounded, positive parametrisation of a controller's gains pytree.
+
+    Attributes:
+        default: the hand-chosen gains (the point ``z = 0``).
+        lo: lower bounds, same tree as `default` (NumPy float64 leaves).
+        hi: upper bounds, same tree.
+        free: boolean masks, same tree: which entries are tuned.
+        z0: offsets so that ``z = 0`` maps to `default`.
+    """
+
+    default: Any
+    lo: Any
+    hi: Any
+    free: Any
+    z0: Any
+
+    def zeros(self, dtype=jnp.float32) -> Any:
+        """The unconstrained point of the defaults (a tree of zeros)."""
+        return jax.tree.map(lambda d: jnp.zeros(np.shape(d), dtype), self.default)
+
+    def gains(self, z: Any) -> Any:
+        """Gains of the unconstrained point `z` (differentiable, jit-safe)."""
+
+        def one(zi, d, lo, hi, free, z0):
+            dtype = zi.dtype
+            llo, lhi = np.log(lo), np.log(hi)
+            u = jax.nn.sigmoid(zi + jnp.asarray(z0, dtype))
+            g = jnp.exp(jnp.asarray(llo, dtype) + jnp.asarray(lhi - llo, dtype) * u)
+            # Rounding of exp(log(hi)) may land one ulp outside: clip keeps the promise.
+            g = jnp.clip(g, jnp.asarray(lo, dtype), jnp.asarray(hi, dtype))
+            return jnp.where(free, g, jnp.asarray(d, dtype))
+
+        return jax.tree.map(one, z, self.default, self.lo, self.hi, self.free, self.z0)
+
+    def z_of(self, gains: Any, dtype=jnp.float32) -> Any:
+        """The unconstrained point of `gains` (entries clipped just inside the bounds)."""
+
+        def one(g, lo, hi, free, z0):
+            g = np.asarray(g, np.float64)
+            llo, lhi = np.log(lo), np.log(hi)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = (np.log(np.clip(g, lo, hi)) - llo) / np.where(free, lhi - llo, 1.0)
+            u = np.clip(u, 1e-6, 1.0 - 1e-6)
+            z = np.log(u) - np.log1p(-u) - z0
+            return jnp.asarray(np.where(free, z, 0.0), dtype)
+
+        return jax.tree.map(one, gains, self.lo, self.hi, self.free, self.z0)
+
+    def n_free(self) -> int:
+        return int(sum(np.sum(f) for f in jax.tree.leaves(self.free)))
+
+    def flatten(self, z: Any) -> np.ndarray:
+        """The free entries of `z` as one vector (for the gradient-free baseline)."""
+        return np.concatenate([np.asarray(zi).ravel()[np.asarray(f).ravel()]
+                               for zi, f in zip(jax.tree.leaves(z), jax.tree.leaves(self.free),
+                                                strict=True)])
+
+    def unflatten(self, v: np.ndarray, dtype=jnp.float32) -> Any:
+        """Inverse of `flatten` (fixed entries are zero)."""
+        leaves, treedef = jax.tree.flatten(self.free)
+        out, i = [], 0
+        for f in leaves:
+            f = np.asarray(f)
+            z = np.zeros(f.size)
+            k = int(f.sum())
+            z[f.ravel()] = v[i:i + k]
+            i += k
+            out.append(jnp.asarray(z.reshape(f.shape), dtype))
+        return jax.tree.unflatten(treedef, out)
+
+
+def _field_names(gains) -> list[str]:
+    return [f.name for f in dataclasses.fields(gains)]
+
+
+def make_space(controller: str, default: Any = None, ratio: float = 10.0,
+               fields: Mapping[str, Mapping[str, Any]] | None = None) -> GainSpace:
+    """The tuning space of `controller`'s gains around `default`.
+
+    Args:
+        controller: registered controller name.
+        default: the gains at ``z = 0``; the controller's own defaults if None.
+        ratio: default bounds ``[d / ratio, d * ratio]`` for every positive entry d.
+        fields: per gains field, overrides: ``{"ratio": r}``, ``{"lo": x, "hi": y}`` (scalars
+            or per-entry lists, absolute units) or ``{"fixed": true}``.
+
+    Raises:
+        ConfigError: unknown field, bounds not strictly around the default, ratio <= 1.
+    """
+    ctrl = get_controller(controller)
+    default = ctrl.default_gains() if default is None else default
+    fields = dict(fields or {})
+    names = _field_names(default)
+    for name in fields:
+        if name not in names:
+            raise ConfigError(f"bounds.fields: {controller} has no gain {name!r}; "
+                              f"known: {', '.join(names)}")
+    if not ratio > 1.0:
+        raise ConfigError(f"bounds.ratio: must be > 1, got {ratio}")
+    lo_t, hi_t, free_t, z0_t, d_t = {}, {}, {}, {}, {}
+    for name in names:
+        d = np.asarray(getattr(default, name))
+        spec = dict(fields.get(name, {}))
+        unknown = set(spec) - {"ratio", "lo", "hi", "fixed"}
+        if unknown:
+            raise ConfigError(f"bounds.fields.{name}: unknown keys {sorted(unknown)}")
+        d64 = d.astype(np.float64)
+        if not np.issubdtype(d.dtype, np.floating) or spec.get("fixed", False):
+            free = np.zeros(d.shape, bool)
+        else:
+            free = d64 > 0.0
+        r = float(spec.get("ratio", ratio))
+        if not r > 1.0:
+            raise ConfigError(f"bounds.fields.{name}.ratio: must be > 1, got {r}")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo = np.broadcast_to(np.asarray(spec.get("lo", d64 / r), np.float64), d.shape).copy()
+            hi = np.broadcast_to(np.asarray(spec.get("hi", d64 * r), np.float64), d.shape).copy()
+        if np.any(free & ~((0.0 < lo) & (lo < d64) & (d64 < hi))):
+            raise ConfigError(f"bounds.fields.{name}: need 0 < lo < default < hi, got "
+                              f"lo={lo.tolist()} default={d64.tolist()} hi={hi.tolist()}")
+        lo = np.where(free, lo, 1.0)
+        hi = np.where(free, hi, 2.0)
+        dd = np.where(free, d64, 1.5)
+        u0 = (np.log(dd) - np.log(lo)) / (np.log(hi) - np.log(lo))
+        lo_t[name], hi_t[name], free_t[name], d_t[name] = lo, hi, free, d64
+        z0_t[name] = np.where(free, np.log(u0) - np.log1p(-u0), 0.0)
+    mk = type(default)
+    return GainSpace(
+        default=mk(**{n: d_t[n] for n in names}),
+        lo=mk(**lo_t), hi=mk(**hi_t), free=mk(**free_t), z0=mk(**z0_t),
+    )
+
+
+# --- Objective ---------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Weights of the robust tracking cost (module docstring).
+
+    Attributes:
+        effort_weight: weight of the relative effort ``effort / effort_hover - 1`` [m].
+        envelope: position error beyond which the envelope penalty grows [m].
+        envelope_scale: softness s of that penalty [m].
+        envelope_weight: its weight (dimensionless: metres of penalty per metre beyond).
+        crash_weight: cost of a crash at t = 0, scaled by the fraction of flight lost [m].
+        aggregate: "mean" or "cvar".
+        alpha: the worst fraction averaged by "cvar".
+    """
+
+    effort_weight: float = 0.02
+    envelope: float = 0.3
+    envelope_scale: float = 0.05
+    envelope_weight: float = 1.0
+    crash_weight: float = 1.0
+    aggregate: str = "mean"
+    alpha: float = 0.2
+
+    def __post_init__(self):
+        if self.aggregate not in ("mean", "cvar"):
+            raise ConfigError(f"objective.aggregate: must be mean or cvar, "
+                              f"got {self.aggregate!r}")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ConfigError(f"objective.alpha: must be in (0, 1], got {self.alpha}")
+        for f in ("effort_weight", "envelope_weight", "crash_weight"):
+            if getattr(self, f) < 0:
+                raise ConfigError(f"objective.{f}: must be >= 0, got {getattr(self, f)}")
+        if not (self.envelope > 0 and self.envelope_scale > 0):
+            raise ConfigError("objective.envelope and envelope_scale: must be > 0")
+
+
+def rollout_cost(out: Mapping[str, jax.Array], nominal: Params, duration: float,
+                 obj: Objective) -> jax.Array:
+    """Per-rollout cost (batch,) from the rollout's metrics (module docstring)."""
+    hover = 4.0 * hover_force(nominal) ** 2
+    s = obj.envelope_scale
+    env = s * jax.nn.softplus((out["max_err"] - obj.envelope) / s)
+    lost = 1.0 - out["flight_time"] / duration
+    return (out["rmse"] + obj.effort_weight * (out["effort"] / hover - 1.0)
+            + obj.envelope_weight * env + obj.crash_weight * lost)
+
+
+def aggregate(costs: jax.Array, obj: Objective) -> jax.Array:
+    """Mean or CVaR_alpha (mean of the worst ceil(alpha n)) of per-rollout costs."""
+    if obj.aggregate == "mean":
+        return jnp.mean(costs)
+    k = max(1, math.ceil(obj.alpha * costs.shape[0]))
+    return jnp.mean(jax.lax.top_k(costs, k)[0])
+
+
+def make_loss(cfg: SimConfig, controller: str, space: GainSpace, obj: Objective):
+    """``loss(z, nominal, scenarios) -> (L, aux)`` under `cfg` (differentiable in z).
+
+    `aux` holds the per-rollout costs and the batch means of rmse, effort, max_err and the
+    crash rate (for the history).
+    """
+    rollout = make_rollout(cfg, controller)
+    duration = cfg.square.duration
+
+    def loss(z, nominal, scenarios):
+        out = rollout(space.gains(z), nominal, scenarios)
+        costs = rollout_cost(out, nominal, duration, obj)
+        aux = {
+            "costs": costs,
+            "rmse": jnp.mean(out["rmse"]),
+            "effort": jnp.mean(out["effort"]),
+            "max_err": jnp.mean(out["max_err"]),
+            "crash": jnp.mean(out["crashed"].astype(costs.dtype)),
+        }
+        return aggregate(costs, obj), aux
+
+    return loss
+
+
+# --- Problem and optimiser ---------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Problem:
+    """One tuning problem: what is tuned, against what, and how it is evaluated.
+
+    Attributes:
+        controller: registered controller name.
+        space: the gain parametrisation.
+        objective: the cost.
+        sim: the tuning rollout's config (its `smooth` is overridden by the schedule; its
+            duration may be shorter than the full flight).
+        eval_sim: the validation / reporting config: full flight, ``smooth = 0``.
+        nominal: the controllers' model parameters.
+        sampler: fresh training batches, ``sampler(key, n)``.
+        validation: the fixed held-out batch evaluated every `val_every` steps.
+        batch: training scenarios per step.
+        seed: seed of the training batches (step k flies ``sampler(fold_in(key(seed), k))``).
+    """
+
+    controller: str
+    space: GainSpace
+    objective: Objective
+    sim: SimConfig
+    eval_sim: SimConfig
+    nominal: Params
+    sampler: Sampler
+    validation: Scenario
+    batch: int = 24
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """Optimiser and annealing settings.
+
+    Attributes:
+        steps: gradient steps.
+        lr: peak Adam learning rate (in the unconstrained z space).
+        warmup: linear warm-up steps to `lr`, then cosine decay to `lr * final_lr`.
+        final_lr: fraction of `lr` left at the last step.
+        clip: global-norm clip of the gradient.
+        smooth: ``((fraction of steps, tanh width), ...)``; from each fraction on, the tuning
+            rollouts use that width (a few levels: every width compiles its own gradient).
+        val_every: validate (true law, full flight) every this many steps, and at the end.
+        checkpoint_every: write the checkpoint every this many steps (0: only at the end).
+    """
+
+    steps: int = 60
+    lr: float = 0.08
+    warmup: int = 5
+    final_lr: float = 0.1
+    clip: float = 1.0
+    smooth: tuple[tuple[float, float], ...] = ((0.0, 1.0), (0.4, 0.5), (0.75, 0.25))
+    val_every: int = 5
+    checkpoint_every: int = 5
+
+    def __post_init__(self):
+        if self.steps < 1 or self.val_every < 1 or self.warmup < 0 or self.checkpoint_every < 0:
+            raise ConfigError("steps, val_every >= 1 and warmup, checkpoint_every >= 0")
+        if not (self.lr > 0 and self.clip > 0 and 0 < self.final_lr <= 1):
+            raise ConfigError("lr, clip > 0 and 0 < final_lr <= 1")
+        fr = [f for f, _ in self.smooth]
+        if not self.smooth or fr[0] != 0.0 or fr != sorted(fr) or any(w < 0 for _, w in
+                                                                      self.smooth):
+            raise ConfigError("smooth: ((0, w0), (f1, w1), ...) with increasing fractions "
+                              "starting at 0 and widths >= 0")
+
+    def width(self, step: int) -> float:
+        """tanh width of the tuning rollouts at `step`."""
+        w = self.smooth[0][1]
+        for f, wf in self.smooth:
+            if step >= f * self.steps:
+                w = wf
+        return float(w)
+
+    def optimizer(self) -> optax.GradientTransformation:
+        decay = max(self.steps - self.warmup, 1)
+        sched = optax.warmup_cosine_decay_schedule(
+            init_value=self.lr * 0.1 if self.warmup else self.lr, peak_value=self.lr,
+            warmup_steps=self.warmup, decay_steps=self.warmup + decay,
+            end_value=self.lr * self.final_lr)
+        return optax.chain(optax.clip_by_global_norm(self.clip), optax.adam(sched))
+
+
+class TuneState(NamedTuple):
+    """Everything a resumed run needs (all leaves host arrays or Python scalars)."""
+
+    step: int  # next step to take
+    z: Any
+    opt_state: Any
+    best_z: Any
+    best_val: float
+    best_step: int
+    rollouts: int  # training rollouts flown so far
+    skipped: int  # non-finite steps skipped
+    history: list[dict[str, Any]]
+    key: np.ndarray  # key data of the training stream
+    wall: float  # seconds spent so far
+
+
+def _tree_where(c, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+@functools.lru_cache(maxsize=32)
+def _train_step(problem: Problem, width: float, sched: Schedule):
+    loss_fn = make_loss(problem.sim.replace(smooth=width), problem.controller, problem.space,
+                        problem.objective)
+    opt = sched.optimizer()
+
+    @jax.jit
+    def step(z, opt_state, nominal, batch):
+        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(z, nominal, batch)
+        gnorm = optax.global_norm(g)
+        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
+        updates, new_state = opt.update(g, opt_state, z)
+        new_z = optax.apply_updates(z, updates)
+        # A non-finite loss or gradient leaves the parameters and the moments untouched.
+        return (_tree_where(finite, new_z, z), _tree_where(finite, new_state, opt_state),
+                loss, gnorm, finite, aux)
+
+    return step
+
+
+@functools.lru_cache(maxsize=32)
+def _eval_fn(problem: Problem):
+    loss_fn = make_loss(problem.eval_sim, problem.controller, problem.space, problem.objective)
+    return jax.jit(loss_fn)
+
+
+def validate(problem: Problem, z) -> tuple[float, dict[str, float]]:
+    """Held-out loss of `z` with the true control laws on the full flight."""
+    loss, aux = _eval_fn(problem)(z, problem.nominal, problem.validation)
+    return float(loss), {k: float(v) for k, v in aux.items() if k != "costs"}
+
+
+def train_key(problem: Problem) -> jax.Array:
+    return jax.random.key(problem.seed)
+
+
+def init_state(problem: Problem, sched: Schedule, z=None) -> TuneState:
+    """A fresh run from `z` (default: the hand-chosen gains)."""
+    dtype = jnp.dtype(problem.sim.dtype)
+    z = problem.space.zeros(dtype) if z is None else z
+    opt_state = sched.optimizer().init(z)
+    return TuneState(step=0, z=jax.device_get(z), opt_state=jax.device_get(opt_state),
+                     best_z=jax.device_get(z), best_val=math.inf, best_step=-1, rollouts=0,
+                     skipped=0, history=[],
+                     key=np.asarray(jax.random.key_data(train_key(problem))), wall=0.0)
+
+
+def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
+        stop: int | None = None, checkpoint: str | os.PathLike | None = None,
+        meta: Mapping[str, Any] | None = None,
+        callback: Callable[[dict[str, Any]], None] | None = None) -> TuneState:
+    """Run (or continue) the gradient tuner.
+
+    Step k flies the fresh batch ``sampler(fold_in(key, k), batch)`` with the tanh width of
+    the schedule; every `val_every` steps and at the last step the current gains are
+    validated with the true laws, and the best validated gains are kept. A step whose loss or
+    gradient is not finite is skipped (parameters and optimiser moments unchanged) and
+    counted. A run resumed from its checkpoint flies the same batches and writes the same
+    history as an uninterrupted one.
+
+    Args:
+        problem: the tuning problem.
+        sched: optimiser settings.
+        state: where to continue from (`init_state` if None).
+        stop: stop before this step (to interrupt on purpose); the schedule still spans
+            `sched.steps`.
+        checkpoint: file written every `checkpoint_every` steps and at the end.
+        meta: stored with the checkpoint (e.g. the resolved config and its hash).
+        callback: called with each history row.
+
+    Returns:
+        The final state; `best_z` holds the best validated gains.
+    """
+    state = init_state(problem, sched) if state is None else state
+    stop = sched.steps if stop is None else min(stop, sched.steps)
+    key = jax.random.wrap_key_data(jnp.asarray(state.key))
+    z, opt_state = state.z, state.opt_state
+    best_z, best_val, best_step = state.best_z, state.best_val, state.best_step
+    rollouts, skipped, history = state.rollouts, state.skipped, list(state.history)
+    wall0, t_start = state.wall, time.perf_counter()
+    k = state.step
+
+    def snapshot(next_step):
+        return TuneState(next_step, jax.device_get(z), jax.device_get(opt_state),
+                         jax.device_get(best_z), best_val, best_step, rollouts, skipped,
+                         list(history), np.asarray(jax.random.key_data(key)),
+                         wall0 + time.perf_counter() - t_start)
+
+    while k < stop:
+        width = sched.width(k)
+        batch = problem.sampler(jax.random.fold_in(key, k), problem.batch)
+        step_fn = _train_step(problem, width, sched)
+        z, opt_state, loss, gnorm, finite, aux = step_fn(z, opt_state, problem.nominal, batch)
+        finite = bool(finite)
+        rollouts += problem.batch
+        skipped += int(not finite)
+        row = {"step": k, "rollouts": rollouts, "smooth": width, "loss": float(loss),
+               "grad_norm": float(gnorm), "finite": finite, "skipped": skipped,
+               "rmse": float(aux["rmse"]), "effort": float(aux["effort"]),
+               "max_err": float(aux["max_err"]), "crash": float(aux["crash"]),
+               "val_loss": math.nan, "val_rmse": math.nan, "val_crash": math.nan}
+        if (k + 1) % sched.val_every == 0 or k + 1 == sched.steps:
+            v, vaux = validate(problem, z)
+            row.update(val_loss=v, val_rmse=vaux["rmse"], val_crash=vaux["crash"])
+            if v < best_val:
+                best_val, best_z, best_step = v, jax.device_get(z), k
+        row["best_val"] = best_val
+        row["wall"] = wall0 + time.perf_counter() - t_start
+        history.append(row)
+        if callback is not None:
+            callback(row)
+        k += 1
+        if checkpoint is not None and sched.checkpoint_every and k % sched.checkpoint_every == 0:
+            save_checkpoint(checkpoint, snapshot(k), meta)
+    final = snapshot(k)
+    if checkpoint is not None:
+        save_checkpoint(checkpoint, final, meta)
+    return final
+
+
+# --- Checkpoints -------------------------------------------------------------------------
+
+
+def save_checkpoint(path: str | os.PathLike, state: TuneState,
+                    meta: Mapping[str, Any] | None = None) -> None:
+    """Write `state` (and `meta`) atomically: a killed run leaves the previous checkpoint."""
+    path = os.fspath(path)
+    tmp = f"{path}.tmp{os.getpid()}"
+    payload = {"state": state._asdict(), "meta": dict(meta or {})}
+    with open(tmp, "wb") as f:
+        pickle.dump(jax.device_get(payload), f)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | os.PathLike) -> tuple[TuneState, dict[str, Any]]:
+    """The state and meta written by `save_checkpoint`."""
+    with open(path, "rb") as f:
+        payload = pickle.load(f)
+    return TuneState(**payload["state"]), payload["meta"]
+
+
+def config_hash(resolved: Mapping[str, Any]) -> str:
+    """Stable hash of a resolved config (a resume must match the run it continues)."""
+    blob = json.dumps(resolved, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+# --- Gradient-free baseline --------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Baseline:
+    """Gradient-free search on the same objective (true control laws, no smoothing).
+
+    Attributes:
+        method: "cmaes" (Hansen's (mu/mu_w, lambda)-CMA-ES) or "random" (best-so-far random
+            search with a shrinking radius).
+        popsize: candidates per generation (0: CMA-ES default 4 + 3 ln n).
+        batch: scenarios each candidate flies per generation (all candidates of a generation
+            fly the same ones, so their ranking is paired).
+        sigma0: initial step size in z.
+        rollouts: total training rollouts (the gradient tuner's steps * batch for an equal
+            budget).
+        val_every: validate the current mean every this many generations (and at the end).
+        seed: seed of its batches and of its search.
+    """
+
+    method: str = "cmaes"
+    popsize: int = 0
+    batch: int = 6
+    sigma0: float = 0.5
+    rollouts: int = 1440
+    val_every: int = 2
+    seed: int = 1
+
+    def __post_init__(self):
+        if self.method not in ("cmaes", "random"):
+            raise ConfigError(f"baseline.method: must be cmaes or random, got {self.method!r}")
+        if self.popsize < 0 or self.batch < 1 or self.rollouts < 1 or self.val_every < 1:
+            raise ConfigError("baseline: popsize >= 0, batch, rollouts, val_every >= 1")
+        if not self.sigma0 > 0:
+            raise ConfigError("baseline.sigma0: must be > 0")
+
+
+class _CMA:
+    """Minimal CMA-ES (Hansen, "The CMA Evolution Strategy: A Tutorial", 2016, Fig. 7)."""
+
+    def __init__(self, n: int, sigma0: float, popsize: int = 0):
+        self.n = n
+        self.lam = popsize or 4 + int(3 * math.log(n))
+        self.mu = self.lam // 2
+        w = math.log(self.mu + 0.5) - np.log(np.arange(1, self.mu + 1))
+        self.w = w / w.sum()
+        self.mueff = 1.0 / np.sum(self.w**2)
+        mueff = self.mueff
+        self.cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
+        self.cs = (mueff + 2) / (n + mueff + 5)
+        self.c1 = 2 / ((n + 1.3) ** 2 + mueff)
+        self.cmu = min(1 - self.c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
+        self.damps = 1 + 2 * max(0.0, math.sqrt((mueff - 1) / (n + 1)) - 1) + self.cs
+        self.chin = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
+        self.mean = np.zeros(n)
+        self.sigma = sigma0
+        self.C = np.eye(n)
+        self.B = np.eye(n)
+        self.D = np.ones(n)
+        self.pc = np.zeros(n)
+        self.ps = np.zeros(n)
+        self.gen = 0
+
+    def ask(self, normals: np.ndarray) -> np.ndarray:
+        return self.mean + self.sigma * (normals * self.D) @ self.B.T
+
+    def tell(self, x: np.ndarray, f: np.ndarray) -> None:
+        order = np.argsort(f, kind="stable")
+        xs = x[order[: self.mu]]
+        old = self.mean
+        self.mean = self.w @ xs
+        yw = (self.mean - old) / self.sigma
+        inv_sqrt = self.B @ np.diag(1 / self.D) @ self.B.T
+        self.ps = (1 - self.cs) * self.ps + math.sqrt(self.cs * (2 - self.cs) * self.mueff) * (
+            inv_sqrt @ yw)
+        self.gen += 1
+        norm_ps = np.linalg.norm(self.ps)
+        hsig = norm_ps / math.sqrt(1 - (1 - self.cs) ** (2 * self.gen)) / self.chin < (
+            1.4 + 2 / (self.n + 1))
+        self.pc = (1 - self.cc) * self.pc + hsig * math.sqrt(
+            self.cc * (2 - self.cc) * self.mueff) * yw
+        art = (xs - old) / self.sigma
+        self.C = ((1 - self.c1 - self.cmu) * self.C
+                  + self.c1 * (np.outer(self.pc, self.pc)
+                               + (1 - hsig) * self.cc * (2 - self.cc) * self.C)
+                  + self.cmu * (art.T * self.w) @ art)
+        self.sigma *= math.exp((self.cs / self.damps) * (norm_ps / self.chin - 1))
+        self.C = (self.C + self.C.T) / 2
+        d2, self.B = np.linalg.eigh(self.C)
+        self.D = np.sqrt(np.maximum(d2, 1e-20))
+
+
+@functools.lru_cache(maxsize=16)
+def _population_loss(problem: Problem):
+    loss_fn = make_loss(problem.sim.replace(smooth=0.0), problem.controller, problem.space,
+                        problem.objective)
+    # Candidates share the generation's scenarios: vmap the loss over z only.
+    return jax.jit(jax.vmap(lambda z, nom, b: loss_fn(z, nom, b)[0], in_axes=(0, None, None)))
+
+
+def run_baseline(problem: Problem, base: Baseline,
+                 callback: Callable[[dict[str, Any]], None] | None = None
+                 ) -> tuple[Any, list[dict[str, Any]]]:
+    """Gradient-free search with the same objective and rollout budget.
+
+    Returns:
+        ``(best_z, history)``: the best validated point and one row per generation
+        (``rollouts`` counts the training rollouts, as in the gradient tuner's history).
+    """
+    space = problem.space
+    n = space.n_free()
+    dtype = jnp.dtype(problem.sim.dtype)
+    cma = _CMA(n, base.sigma0, base.popsize)
+    lam = cma.lam
+    per_gen = lam * base.batch
+    gens = max(1, base.rollouts // per_gen)
+    key = jax.random.key(base.seed)
+    pop_loss = _population_loss(problem)
+    best_v, best_z, best_gen = math.inf, space.zeros(dtype), -1
+    rs_best_x, rs_best_f, rs_sigma = np.zeros(n), math.inf, base.sigma0
+    history: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    rollouts = 0
+    for g in range(gens):
+        kb, kn = jax.random.split(jax.random.fold_in(key, g))
+        normals = np.asarray(jax.random.normal(kn, (lam, n)), np.float64)
+        if base.method == "cmaes":
+            x = cma.ask(normals)
+        else:
+            x = rs_best_x + rs_sigma * normals
+        batch = problem.sampler(kb, base.batch)
+        zs = jax.tree.map(lambda *a: jnp.stack(a), *[space.unflatten(xi, dtype) for xi in x])
+        f = np.asarray(pop_loss(zs, problem.nominal, batch), np.float64)
+        f = np.where(np.isfinite(f), f, np.inf)
+        rollouts += per_gen
+        if base.method == "cmaes":
+            cma.tell(x, f)
+            centre, spread = cma.mean, cma.sigma
+        else:
+            i = int(np.argmin(f))
+            if f[i] < rs_best_f:
+                rs_best_x, rs_best_f = x[i], float(f[i])
+            else:
+                rs_sigma *= 0.85
+            centre, spread = rs_best_x, rs_sigma
+        row = {"step": g, "rollouts": rollouts, "loss": float(np.mean(f[np.isfinite(f)]))
+               if np.any(np.isfinite(f)) else math.inf, "best_candidate": float(np.min(f)),
+               "sigma": float(spread), "val_loss": math.nan, "val_rmse": math.nan,
+               "val_crash": math.nan}
+        if (g + 1) % base.val_every == 0 or g + 1 == gens:
+            zc = space.unflatten(centre, dtype)
+            v, vaux = validate(problem, zc)
+            row.update(val_loss=v, val_rmse=vaux["rmse"], val_crash=vaux["crash"])
+            if v < best_v:
+                best_v, best_z, best_gen = v, jax.device_get(zc), g
+        row["best_val"] = best_v
+        row["best_step"] = best_gen
+        row["wall"] = time.perf_counter() - t0
+        history.append(row)
+        if callback is not None:
+            callback(row)
+    return best_z, history
+
+
+# --- Evaluation --------------------------------------------------------------------------
+
+
+def evaluate(problem: Problem, gains, scenarios: Scenario) -> dict[str, np.ndarray]:
+    """Per-rollout metrics and cost of `gains` on `scenarios` (true laws, full flight)."""
+    out = make_rollout(problem.eval_sim, problem.controller)(gains, problem.nominal, scenarios)
+    cost = rollout_cost(out, problem.nominal, problem.eval_sim.square.duration,
+                        problem.objective)
+    res = {k: np.asarray(v) for k, v in out.items() if k not in ("ctrl", "record")}
+    res["cost"] = np.asarray(cost)
+    return res
+
+
+def gains_to_lists(gains) -> dict[str, list]:
+    """A gains pytree as ``{field: list of numbers}`` (the configs/gains YAML layout)."""
+    return {name: np.asarray(getattr(gains, name)).tolist() for name in _field_names(gains)}
+
+
+def gains_from_lists(controller: str, values: Mapping[str, Sequence[float]]) -> Any:
+    """The inverse of `gains_to_lists`, checked against the controller's gains fields."""
+    default = get_controller(controller).default_gains()
+    names = _field_names(default)
+    unknown = set(values) - set(names)
+    if unknown:
+        raise ConfigError(f"gains: {controller} has no gains {sorted(unknown)}")
+    out = {}
+    for name in names:
+        d = np.asarray(getattr(default, name))
+        v = np.asarray(values.get(name, d), d.dtype)
+        if v.shape != d.shape:
+            raise ConfigError(f"gains.{name}: shape {v.shape}, expected {d.shape}")
+        out[name] = jnp.asarray(v)
+    return type(default)(**out)
+
