@@ -15,12 +15,18 @@ attitude loop tracks them (desired attitude rates taken as zero, as the thesis' 
 differentiate the commanded angles). `sw` is sign(s) (eq. 4-25) or the boundary layer
 sat(s/delta) (eq. 5-3), chosen per channel by delta.
 
-Default gains: pole placement of ``e'' + lambda e' + 2 kp e`` with time-scale separation —
-critically damped at 1 rad/s for x and y, 2 rad/s for z, 4 rad/s for pitch and roll (well
-below the 15 rad/s rotor lag the controller does not model) and 2 rad/s for yaw. The switching
-gains add a loop gain ``K = b ks / delta`` (b the channel's input gain: u1, 1, l, c) of about
-2-3 per channel, keeping each closed loop's bandwidth under the next faster loop. Boundary
-layers are on by default: at a 200 Hz control rate pure sign switching chatters the rotors.
+Default gains. lambda and kp: pole placement of ``e'' + lambda e' + 2 kp e`` with time-scale
+separation — critically damped at 1 rad/s for x and y, 2 rad/s for z, 4 rad/s for pitch and
+roll (well below the 15 rad/s rotor lag the controller does not model) and 2 rad/s for yaw.
+ks: the sliding condition (eq. 4-19) needs ``b ks`` (b the channel's input gain: u1, 1, l, c)
+above the bound of the unmodelled accelerations: ~0.3 m/s^2 in x, y (drag and wind);
+2 m/s^2 in z (a 20 % mass error); 4 rad/s^2 in pitch and roll and 0.4 rad/s^2 in yaw (a 15 %
+loss of one rotor's hover force, 0.52 N at l = 0.2 m). Outside its boundary layer the law
+can reject no more than that, and the error integral acts only through sw(s): with smaller
+ks a constant disturbance leaves a steady error (e ~ (d - b ks) / 2 kp). delta: the
+boundary layer keeps the extra loop gain ``b ks / delta`` at 3-8, so each closed loop stays
+below the next faster one. Boundary layers are on by default: at a 200 Hz control rate pure
+sign switching (delta = 0) chatters the rotors.
 """
 
 from __future__ import annotations
@@ -61,8 +67,8 @@ def default_gains() -> SMCGains:
     return SMCGains(
         lam=jnp.array([2.0, 2.0, 4.0, 8.0, 8.0, 4.0]),
         kp=jnp.array([0.5, 0.5, 2.0, 8.0, 8.0, 2.0]),
-        ks=jnp.array([0.01, 0.01, 0.3, 1.0, 1.0, 10.0]),
-        delta=jnp.array([0.05, 0.05, 0.1, 0.1, 0.1, 0.1]),
+        ks=jnp.array([0.03, 0.03, 2.0, 20.0, 20.0, 20.0]),
+        delta=jnp.array([0.1, 0.1, 0.5, 0.5, 0.5, 0.2]),
     )
 
 
