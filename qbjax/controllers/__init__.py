@@ -13,6 +13,7 @@ from qbjax.errors import ConfigError
 
 REGISTRY: dict[str, str] = {
     "smc": "qbjax.controllers.smc",
+    "flc": "qbjax.controllers.flc",
 }
 
 
