@@ -14,6 +14,7 @@ from qbjax.errors import ConfigError
 REGISTRY: dict[str, str] = {
     "smc": "qbjax.controllers.smc",
     "flc": "qbjax.controllers.flc",
+    "bsc": "qbjax.controllers.bsc",
 }
 
 
