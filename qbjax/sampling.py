@@ -1,0 +1,301 @@
+"""The scenarios of a study, drawn with `jax.random`: one stream per factor, per rollout.
+
+Rollout ``i`` of a study flies the scenario drawn from ``key_i = fold_in(key(seed), i)``,
+and each random factor ``f`` (a parameter, a sensor channel's bias, the fault's onset ...)
+draws from its own stream ``fold_in(key_i, id(f))``, ``id`` a fixed hash of the factor's
+name. A draw therefore depends only on (seed, i, factor): not on the chunk a rollout falls
+in, the device it runs on, the other factors of the study, nor the controller. Every
+controller flies the same scenarios (common random numbers), so controller comparisons are
+paired, scenario by scenario.
+
+The distributions come from the study (`qbjax.config.Dist`); `draw` states each kind.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import zlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import ndtr, ndtri
+
+from qbjax.config import (
+    CHANNELS,
+    DISTURBANCE_FIELDS,
+    FAULT_SHAPE_NAMES,
+    Dist,
+    Study,
+    study_to_dict,
+)
+from qbjax.params import PARAM_NAMES, Params
+from qbjax.scenario import FAULT_SHAPES, Disturbance, Fault, Noise, Scenario
+
+
+def factor_id(name: str) -> int:
+    """A fixed 31-bit id of a factor's name (its stream: ``fold_in(key_i, factor_id)``)."""
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
+
+
+def rollout_key(seed: int, i: jax.Array) -> jax.Array:
+    """The key of rollout `i` of a study seeded `seed`."""
+    return jax.random.fold_in(jax.random.key(seed), i)
+
+
+def _unit_uniform(keys: jax.Array, dtype) -> jax.Array:
+    """One draw per key on the open interval (0, 1), symmetric about 1/2.
+
+    `jax.random.uniform` gives multiples of 2^-(mantissa bits) in [0, 1); adding half a step
+    keeps the inverse normal CDF finite at both ends.
+    """
+    half = 2.0 ** -(jnp.finfo(dtype).nmant + 1)
+    return jax.vmap(lambda k: jax.random.uniform(k, (), dtype))(keys) + half
+
+
+def _normal_bounds(dist: Dist) -> tuple[float, float] | None:
+    """Standardised truncation [lo, hi] of a normal-based kind (None: not normal-based)."""
+    if dist.kind == "normal":
+        return -math.inf, math.inf
+    if dist.kind == "truncnormal":
+        return (dist.low - dist.mean) / dist.std, (dist.high - dist.mean) / dist.std
+    if dist.kind == "lognormal":
+        c = math.inf if dist.clip is None else dist.clip
+        return -c, c
+    return None
+
+
+def draw(dist: Dist, u: jax.Array, z: jax.Array | None = None) -> jax.Array:
+    """The draw of `dist` for a unit uniform `u` in (0, 1), by inverse CDF.
+
+    The kind is static (chosen while tracing). fixed: the value. uniform: ``U(low, high)``.
+    normal: ``mean + std Z``, Z ~ N(0, 1). truncnormal: ``mean + std Z``, Z standard normal
+    truncated to ``[(low - mean) / std, (high - mean) / std]``. lognormal:
+    ``median exp(sigma Z)``, Z standard normal, truncated to ``[-clip, clip]`` when clip is
+    set. choice: one of ``values``, probabilities proportional to ``weights`` (equal if
+    none). randint: an integer of ``[low, high]`` (inclusive), uniform.
+
+    Args:
+        dist: the distribution.
+        u: unit uniform draw.
+        z: the standard normal ``ndtri(Phi(lo) + u (Phi(hi) - Phi(lo)))`` for the bounds
+            of `_normal_bounds` (computed here if not given; a batch computes it at once).
+    """
+    k = dist.kind
+    dtype = u.dtype
+    if z is None and _normal_bounds(dist) is not None:
+        lo, hi = _normal_bounds(dist)
+        a, b = ndtr(jnp.asarray(lo, dtype)), ndtr(jnp.asarray(hi, dtype))
+        z = jnp.clip(ndtri(a + u * (b - a)), lo, hi)
+    if k == "fixed":
+        return jnp.asarray(dist.value, dtype)
+    if k == "uniform":
+        return dist.low + (dist.high - dist.low) * u
+    if k == "normal":
+        return dist.mean + dist.std * z
+    if k == "truncnormal":
+        return jnp.clip(dist.mean + dist.std * z, dist.low, dist.high)
+    if k == "lognormal":
+        return dist.median * jnp.exp(dist.sigma * z)
+    if k == "choice":
+        w = np.ones(len(dist.values)) if dist.weights is None else np.asarray(dist.weights)
+        cdf = jnp.asarray(np.cumsum(w)[:-1] / w.sum(), dtype)
+        j = jnp.searchsorted(cdf, u, side="right")
+        return jnp.asarray(dist.values, dtype)[j]
+    if k == "randint":
+        n = dist.high - dist.low + 1
+        return (dist.low + jnp.minimum(jnp.floor(u * n), n - 1)).astype(dtype)
+    raise AssertionError(k)
+
+
+def random_factors(study: Study) -> dict[str, Dist]:
+    """Every random factor of the study, by stream name, with its distribution."""
+    f: dict[str, Dist] = {}
+    for name, d in study.uncertainty.items():
+        f[f"params.{name}"] = d
+    for c in CHANNELS:
+        f[f"noise.sigma.{c}"] = study.noise.channels[c].sigma
+        f[f"noise.bias.{c}"] = study.noise.channels[c].bias
+    f["noise.delay"] = study.noise.delay
+    for name, d in study.disturbance.items():
+        f[f"dist.{name}"] = d
+    for name, d in study.initial.items():
+        f[f"init.{name}"] = d
+    if study.fault is not None:
+        fs = study.fault
+        n = len(fs.rotor)
+        f["fault.present"] = Dist("uniform", low=0.0, high=1.0)
+        f["fault.rotor"] = Dist("choice", values=tuple(float(r) for r in fs.rotor),
+                                weights=(1.0,) * n)
+        f["fault.magnitude"] = fs.magnitude
+        f["fault.onset"] = fs.onset
+        f["fault.shape"] = Dist("choice", values=tuple(float(FAULT_SHAPES[s]) for s in fs.shape))
+        f["fault.ramp"] = fs.ramp
+        f["fault.period"] = fs.period
+        f["fault.duty"] = fs.duty
+    return {k: v for k, v in f.items() if v.kind != "fixed"} | {
+        k: v for k, v in f.items() if v.kind == "fixed"
+    }
+
+
+def _sample_one(study: Study, dtype, i: jax.Array) -> tuple[Scenario, dict[str, jax.Array]]:
+    key_i = rollout_key(study.seed, i)
+    nominal = study.nominal()
+    dtc = study.sim.dt_control
+
+    # One unit uniform per random factor, from the factor's own stream
+    # fold_in(key_i, factor_id(name)); each distribution below maps it by inverse CDF.
+    factors = random_factors(study)
+    rand = [n for n, d in factors.items() if d.kind != "fixed"]
+    ids = jnp.asarray([factor_id(n) for n in rand], jnp.uint32)
+    keys = jax.vmap(lambda j: jax.random.fold_in(key_i, j))(ids)
+    u_all = _unit_uniform(keys, dtype) if rand else jnp.zeros((0,), dtype)
+    # The normal-based kinds share one vectorised inverse CDF (truncation per factor).
+    bounds = [_normal_bounds(factors[n]) or (-np.inf, np.inf) for n in rand]
+    bounds = np.array(bounds, dtype=np.float64).reshape(-1, 2)
+    lo = jnp.asarray(bounds[:, 0], dtype)
+    hi = jnp.asarray(bounds[:, 1], dtype)
+    a, b = ndtr(lo), ndtr(hi)
+    z_all = jnp.clip(ndtri(a + u_all * (b - a)), lo, hi)
+    u = {n: (u_all[j], z_all[j]) for j, n in enumerate(rand)}
+
+    def value(name: str, default: float = 0.0) -> jax.Array:
+        d = factors.get(name)
+        if d is None:
+            return jnp.asarray(default, dtype)
+        if d.kind == "fixed":
+            return jnp.asarray(d.value, dtype)
+        return draw(d, *u[name])
+
+    # True plant: each uncertain Params field from its distribution (config
+    # `uncertainty`), the others at their nominal values.
+    params = Params(**{n: value(f"params.{n}", float(getattr(nominal, n))) for n in PARAM_NAMES})
+
+    # Sensors: per channel sigma and bias (config `noise.<channel>`); one delay for all
+    # channels, drawn in seconds and rounded to whole control periods.
+    sigma = jnp.stack([value(f"noise.sigma.{c}") for c in CHANNELS])
+    bias = jnp.stack([value(f"noise.bias.{c}") for c in CHANNELS])
+    delay = jnp.round(value("noise.delay") / dtc).astype(jnp.int32)
+    noise = Noise(sigma=sigma, bias=bias, delay=delay)
+
+    # Disturbances: each scalar factor from its distribution (config `disturbance`), 0 if
+    # not given.
+    dv = {f: value(f"dist.{f}") for f in DISTURBANCE_FIELDS}
+    dist = Disturbance(
+        gyro_mean=dv["gyro_mean"], gyro_amp=dv["gyro_amp"], gyro_freq=dv["gyro_freq"],
+        gyro_phase=dv["gyro_phase"],
+        wind_mean=jnp.stack([dv["wind_x"], dv["wind_y"], dv["wind_z"]]),
+        gust_amp=jnp.stack([dv["gust_x"], dv["gust_y"], dv["gust_z"]]),
+        gust_freq=dv["gust_freq"], gust_phase=dv["gust_phase"],
+    )
+
+    # Initial state: per channel (config `initial`), at rest on the ground otherwise.
+    init = jnp.stack([value(f"init.{c}") for c in CHANNELS])
+
+    # Fault: present with probability `probability` (Bernoulli: u < p); rotor uniform
+    # among the listed ones; magnitude, onset, ramp, period and duty from their
+    # distributions; shape uniform among the listed ones.
+    f = study.fault
+    if f is None:
+        rotor = jnp.zeros((), jnp.int32)
+        k = jnp.zeros((), dtype)
+        onset = jnp.asarray(jnp.inf, dtype)
+        shape = jnp.asarray(FAULT_SHAPES["abrupt"], jnp.int32)
+        ramp, period, duty = (jnp.asarray(v, dtype) for v in (1.0, 1.0, 0.5))
+    else:
+        has = value("fault.present") < f.probability
+        rotor = jnp.where(has, value("fault.rotor").astype(jnp.int32), 0)
+        k = jnp.where(has, value("fault.magnitude"), 0.0).astype(dtype)
+        onset = jnp.where(has, value("fault.onset"), jnp.inf).astype(dtype)
+        shape = value("fault.shape").astype(jnp.int32)
+        ramp, period, duty = value("fault.ramp"), value("fault.period"), value("fault.duty")
+    kvec = jnp.where(jnp.arange(1, 5) == rotor, k, 0.0).astype(dtype)
+    fault = Fault(k=kvec, onset=onset, shape=shape, ramp=ramp, period=period, duty=duty)
+
+    # Sensor noise sequence of the flight: its own stream, shared by every controller.
+    sensor = jax.random.key_data(jax.random.fold_in(key_i, factor_id("sensor")))
+    sc = Scenario(params=params, fault=fault, noise=noise, dist=dist, init=init, key=sensor)
+    return sc, {"fault_rotor": rotor, "fault_k": k}
+
+
+_SAMPLERS: dict[str, Any] = {}
+
+
+def make_sampler(study: Study):
+    """The jitted, vmapped sampler of `study`: ``indices (B,) -> (scenarios, extra)``.
+
+    Compiled samplers are cached by the study's resolved config.
+    """
+    r = study_to_dict(study)
+    key = json.dumps({k: v for k, v in r.items() if k not in ("execution", "output")},
+                     sort_keys=True, default=str)
+    if key not in _SAMPLERS:
+        if len(_SAMPLERS) >= 8:
+            _SAMPLERS.clear()
+        dtype = jnp.dtype(study.sim.dtype)
+        _SAMPLERS[key] = jax.jit(jax.vmap(functools.partial(_sample_one, study, dtype)))
+    return _SAMPLERS[key]
+
+
+def sample_scenarios(study: Study, indices) -> tuple[Scenario, dict[str, jax.Array]]:
+    """The scenarios of rollouts `indices` (a batch), and what the batch cannot tell.
+
+    Args:
+        study: the validated study.
+        indices: (B,) rollout indices.
+
+    Returns:
+        ``(scenarios, extra)``: the `Scenario` batch the rollout flies and ``extra`` with
+        ``fault_rotor`` (B,) int (1..4, 0 for none) and ``fault_k`` (B,), the drawn loss.
+    """
+    return make_sampler(study)(jnp.asarray(indices, jnp.int32))
+
+
+def factor_table(scenarios: Scenario, extra: dict[str, Any], dt_control: float,
+                 n: int | None = None) -> dict[str, np.ndarray]:
+    """Host-side columns describing each sampled scenario (the rollouts table's factors).
+
+    Args:
+        scenarios: a sampled batch.
+        extra: the sampler's extra outputs.
+        dt_control: control period [s] (sensor delay is reported in seconds).
+        n: keep only the first n rows (drop padding).
+    """
+    sl = slice(None, n)
+    a = lambda x: np.asarray(x)[sl]  # noqa: E731
+    cols: dict[str, np.ndarray] = {}
+    for name in PARAM_NAMES:
+        cols[f"p_{name}"] = a(getattr(scenarios.params, name)).astype(np.float64)
+    sig, bias = a(scenarios.noise.sigma), a(scenarios.noise.bias)
+    for j, c in enumerate(CHANNELS):
+        cols[f"noise_sigma_{c}"] = sig[:, j].astype(np.float64)
+    for j, c in enumerate(CHANNELS):
+        cols[f"noise_bias_{c}"] = bias[:, j].astype(np.float64)
+    cols["noise_delay"] = a(scenarios.noise.delay).astype(np.float64) * dt_control
+    d = scenarios.dist
+    dcols = {
+        "gyro_mean": d.gyro_mean, "gyro_amp": d.gyro_amp, "gyro_freq": d.gyro_freq,
+        "gyro_phase": d.gyro_phase, "gust_freq": d.gust_freq, "gust_phase": d.gust_phase,
+    }
+    for j, ax in enumerate("xyz"):
+        dcols[f"wind_{ax}"] = np.asarray(d.wind_mean)[:, j]
+        dcols[f"gust_{ax}"] = np.asarray(d.gust_amp)[:, j]
+    for f in DISTURBANCE_FIELDS:
+        cols[f"dist_{f}"] = a(dcols[f]).astype(np.float64)
+    init = a(scenarios.init)
+    for j, c in enumerate(CHANNELS):
+        cols[f"init_{c}"] = init[:, j].astype(np.float64)
+    rotor = a(extra["fault_rotor"]).astype(np.int64)
+    fa = scenarios.fault
+    shape_names = np.array(FAULT_SHAPE_NAMES, dtype=object)
+    cols["fault_rotor"] = rotor
+    cols["fault_k"] = a(extra["fault_k"]).astype(np.float64)
+    cols["fault_onset"] = a(fa.onset).astype(np.float64)
+    cols["fault_shape"] = np.where(rotor > 0, shape_names[a(fa.shape)], "none").astype(object)
+    cols["fault_ramp"] = a(fa.ramp).astype(np.float64)
+    cols["fault_period"] = a(fa.period).astype(np.float64)
+    cols["fault_duty"] = a(fa.duty).astype(np.float64)
+    return cols

@@ -1,0 +1,671 @@
+"""Monte Carlo sweeps: a study's scenarios flown by every controller, in resumable chunks.
+
+    result = qbjax.sweep("configs/fault15.yaml")        # or a Study, or plain data
+    result.rollouts                                      # one row per (controller, scenario)
+    result.summary                                       # per controller (and group bin)
+    result = qbjax.SweepResult.load("results/fault15")   # a finished folder, read back
+
+Execution. Rollout indices 0..n-1 are cut into chunks of `execution.chunk` rows. For each
+chunk the scenarios are sampled once (`qbjax.sampling`: they depend only on the seed and the
+rollout index) and flown by each controller under one compiled jit + vmap call, sharded
+over all local devices along the batch axis (`jax.sharding`; a chunk is padded to a multiple
+of the device count and the padding dropped). Memory is bounded by the chunk, however many
+rollouts the study asks for. Each (chunk, controller) is written atomically as its own part;
+a rerun with the same study skips the parts that exist, so an interrupted sweep resumes with
+no lost or duplicated rows, and the result is the same whatever the chunk size, the device
+count or the number of interruptions.
+
+Several machines. Processes started with `jax.distributed.initialize()` (or
+``qbjax sweep --distributed``) split the chunks round-robin by process index; each flies its
+share on its local devices and writes its own parts into the shared results folder; process
+0 merges once all have finished. Without a coordinator, ``--shard I/N`` does the same split
+(e.g. a job array); whichever shard finishes last (or any later rerun) merges. Recipe::
+
+    # one node, all its GPUs: the local devices are used by default
+    qbjax sweep configs/fault15.yaml --n 100000
+    # a SLURM allocation of 4 nodes (jax.distributed finds the coordinator itself)
+    srun -N 4 --ntasks-per-node=1 qbjax sweep configs/fault15.yaml --n 1000000 --distributed
+    # elsewhere: give the coordinator explicitly on every node
+    qbjax sweep STUDY --distributed --coordinator host0:1234 --num-processes 4 --process-id I
+    # no coordinator at all: independent shards, then any rerun merges
+    for i in 0 1 2 3; do qbjax sweep STUDY --shard $i/4 & done; wait; qbjax sweep STUDY
+
+Results folder layout (``<output>/``)::
+
+    config.resolved.yaml     the complete study; `qbjax sweep` on it repeats the sweep
+    gains/<label>.yaml       the gains each controller flew (the resolved config uses these)
+    manifest.json            hashes, seed, versions, commit, devices, timings, throughput
+    rollouts.parquet         one row per (controller, rollout); columns below
+    summary.parquet          per (group, bin, controller): `qbjax.stats.summarize`
+    summary.csv              the same, as CSV
+    paired.parquet, .csv     paired differences of every two controllers (`paired_table`)
+    traces.parquet           decimated trajectories of the first `record.rollouts` scenarios
+    parts/state.json         scenario hash and chunk size the parts belong to
+    parts/<label>/c000000.parquet   one chunk of one controller (rollouts rows)
+    parts/<label>/traces.parquet    that controller's recorded trajectories
+    parts/run-<process>.json        timing of each run of each process
+
+Rollouts columns: ``controller`` (label), ``rollout`` (scenario index; equal indices are the
+same scenario for every controller); the sampled scenario: ``p_<param>`` (true plant),
+``noise_sigma_<ch>``, ``noise_bias_<ch>``, ``noise_delay`` [s], ``dist_<field>``,
+``init_<ch>``, ``fault_rotor`` (0: none), ``fault_k``, ``fault_onset`` [s] (inf: none),
+``fault_shape``, ``fault_ramp``, ``fault_period``, ``fault_duty``; the rollout's metrics
+(`qbjax.rollout`): ``win_mean_<window>_<axis>``, ``win_var_<window>_<axis>`` (windows
+5_15 .. 60_75 and overall), ``rmse``, ``rmse_x/y/z``, ``max_err``, ``effort``,
+``sat_time``, ``flight_time``, ``crashed``, ``crash_time``, ``crash_cause`` (none, tilt,
+touchdown, flyaway, nonfinite), ``has_fault``, ``pf_rmse``, ``pf_z_rmse``, ``pf_max_err``,
+``recovery_time``; ``ctrl_<name>`` for every controller diagnostic (vectors get _1.. or
+_x/_y/_z suffixes); and ``success`` (the study's success criteria).
+
+Traces columns (float32): controller, rollout, t, the 12 states (x .. psid), x_ref, y_ref,
+z_ref, err (|position error|), u1..u4 (nominal mixer of the commands), F1..F4 (delivered).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import sys
+import time
+import types
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import pandas as pd
+
+from qbjax import io
+from qbjax.config import (
+    CHANNELS,
+    Study,
+    load_gains,
+    load_study,
+    parse_study,
+    save_gains,
+    study_hashes,
+    study_to_dict,
+)
+from qbjax.errors import ConfigError
+from qbjax.reference import WINDOW_NAMES, Square
+from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
+from qbjax.sampling import factor_table, make_sampler, sample_scenarios
+from qbjax.stats import paired_table, summarize
+
+FORMAT = 1
+OUTPUT_FILES = ("rollouts.parquet", "summary.parquet", "summary.csv", "paired.parquet",
+                "paired.csv", "traces.parquet", "manifest.json", "config.resolved.yaml")
+
+
+# --- Results -----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """A finished sweep: its tables, provenance and resolved config.
+
+    Attributes:
+        folder: the results folder.
+        rollouts: one row per (controller, rollout) (module docstring).
+        summary: per (group, bin, controller) statistics (`qbjax.stats.summarize`).
+        paired: paired differences between controllers (`qbjax.stats.paired_table`).
+        traces: decimated trajectories of the recorded rollouts, or None.
+        manifest: provenance, timings and throughput.
+        config: the resolved study, as plain data.
+    """
+
+    folder: Path
+    rollouts: pd.DataFrame
+    summary: pd.DataFrame
+    paired: pd.DataFrame
+    traces: pd.DataFrame | None
+    manifest: dict[str, Any]
+    config: dict[str, Any]
+
+    @classmethod
+    def load(cls, folder: str | os.PathLike) -> SweepResult:
+        """Read a finished results folder back.
+
+        Raises:
+            FileNotFoundError: naming the first missing file.
+        """
+        import json
+
+        import yaml
+
+        folder = Path(folder)
+        need = ("rollouts.parquet", "summary.parquet", "paired.parquet", "manifest.json",
+                "config.resolved.yaml")
+        for name in need:
+            if not (folder / name).is_file():
+                raise FileNotFoundError(
+                    f"{folder / name}: missing; {folder} is not a finished sweep results folder"
+                )
+        traces = folder / "traces.parquet"
+        return cls(
+            folder=folder,
+            rollouts=io.read_parquet(folder / "rollouts.parquet"),
+            summary=io.read_parquet(folder / "summary.parquet"),
+            paired=io.read_parquet(folder / "paired.parquet"),
+            traces=io.read_parquet(traces) if traces.is_file() else None,
+            manifest=json.loads((folder / "manifest.json").read_text()),
+            config=yaml.safe_load((folder / "config.resolved.yaml").read_text()),
+        )
+
+    def table(self, group: str = "all") -> str:
+        """The summary of one group as a terminal table."""
+        return format_summary(self.summary, group)
+
+
+def format_summary(summary: pd.DataFrame, group: str = "all") -> str:
+    """A compact text table of the summary rows of `group`."""
+    s = summary[summary["group"] == group]
+    if s.empty:
+        return "(no rows)"
+
+    def pct(v):
+        return "-" if v != v else f"{100 * v:.1f}"
+
+    def num(v, d=4):
+        return "-" if v != v else f"{v:.{d}g}"
+
+    rows = []
+    for _, r in s.iterrows():
+        row = {"controller": r["controller"]}
+        if group != "all":
+            row["bin"] = r["bin"]
+        row.update({
+            "n": int(r["n"]),
+            "success %": f"{pct(r['success_rate'])} [{pct(r['success_lo'])}, "
+                         f"{pct(r['success_hi'])}]",
+            "crash %": pct(r["crash_rate"]),
+            "RMSE mean [m]": f"{num(r['rmse_mean'])} [{num(r['rmse_mean_lo'])}, "
+                             f"{num(r['rmse_mean_hi'])}]",
+            "RMSE p95": num(r["rmse_p95"]),
+            "CVaR95": num(r["rmse_cvar95"]),
+            "max err p95": num(r["max_err_p95"]),
+            "recovery [s]": num(r["recovery_time_median"], 3),
+            "effort [N^2]": num(r["effort_mean"]),
+        })
+        if r["controller"] != r["baseline"]:
+            row["dRMSE vs " + str(r["baseline"])] = (
+                f"{num(r['d_rmse'], 3)} [{num(r['d_rmse_lo'], 3)}, {num(r['d_rmse_hi'], 3)}]"
+            )
+        rows.append(row)
+    return pd.DataFrame(rows).fillna("").to_string(index=False)
+
+
+# --- Building blocks ---------------------------------------------------------------------
+
+
+def sim_config(study: Study, record_every: int = 0) -> SimConfig:
+    """The rollout's static config for a study."""
+    s = study.sim
+    max_delay = int(round(study.noise.delay.support()[1] / s.dt_control))
+    return SimConfig(
+        square=Square(altitude=s.altitude, duration=s.duration),
+        dt=s.dt,
+        substeps=s.substeps,
+        integrator=s.integrator,
+        noise=study.noise.any_noise,
+        max_delay=max_delay,
+        record_every=record_every,
+        tilt_crash=math.radians(s.tilt_crash),
+        touchdown_crash=s.touchdown_crash,
+        flyaway=s.flyaway,
+        recovery_tol=s.recovery_tol,
+        dtype=s.dtype,
+    )
+
+
+def _columns(name: str, arr: np.ndarray) -> dict[str, np.ndarray]:
+    """Flatten one metric (n, ...) into named columns."""
+    if arr.dtype == np.bool_:
+        conv = arr
+    elif np.issubdtype(arr.dtype, np.integer):
+        conv = arr.astype(np.int64)
+    else:
+        conv = arr.astype(np.float64)
+    if conv.ndim == 1:
+        return {name: conv}
+    if name in ("win_mean", "win_var") and conv.shape[1:] == (len(WINDOW_NAMES), 3):
+        return {f"{name}_{w.replace('-', '_')}_{ax}": conv[:, i, j]
+                for i, w in enumerate(WINDOW_NAMES) for j, ax in enumerate("xyz")}
+    base = "rmse" if name == "rmse_xyz" else name
+    flat = conv.reshape(conv.shape[0], -1)
+    if conv.shape[1:] == (3,):
+        suffixes = ["x", "y", "z"]
+    else:
+        suffixes = [str(i + 1) for i in range(flat.shape[1])]
+    return {f"{base}_{s}": flat[:, i] for i, s in enumerate(suffixes)}
+
+
+METRIC_ORDER = ("crashed", "crash_time", "crash_cause", "flight_time", "rmse", "rmse_xyz",
+                "max_err", "has_fault", "pf_rmse", "pf_z_rmse", "pf_max_err", "recovery_time",
+                "effort", "sat_time", "win_mean", "win_var")
+"""Rollouts columns of the metrics, in this order (others follow, then ``ctrl_*``)."""
+
+
+def metric_table(out: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
+    """Host-side columns of a rollout's outputs (first n rows; no trajectories)."""
+    cols: dict[str, np.ndarray] = {}
+    keys = [k for k in METRIC_ORDER if k in out]
+    keys += sorted(k for k in out if k not in METRIC_ORDER and k not in ("record", "ctrl"))
+    for k in keys:
+        cols.update(_columns(k, np.asarray(out[k])[:n]))
+    for kk, vv in (out.get("ctrl") or {}).items():
+        cols.update(_columns(f"ctrl_{kk}", np.asarray(vv)[:n]))
+    if "crash_cause" in cols:
+        cols["crash_cause"] = np.asarray(CRASH_CAUSES, dtype=object)[cols["crash_cause"]]
+    return cols
+
+
+def trace_table(label: str, record: Mapping[str, Any], indices: np.ndarray) -> pd.DataFrame:
+    """Long table of recorded trajectories (one row per rollout and sample)."""
+    t = np.asarray(record["t"])[: len(indices)]
+    r, s = t.shape
+    cols: dict[str, Any] = {
+        "controller": np.full(r * s, label, dtype=object),
+        "rollout": np.repeat(np.asarray(indices, np.int64), s),
+        "t": t.reshape(-1).astype(np.float32),
+    }
+    state = np.asarray(record["state"])[:r].reshape(r * s, -1)
+    for j, c in enumerate(CHANNELS):
+        cols[c] = state[:, j].astype(np.float32)
+    ref = np.asarray(record["ref"])[:r].reshape(r * s, 3)
+    for j, ax in enumerate("xyz"):
+        cols[f"{ax}_ref"] = ref[:, j].astype(np.float32)
+    pos = state[:, [0, 2, 4]]
+    cols["err"] = np.linalg.norm(ref - pos, axis=1).astype(np.float32)
+    U = np.asarray(record["U"])[:r].reshape(r * s, 4)
+    F = np.asarray(record["F"])[:r].reshape(r * s, 4)
+    for j in range(4):
+        cols[f"u{j + 1}"] = U[:, j].astype(np.float32)
+    for j in range(4):
+        cols[f"F{j + 1}"] = F[:, j].astype(np.float32)
+    return pd.DataFrame(cols)
+
+
+def success_column(df: pd.DataFrame, study: Study) -> np.ndarray:
+    """Whether each rollout meets the study's success criteria (a NaN metric passes)."""
+    s = study.success
+    ok = np.ones(len(df), bool)
+    if s.crash_free:
+        ok &= ~df["crashed"].to_numpy(bool)
+    for name in ("max_err", "rmse", "pf_rmse", "pf_max_err", "recovery_time"):
+        bound = getattr(s, name)
+        if bound is not None:
+            ok &= ~(df[name].to_numpy(float) > bound)
+    return ok
+
+
+class _Runner:
+    """One controller's compiled rollout over a device mesh (compiled on first use)."""
+
+    def __init__(self, cfg: SimConfig, name: str, gains, nominal, mesh):
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as P
+
+        self.fn = make_rollout(cfg, name)
+        rep = NamedSharding(mesh, P())
+        self.batch = NamedSharding(mesh, P("batch"))
+        self.gains = jax.device_put(gains, rep)
+        self.nominal = jax.device_put(nominal, rep)
+        self.compiled = None
+        self.compile_s = 0.0
+
+    def __call__(self, scenarios):
+        sc = jax.device_put(scenarios, self.batch)
+        if self.compiled is None:
+            t0 = time.perf_counter()
+            self.compiled = self.fn.lower(self.gains, self.nominal, sc).compile()
+            self.compile_s = time.perf_counter() - t0
+        return self.compiled(self.gains, self.nominal, sc)
+
+
+# --- The sweep -------------------------------------------------------------------------
+
+
+def _as_study(config, n, out, check_registry: bool) -> Study:
+    if isinstance(config, Study):
+        study = config
+        if n is not None:
+            if int(n) < 1:
+                raise ConfigError(f"--n: must be >= 1, got {n}")
+            rec = dataclasses.replace(study.record, rollouts=min(study.record.rollouts, int(n)))
+            study = study.replace(rollouts=int(n), record=rec)
+        if out is not None:
+            study = study.replace(output=str(out))
+        return study
+    if isinstance(config, Mapping):
+        return parse_study(config, rollouts=n, output=out, check_registry=check_registry)
+    return load_study(config, rollouts=n, output=out, check_registry=check_registry)
+
+
+def _process(shard: tuple[int, int] | None) -> tuple[int, int, bool]:
+    """(index, count, distributed) of this process's share of the chunks."""
+    if jax.process_count() > 1:
+        if shard is not None:
+            raise ConfigError("--shard: not with jax.distributed (processes split by index)")
+        return jax.process_index(), jax.process_count(), True
+    if shard is None:
+        return 0, 1, False
+    i, k = shard
+    if not (k >= 1 and 0 <= i < k):
+        raise ConfigError(f"--shard: expected I/N with 0 <= I < N, got {i}/{k}")
+    return i, k, False
+
+
+def _check_folder(folder: Path, scenario_hash: str, force: bool) -> dict | None:
+    """The parts state to resume from (None: start afresh); errors on a foreign folder."""
+    import json
+
+    state_path = folder / "parts" / "state.json"
+    if state_path.is_file():
+        state = json.loads(state_path.read_text())
+        if state.get("scenario_hash") == scenario_hash and state.get("format") == FORMAT:
+            return state
+        if not force:
+            raise ConfigError(
+                f"{folder}: holds the parts of a different study (scenario hash "
+                f"{state.get('scenario_hash')}, this one {scenario_hash}); rerun with --force "
+                "to replace them, or choose another --out"
+            )
+        return None
+    if folder.exists() and any(folder.iterdir()) and not force:
+        known = set(OUTPUT_FILES) | {"parts", "gains"}
+        foreign = sorted(p.name for p in folder.iterdir() if p.name not in known)
+        if foreign or (folder / "manifest.json").exists():
+            raise ConfigError(
+                f"{folder}: exists and is not this sweep's results folder "
+                f"({', '.join(foreign[:3]) or 'a finished sweep without parts'}); choose "
+                "another --out, or --force to write into it"
+            )
+    return None
+
+
+def _clear(folder: Path) -> None:
+    """Remove what a sweep writes (and nothing else) from `folder`."""
+    for name in OUTPUT_FILES:
+        (folder / name).unlink(missing_ok=True)
+    for sub in ("parts", "gains"):
+        if (folder / sub).is_dir():
+            shutil.rmtree(folder / sub)
+
+
+def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
+          chunk: int | None = None, force: bool = False, progress: bool = False,
+          shard: tuple[int, int] | None = None, devices: int | None = None,
+          check_registry: bool = True, stop_after: int | None = None) -> SweepResult | None:
+    """Run (or resume) a study and return its results.
+
+    Args:
+        config: a study file, a `qbjax.config.Study`, or the study as plain data.
+        out: results folder (overrides the study's ``output``).
+        n: rollouts per controller (overrides the study's ``rollouts``).
+        chunk: rollouts per compiled call (overrides ``execution.chunk``; a resumed sweep
+            keeps the chunk its parts were written with).
+        force: replace the parts of a different study in the folder.
+        progress: show a progress bar (chunks, rollouts per second, time left).
+        shard: ``(i, n)``: fly only chunks ``c`` with ``c % n == i`` (no coordinator).
+        devices: use the first this many local devices (default: all).
+        check_registry: see `qbjax.config.load_study`.
+        stop_after: raise KeyboardInterrupt after this many parts are written (to test
+            resumption).
+
+    Returns:
+        The `SweepResult`, or None when this process's shard is done but others are not.
+    """
+    t_start = time.perf_counter()
+    study = _as_study(config, n, out, check_registry)
+    if chunk is not None:
+        if int(chunk) < 1:
+            raise ConfigError(f"--chunk: must be >= 1, got {chunk}")
+        study = study.replace(execution=dataclasses.replace(study.execution, chunk=int(chunk)))
+    if study.sim.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    labels = [c.label for c in study.controllers]
+    gains, gains_src = {}, {}
+    for spec in study.controllers:
+        path = study.gains_path(spec)
+        gains[spec.label] = load_gains(spec.name, path)
+        gains_src[spec.label] = str(path) if path is not None else "default_gains()"
+    hashes = study_hashes(study, gains)
+    folder = Path(study.output)
+    pi, pc, distributed = _process(shard)
+    all_devs = jax.local_devices()
+    if devices is not None and not 1 <= devices <= len(all_devs):
+        raise ConfigError(f"--devices: 1..{len(all_devs)} local devices, got {devices}")
+    devs = all_devs[:devices] if devices else all_devs
+    state = _check_folder(folder, hashes["scenario"], force)
+
+    # Nothing is written before this point: a bad config leaves the disk untouched.
+    if state is None and force and folder.exists() and pi == 0:
+        _clear(folder)
+    chunk_rows = int(state["chunk"]) if state else min(study.execution.chunk, study.rollouts)
+    n_chunks = -(-study.rollouts // chunk_rows)
+    parts = folder / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    if state is None:
+        io.write_json({"format": FORMAT, "scenario_hash": hashes["scenario"],
+                       "config_hash": hashes["config"], "chunk": chunk_rows,
+                       "rollouts": study.rollouts, "controllers": labels},
+                      parts / "state.json")
+    for spec in study.controllers:
+        save_gains(spec.name, gains[spec.label], folder / "gains" / f"{spec.label}.yaml",
+                   meta={"label": spec.label, "source": gains_src[spec.label]})
+    io.write_yaml(study_to_dict(study, gains_paths={c: f"gains/{c}.yaml" for c in labels}),
+                  folder / "config.resolved.yaml")
+
+    # The work of this process: (chunk, controller) parts, then recorded trajectories.
+    units = [(c, lab) for c in range(n_chunks) if c % pc == pi for lab in labels
+             if not (parts / lab / f"c{c:06d}.parquet").is_file()]
+    rec_n = study.record.rollouts
+    traces_todo = [lab for lab in labels if rec_n and pi == 0
+                   and not (parts / lab / "traces.parquet").is_file()]
+    skipped = sum(1 for c in range(n_chunks) if c % pc == pi) * len(labels) - len(units)
+
+    from jax.sharding import Mesh
+
+    mesh = Mesh(np.array(devs), ("batch",))
+    ndev = len(devs)
+    batch = -(-chunk_rows // ndev) * ndev
+    cfg = sim_config(study)
+    nominal = study.nominal().astype(study.sim.dtype)
+    by_name = {c.label: c.name for c in study.controllers}
+    runners: dict[str, _Runner] = {}
+    run_rec = {"process": pi, "processes": pc, "started": datetime.now(UTC).isoformat(),
+               "devices": [str(d) for d in devs], "chunk": chunk_rows, "batch": batch,
+               "units_run": 0, "units_skipped": skipped, "rollouts_flown": 0,
+               "fly_s": 0.0, "compile_s": 0.0, "traces_s": 0.0}
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(units) + len(traces_todo), disable=not progress, unit="chunk",
+               desc=study.name, dynamic_ncols=True, leave=True)
+    written = 0
+    sampler = None
+    if units:
+        t0 = time.perf_counter()
+        sampler = make_sampler(study).lower(np.zeros(batch, np.int32)).compile()
+        run_rec["compile_s"] += time.perf_counter() - t0
+    try:
+        current = None
+        for c, lab in units:
+            t0 = time.perf_counter()
+            if current is None or current[0] != c:
+                lo = c * chunk_rows
+                rows = min(chunk_rows, study.rollouts - lo)
+                idx = np.arange(lo, lo + batch, dtype=np.int32)
+                scen, extra = sampler(idx)
+                factors = factor_table(scen, extra, study.sim.dt_control, rows)
+                current = (c, scen, factors, rows, idx[:rows])
+            _, scen, factors, rows, ridx = current
+            if lab not in runners:
+                runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh)
+            runner = runners[lab]
+            c0 = runner.compile_s
+            out = jax.device_get(runner(scen))
+            df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
+                               "rollout": ridx.astype(np.int64), **factors,
+                               **metric_table(out, rows)})
+            io.write_parquet(df, parts / lab / f"c{c:06d}.parquet")
+            dt = time.perf_counter() - t0 - (runner.compile_s - c0)
+            run_rec["compile_s"] += runner.compile_s - c0
+            run_rec["fly_s"] += dt
+            run_rec["units_run"] += 1
+            run_rec["rollouts_flown"] += rows
+            written += 1
+            bar.update(1)
+            if run_rec["fly_s"] > 0:
+                bar.set_postfix_str(f"{run_rec['rollouts_flown'] / run_rec['fly_s']:.0f} "
+                                    "rollouts/s")
+            if stop_after is not None and written >= stop_after:
+                raise KeyboardInterrupt(f"stopped after {written} parts (stop_after)")
+        if traces_todo:
+            every = int(round(study.record.every / study.sim.dt_control))
+            rcfg = sim_config(study, record_every=every)
+            rb = -(-rec_n // ndev) * ndev
+            ridx = np.arange(rb, dtype=np.int32)
+            scen, _ = sample_scenarios(study, ridx)
+            for lab in traces_todo:
+                t0 = time.perf_counter()
+                rr = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh)
+                out = jax.device_get(rr(scen))
+                io.write_parquet(trace_table(lab, out["record"], ridx[:rec_n]),
+                                 parts / lab / "traces.parquet")
+                run_rec["traces_s"] += time.perf_counter() - t0
+                bar.update(1)
+    finally:
+        bar.close()
+        run_rec["wall_s"] = time.perf_counter() - t_start
+        run_rec["peak_rss_mib"] = io.peak_rss_mib()
+        if run_rec["units_run"] or traces_todo:
+            _append_run(parts / f"run-{pi}.json", run_rec)
+
+    if distributed:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("qbjax-sweep-parts")
+        if pi == 0:
+            result = _merge(study, folder, labels, chunk_rows, n_chunks, hashes, gains_src)
+        multihost_utils.sync_global_devices("qbjax-sweep-merged")
+        return result if pi == 0 else SweepResult.load(folder)
+    if not _complete(parts, labels, n_chunks, rec_n):
+        return None
+    return _merge(study, folder, labels, chunk_rows, n_chunks, hashes, gains_src)
+
+
+def _append_run(path: Path, rec: dict) -> None:
+    import json
+
+    runs = json.loads(path.read_text()) if path.is_file() else []
+    runs.append(rec)
+    io.write_json(runs, path)
+
+
+def _complete(parts: Path, labels, n_chunks: int, rec_n: int) -> bool:
+    for lab in labels:
+        if rec_n and not (parts / lab / "traces.parquet").is_file():
+            return False
+        for c in range(n_chunks):
+            if not (parts / lab / f"c{c:06d}.parquet").is_file():
+                return False
+    return True
+
+
+def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
+           hashes: dict, gains_src: dict) -> SweepResult:
+    """Assemble the parts into the results tables and the manifest."""
+    import json
+
+    t0 = time.perf_counter()
+    parts = folder / "parts"
+    frames = []
+    for lab in labels:
+        f = [io.read_parquet(parts / lab / f"c{c:06d}.parquet") for c in range(n_chunks)]
+        d = pd.concat(f, ignore_index=True)
+        idx = np.sort(d["rollout"].to_numpy())
+        if not np.array_equal(idx, np.arange(study.rollouts)):
+            raise RuntimeError(f"{parts / lab}: parts do not hold rollouts 0..{study.rollouts - 1}"
+                               " exactly once; rerun with --force")
+        frames.append(d.sort_values("rollout", kind="stable"))
+    df = pd.concat(frames, ignore_index=True)
+    df["success"] = success_column(df, study)
+    st = study.stats
+    summary = summarize(df, labels, groups=study.groups, confidence=st.confidence,
+                        n_resamples=st.bootstrap, seed=study.seed, baseline=st.baseline)
+    paired = paired_table(df, labels, groups=study.groups, confidence=st.confidence,
+                          n_resamples=st.bootstrap, seed=study.seed)
+    if study.record.rollouts:
+        traces = pd.concat([io.read_parquet(parts / lab / "traces.parquet") for lab in labels],
+                           ignore_index=True)
+        io.write_parquet(traces, folder / "traces.parquet")
+    else:
+        (folder / "traces.parquet").unlink(missing_ok=True)
+    io.write_parquet(df, folder / "rollouts.parquet")
+    io.write_parquet(summary, folder / "summary.parquet")
+    io.write_csv(summary, folder / "summary.csv")
+    io.write_parquet(paired, folder / "paired.parquet")
+    io.write_csv(paired, folder / "paired.csv")
+
+    runs = []
+    for p in sorted(parts.glob("run-*.json")):
+        runs.extend(json.loads(p.read_text()))
+    rates = {}
+    for r in runs:
+        a = rates.setdefault(r["process"], [0, 0.0])
+        a[0] += r["rollouts_flown"]
+        a[1] += r["fly_s"]
+    rps = sum(n / s for n, s in rates.values() if s > 0)
+    n_phys = int(round(study.sim.duration * study.sim.physics_rate))
+    devs = jax.local_devices()
+    manifest = {
+        "study": study.name,
+        "format": FORMAT,
+        "config_hash": hashes["config"],
+        "scenario_hash": hashes["scenario"],
+        "seed": study.seed,
+        "rollouts_per_controller": study.rollouts,
+        "controllers": [{"label": c.label, "name": c.name, "gains": gains_src[c.label]}
+                        for c in study.controllers],
+        "source": study.source,
+        "created": datetime.now(UTC).isoformat(),
+        "versions": io.package_versions(),
+        "commit": io.git_commit(),
+        "host": io.host_info(),
+        "devices": {"platform": devs[0].platform, "kind": devs[0].device_kind,
+                    "local": len(devs), "processes": jax.process_count()},
+        "execution": {"chunk": chunk_rows, "chunks": n_chunks},
+        "runs": runs,
+        "throughput": {
+            "rollouts_per_s": rps,
+            "drone_steps_per_s": rps * n_phys,
+            "physics_steps_per_rollout": n_phys,
+            "note": "rollouts flown / seconds flying (sampling, flying, writing parts; "
+                    "compilation excluded), summed over processes",
+        },
+        "merge_s": time.perf_counter() - t0,
+        "peak_rss_mib": io.peak_rss_mib(),
+    }
+    io.write_json(manifest, folder / "manifest.json")
+    # Read back, so that a fresh result and a loaded one are the same object.
+    return SweepResult.load(folder)
+
+
+class _CallableModule(types.ModuleType):
+    """This module, callable as `sweep`.
+
+    ``qbjax.sweep`` names both this module and the function: once the module is imported,
+    Python binds the package attribute to the module, so the module forwards calls.
+    """
+
+    def __call__(self, *args, **kwargs):
+        return sweep(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
