@@ -64,6 +64,7 @@ z_ref, err (|position error|), u1..u4 (nominal mixer of the commands), F1..F4 (d
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import shutil
@@ -133,8 +134,6 @@ class SweepResult:
         Raises:
             FileNotFoundError: naming the first missing file.
         """
-        import json
-
         import yaml
 
         folder = Path(folder)
@@ -303,6 +302,19 @@ def success_column(df: pd.DataFrame, study: Study) -> np.ndarray:
     return ok
 
 
+_COMPILED: dict[Any, Any] = {}
+"""Compiled executables of this process, by (what, config, controller, batch, devices)."""
+
+
+def _cached_compile(key, lower):
+    """`lower().compile()` once per key (a sweep rerun in a notebook compiles nothing)."""
+    if key not in _COMPILED:
+        if len(_COMPILED) >= 32:
+            _COMPILED.clear()
+        _COMPILED[key] = lower().compile()
+    return _COMPILED[key]
+
+
 class _Runner:
     """One controller's compiled rollout over a device mesh (compiled on first use)."""
 
@@ -310,6 +322,7 @@ class _Runner:
         from jax.sharding import NamedSharding
         from jax.sharding import PartitionSpec as P
 
+        self.cfg, self.name, self.mesh = cfg, name, mesh
         self.fn = make_rollout(cfg, name)
         rep = NamedSharding(mesh, P())
         self.batch = NamedSharding(mesh, P("batch"))
@@ -322,7 +335,11 @@ class _Runner:
         sc = jax.device_put(scenarios, self.batch)
         if self.compiled is None:
             t0 = time.perf_counter()
-            self.compiled = self.fn.lower(self.gains, self.nominal, sc).compile()
+            b = jax.tree.leaves(sc)[0].shape[0]
+            key = ("rollout", self.cfg, self.name, b, tuple(d.id for d in self.mesh.devices.flat),
+                   jax.tree.structure(self.gains), str(jax.tree.map(lambda x: x.dtype, sc)))
+            self.compiled = _cached_compile(
+                key, lambda: self.fn.lower(self.gains, self.nominal, sc))
             self.compile_s = time.perf_counter() - t0
         return self.compiled(self.gains, self.nominal, sc)
 
@@ -362,8 +379,6 @@ def _process(shard: tuple[int, int] | None) -> tuple[int, int, bool]:
 
 def _check_folder(folder: Path, scenario_hash: str, force: bool) -> dict | None:
     """The parts state to resume from (None: start afresh); errors on a foreign folder."""
-    import json
-
     state_path = folder / "parts" / "state.json"
     if state_path.is_file():
         state = json.loads(state_path.read_text())
@@ -450,6 +465,9 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     n_chunks = -(-study.rollouts // chunk_rows)
     parts = folder / "parts"
     parts.mkdir(parents=True, exist_ok=True)
+    if pc == 1:  # half-written files of a killed run (others may be writing theirs)
+        for stale in parts.glob("**/.*.tmp*"):
+            stale.unlink(missing_ok=True)
     if state is None:
         io.write_json({"format": FORMAT, "scenario_hash": hashes["scenario"],
                        "config_hash": hashes["config"], "chunk": chunk_rows,
@@ -491,7 +509,9 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     sampler = None
     if units:
         t0 = time.perf_counter()
-        sampler = make_sampler(study).lower(np.zeros(batch, np.int32)).compile()
+        key = ("sampler", json.dumps(study_to_dict(study), sort_keys=True, default=str), batch)
+        sampler = _cached_compile(
+            key, lambda: make_sampler(study).lower(np.zeros(batch, np.int32)))
         run_rec["compile_s"] += time.perf_counter() - t0
     try:
         current = None
@@ -561,8 +581,6 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
 
 
 def _append_run(path: Path, rec: dict) -> None:
-    import json
-
     runs = json.loads(path.read_text()) if path.is_file() else []
     runs.append(rec)
     io.write_json(runs, path)
@@ -581,8 +599,6 @@ def _complete(parts: Path, labels, n_chunks: int, rec_n: int) -> bool:
 def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
            hashes: dict, gains_src: dict) -> SweepResult:
     """Assemble the parts into the results tables and the manifest."""
-    import json
-
     t0 = time.perf_counter()
     parts = folder / "parts"
     frames = []
