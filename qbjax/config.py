@@ -127,6 +127,9 @@ DISTURBANCE_FIELDS: tuple[str, ...] = (
 )
 """Scalar disturbance factors (`qbjax.scenario.Disturbance`, wind and gust split by axis)."""
 
+DISCRETE_COLUMNS: tuple[str, ...] = ("fault_rotor", "fault_shape", "noise_delay")
+"""Rollouts columns a group may split by value (others need bin edges)."""
+
 FAULT_SHAPE_NAMES: tuple[str, ...] = ("abrupt", "incipient", "intermittent")
 SUCCESS_METRICS: tuple[str, ...] = ("max_err", "rmse", "pf_rmse", "pf_max_err", "recovery_time")
 DIST_KINDS: tuple[str, ...] = (
@@ -1058,6 +1061,9 @@ def _parse_groups(raw, ctx: _Ctx, columns: Sequence[str]) -> tuple[GroupSpec, ..
         for j, b in enumerate(bins):
             cb = c["bins"] if len(by) == 1 else c["bins"][j]
             if b is None:
+                if by[j] not in DISCRETE_COLUMNS:
+                    raise cb.error(f"{by[j]} takes bin edges (one row per value only for "
+                                   f"{', '.join(DISCRETE_COLUMNS)})")
                 parsed.append(None)
                 continue
             if not isinstance(b, list) or len(b) < 2:
