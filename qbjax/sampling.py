@@ -143,7 +143,8 @@ def random_factors(study: Study) -> dict[str, Dist]:
 
 def _sample_one(study: Study, dtype, i: jax.Array) -> tuple[Scenario, dict[str, jax.Array]]:
     key_i = rollout_key(study.seed, i)
-    nominal = study.nominal()
+    with jax.ensure_compile_time_eval():  # constants, not traced values
+        nominal = {n: float(getattr(study.nominal(), n)) for n in PARAM_NAMES}
     dtc = study.sim.dt_control
 
     # One unit uniform per random factor, from the factor's own stream
@@ -172,7 +173,7 @@ def _sample_one(study: Study, dtype, i: jax.Array) -> tuple[Scenario, dict[str, 
 
     # True plant: each uncertain Params field from its distribution (config
     # `uncertainty`), the others at their nominal values.
-    params = Params(**{n: value(f"params.{n}", float(getattr(nominal, n))) for n in PARAM_NAMES})
+    params = Params(**{n: value(f"params.{n}", nominal[n]) for n in PARAM_NAMES})
 
     # Sensors: per channel sigma and bias (config `noise.<channel>`); one delay for all
     # channels, drawn in seconds and rounded to whole control periods.
