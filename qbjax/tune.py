@@ -380,15 +380,16 @@ def _tree_where(c, a, b):
 
 
 @functools.lru_cache(maxsize=32)
-def _train_step(problem: Problem, width: float, sched: Schedule):
-    loss_fn = make_loss(problem.sim.replace(smooth=width), problem.controller, problem.space,
-                        problem.objective)
+def _train_step(controller: str, space: GainSpace, obj: Objective, sim: SimConfig,
+                sched: Schedule):
+    # Keyed on what the step depends on (not the sampler): one compile per tanh width.
+    loss_fn = make_loss(sim, controller, space, obj)
     opt = sched.optimizer()
 
     @jax.jit
     def step(z, opt_state, nominal, batch):
         (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(z, nominal, batch)
-        gnorm = optax.global_norm(g)
+        gnorm = optax.tree.norm(g)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         updates, new_state = opt.update(g, opt_state, z)
         new_z = optax.apply_updates(z, updates)
@@ -399,15 +400,21 @@ def _train_step(problem: Problem, width: float, sched: Schedule):
     return step
 
 
+def train_step(problem: Problem, sched: Schedule, width: float):
+    """The jitted ``step(z, opt_state, nominal, batch)`` at tanh width `width`."""
+    return _train_step(problem.controller, problem.space, problem.objective,
+                       problem.sim.replace(smooth=width), sched)
+
+
 @functools.lru_cache(maxsize=32)
-def _eval_fn(problem: Problem):
-    loss_fn = make_loss(problem.eval_sim, problem.controller, problem.space, problem.objective)
-    return jax.jit(loss_fn)
+def _eval_fn(controller: str, space: GainSpace, obj: Objective, sim: SimConfig):
+    return jax.jit(make_loss(sim, controller, space, obj))
 
 
 def validate(problem: Problem, z) -> tuple[float, dict[str, float]]:
     """Held-out loss of `z` with the true control laws on the full flight."""
-    loss, aux = _eval_fn(problem)(z, problem.nominal, problem.validation)
+    fn = _eval_fn(problem.controller, problem.space, problem.objective, problem.eval_sim)
+    loss, aux = fn(z, problem.nominal, problem.validation)
     return float(loss), {k: float(v) for k, v in aux.items() if k != "costs"}
 
 
@@ -470,7 +477,7 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
     while k < stop:
         width = sched.width(k)
         batch = problem.sampler(jax.random.fold_in(key, k), problem.batch)
-        step_fn = _train_step(problem, width, sched)
+        step_fn = train_step(problem, sched, width)
         z, opt_state, loss, gnorm, finite, aux = step_fn(z, opt_state, problem.nominal, batch)
         finite = bool(finite)
         rollouts += problem.batch
@@ -619,9 +626,8 @@ class _CMA:
 
 
 @functools.lru_cache(maxsize=16)
-def _population_loss(problem: Problem):
-    loss_fn = make_loss(problem.sim.replace(smooth=0.0), problem.controller, problem.space,
-                        problem.objective)
+def _population_loss(controller: str, space: GainSpace, obj: Objective, sim: SimConfig):
+    loss_fn = make_loss(sim, controller, space, obj)
     # Candidates share the generation's scenarios: vmap the loss over z only.
     return jax.jit(jax.vmap(lambda z, nom, b: loss_fn(z, nom, b)[0], in_axes=(0, None, None)))
 
@@ -643,7 +649,8 @@ def run_baseline(problem: Problem, base: Baseline,
     per_gen = lam * base.batch
     gens = max(1, base.rollouts // per_gen)
     key = jax.random.key(base.seed)
-    pop_loss = _population_loss(problem)
+    pop_loss = _population_loss(problem.controller, space, problem.objective,
+                                problem.sim.replace(smooth=0.0))
     best_v, best_z, best_gen = math.inf, space.zeros(dtype), -1
     rs_best_x, rs_best_f, rs_sigma = np.zeros(n), math.inf, base.sigma0
     history: list[dict[str, Any]] = []

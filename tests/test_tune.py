@@ -1,0 +1,300 @@
+"""Gain tuning: gradients against finite differences, bounds, skipping, convergence, resume."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qbjax import tune
+from qbjax.controllers import REGISTRY, get_controller
+from qbjax.errors import ConfigError
+from qbjax.params import nominal_params
+from qbjax.reference import Square
+from qbjax.rollout import SimConfig
+from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
+
+TUNED = ("smc", "flc", "bsc", "pftc", "aftc")
+FAULT_TOLERANT = ("pftc", "aftc", "aftc_oracle")
+
+
+def _scenarios(n, *, dtype=jnp.float32, fault=None, seed=0, mass_spread=0.1):
+    """n scenarios with a spread of mass and inertia, default sensor noise and `fault`."""
+    nom = nominal_params()
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        u = rng.uniform(1 - mass_spread, 1 + mass_spread, 3)
+        p = nom.replace(m=nom.m * u[0], Jx=nom.Jx * u[1], Jy=nom.Jy * u[2])
+        out.append(make_scenario(p, noise=default_noise(dtype=dtype), seed=seed * 1000 + i,
+                                 fault=fault if fault is not None else no_fault(dtype),
+                                 dtype=dtype))
+    return stack(out)
+
+
+def _require(name):
+    """Skip a controller that is not (yet) registered and importable."""
+    if name not in REGISTRY:
+        pytest.skip(f"{name} is not registered")
+    try:
+        get_controller(name)
+    except ImportError:
+        pytest.skip(f"{name} is registered but its module does not import")
+
+
+# --- Parametrisation ---------------------------------------------------------------------
+
+
+def test_space_defaults_at_zero_and_bounds_hold_for_any_z():
+    space = tune.make_space("smc", ratio=5.0, fields={"delta": {"lo": 1e-3, "hi": 5.0}})
+    g0 = space.gains(space.zeros())
+    for name in ("lam", "kp", "ks", "delta"):
+        np.testing.assert_allclose(np.asarray(getattr(g0, name)),
+                                   np.asarray(getattr(space.default, name)), rtol=2e-6)
+    key = jax.random.key(0)
+    for scale in (1.0, 10.0, 1e3, 1e8):
+        key, k = jax.random.split(key)
+        leaves, tdef = jax.tree.flatten(space.zeros())
+        ks = jax.random.split(k, len(leaves))
+        z = tdef.unflatten([scale * jax.random.normal(kk, v.shape)
+                            for kk, v in zip(ks, leaves, strict=True)])
+        g = space.gains(z)
+        for name in ("lam", "kp", "ks", "delta"):
+            v = np.asarray(getattr(g, name), np.float64)
+            lo = np.asarray(getattr(space.lo, name))
+            hi = np.asarray(getattr(space.hi, name))
+            assert np.all(v > 0)
+            # float32 rounding of the bounds themselves is the only slack allowed.
+            assert np.all(v >= np.float32(lo)) and np.all(v <= np.float32(hi)), name
+    # Saturated coordinates sit exactly on the stated bounds.
+    hi_z = jax.tree.map(lambda v: jnp.full(v.shape, 1e6), space.zeros())
+    np.testing.assert_allclose(np.asarray(space.gains(hi_z).delta), 5.0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(space.gains(hi_z).lam),
+                               5.0 * np.asarray(space.default.lam), rtol=1e-6)
+
+
+def test_space_roundtrip_and_fixed_entries():
+    space = tune.make_space("smc", fields={"ks": {"fixed": True}})
+    z = jax.tree.map(lambda v: jnp.linspace(-2.0, 2.0, v.size).reshape(v.shape),
+                     space.zeros())
+    g = space.gains(z)
+    np.testing.assert_array_equal(np.asarray(g.ks), np.asarray(space.default.ks, np.float32))
+    z_back = space.z_of(g)
+    np.testing.assert_allclose(np.asarray(z_back.lam), np.asarray(z.lam), atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(z_back.ks), 0.0)
+    assert space.n_free() == 18
+    v = space.flatten(z)
+    assert v.shape == (18,)
+    np.testing.assert_allclose(np.asarray(space.unflatten(v).kp), np.asarray(z.kp))
+
+
+def test_space_rejects_bad_bounds():
+    with pytest.raises(ConfigError, match="no gain 'gamma'"):
+        tune.make_space("smc", fields={"gamma": {"ratio": 2}})
+    with pytest.raises(ConfigError, match="lo < default < hi"):
+        tune.make_space("smc", fields={"lam": {"lo": 3.0, "hi": 10.0}})
+    with pytest.raises(ConfigError, match="ratio"):
+        tune.make_space("smc", ratio=0.5)
+
+
+def test_nonpositive_defaults_are_held_fixed():
+    ctrl_default = tune.make_space("smc").default
+    delta = np.asarray(ctrl_default.delta).copy()
+    delta[[2, 5]] = [-1.0, 0.0]
+    d = dataclasses.replace(ctrl_default, delta=delta)
+    space = tune.make_space("smc", default=d)
+    np.testing.assert_array_equal(np.asarray(space.free.delta),
+                                  [True, True, False, True, True, False])
+    z = jax.tree.map(lambda v: jnp.full(v.shape, 3.0), space.zeros())
+    np.testing.assert_allclose(np.asarray(space.gains(z).delta)[[2, 5]], [-1.0, 0.0])
+
+
+# --- Objective ---------------------------------------------------------------------------
+
+
+def test_cvar_is_the_mean_of_the_worst_fraction():
+    costs = jnp.asarray(np.random.default_rng(3).exponential(size=37), jnp.float32)
+    obj = tune.Objective(aggregate="cvar", alpha=0.2)
+    worst = np.sort(np.asarray(costs))[::-1][: math.ceil(0.2 * 37)]
+    assert float(tune.aggregate(costs, obj)) == pytest.approx(worst.mean(), rel=1e-6)
+    assert float(tune.aggregate(costs, tune.Objective())) == pytest.approx(
+        float(np.mean(np.asarray(costs))), rel=1e-6)
+    with pytest.raises(ConfigError):
+        tune.Objective(aggregate="max")
+
+
+def test_rollout_cost_terms():
+    nom = nominal_params()
+    hover = 4 * (nom.m * nom.g / 4) ** 2
+    out = {"rmse": jnp.array([0.01, 0.01]), "effort": jnp.array([hover, 1.1 * hover]),
+           "max_err": jnp.array([0.0, 1.3]), "flight_time": jnp.array([10.0, 5.0])}
+    obj = tune.Objective(effort_weight=0.5, envelope=0.3, envelope_scale=0.01,
+                         envelope_weight=2.0, crash_weight=3.0)
+    c = np.asarray(tune.rollout_cost(out, nom, 10.0, obj))
+    # First: on the envelope's flat side (softplus(-30) * 0.01 ~ 1e-15), no effort excess.
+    assert c[0] == pytest.approx(0.01, abs=1e-7)
+    # Second: 0.05 effort, 2 * 1.0 beyond the envelope, half the flight lost * 3.
+    assert c[1] == pytest.approx(0.01 + 0.05 + 2.0 + 1.5, rel=1e-5)
+
+
+# --- Gradients ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", TUNED)
+def test_gradient_matches_central_differences(name):
+    """jax.grad of the tuning loss against central differences, float64, smooth = 1.
+
+    A 3 s flight covers lift-off and the start of the climb (the fault-tolerant ones lose
+    15 % of rotor 4 at 1.5 s). Direction: half the normalised gradient plus half a random
+    unit vector, so the directional derivative is far from zero. With h = 1e-5 in z the
+    central difference has a truncation error of order h^2 |L'''| ~ 1e-10 of the loss; the
+    bound 1e-4 (relative) leaves room for the few clip / max kinks of the laws that a step
+    of h may cross.
+    """
+    _require(name)
+    with jax.enable_x64(True):
+        f64 = jnp.float64
+        fault = rotor_fault(4, 0.15, 1.5, dtype=f64) if name in FAULT_TOLERANT else None
+        scs = _scenarios(2, dtype=f64, fault=fault, seed=5)
+        cfg = SimConfig(square=Square(duration=3.0), dtype="float64", smooth=1.0)
+        nom = nominal_params().astype(f64)
+        space = tune.make_space(name)
+        loss = tune.make_loss(cfg, name, space, tune.Objective())
+        rng = np.random.default_rng(11)
+        z = space.unflatten(0.3 * rng.standard_normal(space.n_free()), f64)
+        # XLA's backend optimisations off: halves the compile time, same arithmetic.
+        vg = jax.jit(jax.value_and_grad(lambda z: loss(z, nom, scs)[0])).lower(z).compile(
+            {"xla_backend_optimization_level": 0})
+        v, g = vg(z)
+        gv = space.flatten(g)
+        assert np.all(np.isfinite(gv)) and np.linalg.norm(gv) > 0
+        r = rng.standard_normal(gv.size)
+        d = 0.5 * gv / np.linalg.norm(gv) + 0.5 * r / np.linalg.norm(r)
+        h = 1e-5
+        zp = space.unflatten(space.flatten(z) + h * d, f64)
+        zm = space.unflatten(space.flatten(z) - h * d, f64)
+        fd = (float(vg(zp)[0]) - float(vg(zm)[0])) / (2 * h)
+        ad = float(gv @ d)
+        assert abs(fd - ad) <= 1e-4 * abs(ad), (fd, ad)
+
+
+def test_gradient_finite_on_a_crashing_scenario():
+    """Rotor 4 lost in flight at 3 s: that rollout crashes, the batch's gradient is finite."""
+    nom = nominal_params()
+    scs = stack([make_scenario(nom, fault=rotor_fault(4, 1.0, 3.0), seed=1),
+                 make_scenario(nom, noise=default_noise(), seed=2)])
+    cfg = SimConfig(square=Square(duration=8.0), smooth=1.0)
+    space = tune.make_space("smc")
+    loss = tune.make_loss(cfg, "smc", space, tune.Objective())
+    z = space.zeros()
+    vg = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(z, nom, scs).compile(
+        {"xla_backend_optimization_level": 0})
+    (v, aux), g = vg(z, nom, scs)
+    assert float(aux["crash"]) == 0.5
+    assert np.isfinite(float(v))
+    gv = space.flatten(g)
+    assert np.all(np.isfinite(gv)) and np.any(gv != 0)
+
+
+# --- The tuner ---------------------------------------------------------------------------
+
+
+def _sampler(key, n):
+    """Fresh batches: mass and inertia within +-15 %, default noise (the noise key is drawn)."""
+    nom = nominal_params()
+
+    def one(k):
+        ku, kn = jax.random.split(k)
+        u = jax.random.uniform(ku, (3,), minval=0.85, maxval=1.15)
+        p = nom.replace(m=nom.m * u[0], Jx=nom.Jx * u[1], Jy=nom.Jy * u[2])
+        sc = make_scenario(p, noise=default_noise())
+        return sc.replace(key=jax.random.key_data(kn))
+
+    return jax.vmap(one)(jax.random.split(key, n))
+
+
+@pytest.fixture(scope="module")
+def small_problem():
+    """SMC over a 6 s take-off: the default z loop is slow, so tuning has room to gain."""
+    sim = SimConfig(square=Square(duration=6.0))
+    return tune.Problem(
+        controller="smc", space=tune.make_space("smc", ratio=4.0), objective=tune.Objective(),
+        sim=sim, eval_sim=sim, nominal=nominal_params(), sampler=jax.jit(_sampler,
+                                                                         static_argnums=1),
+        validation=_sampler(jax.random.key(123), 8), batch=4, seed=7,
+    )
+
+
+SCHED = tune.Schedule(steps=8, lr=0.2, warmup=0, smooth=((0.0, 1.0),), val_every=4,
+                      checkpoint_every=2)
+
+
+def test_short_tuning_run_lowers_the_held_out_loss(small_problem):
+    v0, _ = tune.validate(small_problem, small_problem.space.zeros())
+    st = tune.run(small_problem, SCHED)
+    assert len(st.history) == SCHED.steps and st.skipped == 0
+    assert st.rollouts == SCHED.steps * small_problem.batch
+    assert st.best_val < 0.8 * v0, (v0, st.best_val)
+    v_best, _ = tune.validate(small_problem, st.best_z)
+    assert v_best == pytest.approx(st.best_val, rel=1e-6)
+
+
+def test_resumed_run_continues_the_same_history(small_problem, tmp_path):
+    ck = tmp_path / "ck.pkl"
+    full = tune.run(small_problem, SCHED)
+    part = tune.run(small_problem, SCHED, stop=3, checkpoint=ck, meta={"hash": "x"})
+    assert part.step == 3 and len(part.history) == 3
+    state, meta = tune.load_checkpoint(ck)
+    assert meta == {"hash": "x"} and state.step == 3
+    resumed = tune.run(small_problem, SCHED, state=state, checkpoint=ck)
+    drop = ("wall",)
+    strip = [{k: v for k, v in r.items() if k not in drop} for r in resumed.history]
+    ref = [{k: v for k, v in r.items() if k not in drop} for r in full.history]
+    assert len(strip) == len(ref)
+    for a, b in zip(strip, ref, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], float) and math.isnan(a[k]):
+                assert math.isnan(b[k]), k
+            else:
+                assert a[k] == b[k], (k, a[k], b[k])
+    np.testing.assert_array_equal(small_problem.space.flatten(resumed.z),
+                                  small_problem.space.flatten(full.z))
+    assert resumed.best_val == full.best_val
+
+
+def test_non_finite_steps_are_skipped(small_problem):
+    """A batch with a NaN mass gives a NaN loss: the step is skipped and counted."""
+
+    def bad_sampler(key, n):
+        b = small_problem.sampler(key, n)
+        m = b.params.m.at[0].set(jnp.nan)
+        return b.replace(params=b.params.replace(m=m))
+
+    prob = dataclasses.replace(small_problem, sampler=bad_sampler)
+    st = tune.run(prob, SCHED, stop=2)  # the compiled step of the runs above is reused
+    assert st.skipped == 2 and not any(r["finite"] for r in st.history)
+    np.testing.assert_array_equal(prob.space.flatten(st.z), 0.0)
+
+
+def test_cma_es_minimises_a_quadratic():
+    n = 6
+    cma = tune._CMA(n, 1.0)
+    rng = np.random.default_rng(0)
+    target = np.linspace(-1.0, 2.0, n)
+    for _ in range(150):
+        x = cma.ask(rng.standard_normal((cma.lam, n)))
+        f = np.sum((x - target) ** 2 * np.arange(1, n + 1), axis=1)
+        cma.tell(x, f)
+    np.testing.assert_allclose(cma.mean, target, atol=1e-4)
+
+
+def test_baseline_stays_within_budget(small_problem):
+    base = tune.Baseline(method="random", popsize=3, batch=2, rollouts=13, val_every=1)
+    z, hist = tune.run_baseline(small_problem, base)
+    assert hist[-1]["rollouts"] <= 13 and len(hist) == 2
+    assert np.isfinite(hist[-1]["best_val"])
+    g = small_problem.space.gains(z)
+    assert np.all(np.asarray(g.lam) > 0)
