@@ -50,8 +50,9 @@ from qbjax.params import Params, hover_force
 from qbjax.rollout import SimConfig, make_rollout
 from qbjax.scenario import Scenario
 
-Sampler = Callable[[jax.Array, int], Scenario]
-"""``sampler(key, n) -> Scenario`` batch of n scenarios (leading axis), pure in `key`."""
+Sampler = Callable[[int, int], Scenario]
+"""``sampler(start, n) -> Scenario``: the batch of training rollouts ``start .. start + n - 1``
+of a counter-based stream (a pure function of its arguments, e.g. a study's sampler)."""
 
 
 # --- Gain parametrisation ----------------------------------------------------------------
@@ -288,10 +289,9 @@ class Problem:
             duration may be shorter than the full flight).
         eval_sim: the validation / reporting config: full flight, ``smooth = 0``.
         nominal: the controllers' model parameters.
-        sampler: fresh training batches, ``sampler(key, n)``.
+        sampler: fresh training batches: step k flies ``sampler(k * batch, batch)``.
         validation: the fixed held-out batch evaluated every `val_every` steps.
         batch: training scenarios per step.
-        seed: seed of the training batches (step k flies ``sampler(fold_in(key(seed), k))``).
     """
 
     controller: str
@@ -303,7 +303,6 @@ class Problem:
     sampler: Sampler
     validation: Scenario
     batch: int = 24
-    seed: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -371,8 +370,9 @@ class TuneState(NamedTuple):
     rollouts: int  # training rollouts flown so far
     skipped: int  # non-finite steps skipped
     history: list[dict[str, Any]]
-    key: np.ndarray  # key data of the training stream
     wall: float  # seconds spent so far
+    # The training batches are counter-based (step k flies rollouts k*batch ..), so `step`
+    # is the whole random state of a run.
 
 
 def _tree_where(c, a, b):
@@ -418,19 +418,31 @@ def validate(problem: Problem, z) -> tuple[float, dict[str, float]]:
     return float(loss), {k: float(v) for k, v in aux.items() if k != "costs"}
 
 
-def train_key(problem: Problem) -> jax.Array:
-    return jax.random.key(problem.seed)
+def _val_row(step: int, rollouts: int, v: float, vaux: Mapping[str, float]) -> dict[str, Any]:
+    """A history row of a validation alone (the starting point, before any step)."""
+    nan = math.nan
+    return {"step": step, "rollouts": rollouts, "smooth": nan, "loss": nan, "grad_norm": nan,
+            "finite": True, "skipped": 0, "rmse": nan, "effort": nan, "max_err": nan,
+            "crash": nan, "val_loss": v, "val_rmse": vaux["rmse"], "val_crash": vaux["crash"]}
 
 
 def init_state(problem: Problem, sched: Schedule, z=None) -> TuneState:
-    """A fresh run from `z` (default: the hand-chosen gains)."""
+    """A fresh run from `z` (default: the hand-chosen gains), validated as step -1.
+
+    The starting point is the first candidate for the best gains: a run that never improves
+    on it returns it unchanged.
+    """
+    t0 = time.perf_counter()
     dtype = jnp.dtype(problem.sim.dtype)
     z = problem.space.zeros(dtype) if z is None else z
     opt_state = sched.optimizer().init(z)
+    v, vaux = validate(problem, z)
+    row = _val_row(-1, 0, v, vaux)
+    row["best_val"] = v
+    row["wall"] = time.perf_counter() - t0
     return TuneState(step=0, z=jax.device_get(z), opt_state=jax.device_get(opt_state),
-                     best_z=jax.device_get(z), best_val=math.inf, best_step=-1, rollouts=0,
-                     skipped=0, history=[],
-                     key=np.asarray(jax.random.key_data(train_key(problem))), wall=0.0)
+                     best_z=jax.device_get(z), best_val=v, best_step=-1, rollouts=0,
+                     skipped=0, history=[row], wall=row["wall"])
 
 
 def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
@@ -439,7 +451,7 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
         callback: Callable[[dict[str, Any]], None] | None = None) -> TuneState:
     """Run (or continue) the gradient tuner.
 
-    Step k flies the fresh batch ``sampler(fold_in(key, k), batch)`` with the tanh width of
+    Step k flies the fresh batch ``sampler(k * batch, batch)`` with the tanh width of
     the schedule; every `val_every` steps and at the last step the current gains are
     validated with the true laws, and the best validated gains are kept. A step whose loss or
     gradient is not finite is skipped (parameters and optimiser moments unchanged) and
@@ -461,7 +473,6 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
     """
     state = init_state(problem, sched) if state is None else state
     stop = sched.steps if stop is None else min(stop, sched.steps)
-    key = jax.random.wrap_key_data(jnp.asarray(state.key))
     z, opt_state = state.z, state.opt_state
     best_z, best_val, best_step = state.best_z, state.best_val, state.best_step
     rollouts, skipped, history = state.rollouts, state.skipped, list(state.history)
@@ -471,12 +482,11 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
     def snapshot(next_step):
         return TuneState(next_step, jax.device_get(z), jax.device_get(opt_state),
                          jax.device_get(best_z), best_val, best_step, rollouts, skipped,
-                         list(history), np.asarray(jax.random.key_data(key)),
-                         wall0 + time.perf_counter() - t_start)
+                         list(history), wall0 + time.perf_counter() - t_start)
 
     while k < stop:
         width = sched.width(k)
-        batch = problem.sampler(jax.random.fold_in(key, k), problem.batch)
+        batch = problem.sampler(k * problem.batch, problem.batch)
         step_fn = train_step(problem, sched, width)
         z, opt_state, loss, gnorm, finite, aux = step_fn(z, opt_state, problem.nominal, batch)
         finite = bool(finite)
@@ -550,7 +560,9 @@ class Baseline:
         rollouts: total training rollouts (the gradient tuner's steps * batch for an equal
             budget).
         val_every: validate the current mean every this many generations (and at the end).
-        seed: seed of its batches and of its search.
+        seed: seed of its search directions (its scenarios are the gradient tuner's
+            training stream, in the same order: generation g flies rollouts
+            ``g * batch .. g * batch + batch - 1``).
     """
 
     method: str = "cmaes"
@@ -649,21 +661,25 @@ def run_baseline(problem: Problem, base: Baseline,
     per_gen = lam * base.batch
     gens = max(1, base.rollouts // per_gen)
     key = jax.random.key(base.seed)
+    t0 = time.perf_counter()
+    v0, vaux0 = validate(problem, space.zeros(dtype))
     pop_loss = _population_loss(problem.controller, space, problem.objective,
                                 problem.sim.replace(smooth=0.0))
-    best_v, best_z, best_gen = math.inf, space.zeros(dtype), -1
+    best_v, best_z, best_gen = v0, jax.device_get(space.zeros(dtype)), -1
     rs_best_x, rs_best_f, rs_sigma = np.zeros(n), math.inf, base.sigma0
-    history: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
+    row0 = _val_row(-1, 0, v0, vaux0)
+    row0.update(best_candidate=math.nan, sigma=base.sigma0, best_val=v0, best_step=-1,
+                wall=time.perf_counter() - t0)
+    history: list[dict[str, Any]] = [row0]
     rollouts = 0
     for g in range(gens):
-        kb, kn = jax.random.split(jax.random.fold_in(key, g))
-        normals = np.asarray(jax.random.normal(kn, (lam, n)), np.float64)
+        normals = np.asarray(jax.random.normal(jax.random.fold_in(key, g), (lam, n)),
+                             np.float64)
         if base.method == "cmaes":
             x = cma.ask(normals)
         else:
             x = rs_best_x + rs_sigma * normals
-        batch = problem.sampler(kb, base.batch)
+        batch = problem.sampler(g * base.batch, base.batch)
         zs = jax.tree.map(lambda *a: jnp.stack(a), *[space.unflatten(xi, dtype) for xi in x])
         f = np.asarray(pop_loss(zs, problem.nominal, batch), np.float64)
         f = np.where(np.isfinite(f), f, np.inf)

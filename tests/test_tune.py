@@ -201,8 +201,9 @@ def test_gradient_finite_on_a_crashing_scenario():
 # --- The tuner ---------------------------------------------------------------------------
 
 
-def _sampler(key, n):
-    """Fresh batches: mass and inertia within +-15 %, default noise (the noise key is drawn)."""
+def _stream(seed, start, n):
+    """Rollouts start .. start + n - 1 of a stream: mass and inertia within +-15 %, default
+    noise; rollout i draws from fold_in(key(seed), i) alone."""
     nom = nominal_params()
 
     def one(k):
@@ -212,7 +213,12 @@ def _sampler(key, n):
         sc = make_scenario(p, noise=default_noise())
         return sc.replace(key=jax.random.key_data(kn))
 
-    return jax.vmap(one)(jax.random.split(key, n))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(
+        start + jnp.arange(n))
+    return jax.vmap(one)(keys)
+
+
+_train_stream = jax.jit(lambda start, n: _stream(7, start, n), static_argnums=1)
 
 
 @pytest.fixture(scope="module")
@@ -221,9 +227,8 @@ def small_problem():
     sim = SimConfig(square=Square(duration=6.0))
     return tune.Problem(
         controller="smc", space=tune.make_space("smc", ratio=4.0), objective=tune.Objective(),
-        sim=sim, eval_sim=sim, nominal=nominal_params(), sampler=jax.jit(_sampler,
-                                                                         static_argnums=1),
-        validation=_sampler(jax.random.key(123), 8), batch=4, seed=7,
+        sim=sim, eval_sim=sim, nominal=nominal_params(), sampler=_train_stream,
+        validation=_stream(123, 0, 8), batch=4,
     )
 
 
@@ -234,7 +239,8 @@ SCHED = tune.Schedule(steps=8, lr=0.2, warmup=0, smooth=((0.0, 1.0),), val_every
 def test_short_tuning_run_lowers_the_held_out_loss(small_problem):
     v0, _ = tune.validate(small_problem, small_problem.space.zeros())
     st = tune.run(small_problem, SCHED)
-    assert len(st.history) == SCHED.steps and st.skipped == 0
+    assert len(st.history) == SCHED.steps + 1 and st.skipped == 0
+    assert st.history[0]["step"] == -1 and st.history[0]["val_loss"] == pytest.approx(v0)
     assert st.rollouts == SCHED.steps * small_problem.batch
     assert st.best_val < 0.8 * v0, (v0, st.best_val)
     v_best, _ = tune.validate(small_problem, st.best_z)
@@ -245,7 +251,7 @@ def test_resumed_run_continues_the_same_history(small_problem, tmp_path):
     ck = tmp_path / "ck.pkl"
     full = tune.run(small_problem, SCHED)
     part = tune.run(small_problem, SCHED, stop=3, checkpoint=ck, meta={"hash": "x"})
-    assert part.step == 3 and len(part.history) == 3
+    assert part.step == 3 and len(part.history) == 4
     state, meta = tune.load_checkpoint(ck)
     assert meta == {"hash": "x"} and state.step == 3
     resumed = tune.run(small_problem, SCHED, state=state, checkpoint=ck)
@@ -268,14 +274,14 @@ def test_resumed_run_continues_the_same_history(small_problem, tmp_path):
 def test_non_finite_steps_are_skipped(small_problem):
     """A batch with a NaN mass gives a NaN loss: the step is skipped and counted."""
 
-    def bad_sampler(key, n):
-        b = small_problem.sampler(key, n)
+    def bad_sampler(start, n):
+        b = small_problem.sampler(start, n)
         m = b.params.m.at[0].set(jnp.nan)
         return b.replace(params=b.params.replace(m=m))
 
     prob = dataclasses.replace(small_problem, sampler=bad_sampler)
     st = tune.run(prob, SCHED, stop=2)  # the compiled step of the runs above is reused
-    assert st.skipped == 2 and not any(r["finite"] for r in st.history)
+    assert st.skipped == 2 and not any(r["finite"] for r in st.history[1:])
     np.testing.assert_array_equal(prob.space.flatten(st.z), 0.0)
 
 
@@ -294,7 +300,7 @@ def test_cma_es_minimises_a_quadratic():
 def test_baseline_stays_within_budget(small_problem):
     base = tune.Baseline(method="random", popsize=3, batch=2, rollouts=13, val_every=1)
     z, hist = tune.run_baseline(small_problem, base)
-    assert hist[-1]["rollouts"] <= 13 and len(hist) == 2
+    assert hist[-1]["rollouts"] == 12 and len(hist) == 3
     assert np.isfinite(hist[-1]["best_val"])
     g = small_problem.space.gains(z)
     assert np.all(np.asarray(g.lam) > 0)
