@@ -9,6 +9,7 @@ sensors measure.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from qbjax.params import Params
 
@@ -55,6 +56,50 @@ def saturate(p: Params, F_cmd: jnp.ndarray) -> jnp.ndarray:
     return jnp.clip(F_cmd, 0.0, p.F_max)
 
 
+def _columns(v, batch: tuple[int, ...]) -> jnp.ndarray:
+    """A (n,) vector as (n, 1, ...) so that it broadcasts against (n, *batch)."""
+    v = jnp.asarray(v)
+    if v.ndim == 1 and batch:
+        return v.reshape(v.shape + (1,) * len(batch))
+    return v
+
+
+_F32 = np.float32
+# Cephes sinf/cosf: pi/4 in three parts for an exact-enough reduction, minimax polynomials
+# of sin and cos on [-pi/4, pi/4].
+_DP = (_F32(0.78515625), _F32(2.4187564849853515625e-4), _F32(3.77489497744594108e-8))
+_SIN = (_F32(-1.9515295891e-4), _F32(8.3321608736e-3), _F32(-1.6666654611e-1))
+_COS = (_F32(2.443315711809948e-5), _F32(-1.388731625493765e-3), _F32(4.166664568298827e-2))
+
+
+def sincos(a: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """sin(a), cos(a) together; in float32 by polynomials that XLA vectorises.
+
+    XLA on the CPU calls the C library's scalar sinf/cosf, one element at a time (about
+    2.5 ns each; the plant needs six per RK4 stage), while the same reduction and
+    polynomials written as array arithmetic run as SIMD code at a fraction of that. In
+    float32 the result is within 1.5 ulp of the exact value for |a| < 8192 rad (the
+    accuracy of the C library's, 0.5 ulp, is not needed below the float32 rounding of the
+    state itself); beyond, the three-part reduction loses digits. Other dtypes use
+    `jnp.sin` and `jnp.cos`.
+    """
+    a = jnp.asarray(a)
+    if a.dtype != jnp.float32:
+        return jnp.sin(a), jnp.cos(a)
+    x = jnp.abs(a)
+    j = jnp.floor((x * _F32(4.0 / np.pi) + _F32(1.0)) * _F32(0.5)) * _F32(2.0)  # even octant
+    z = ((x - j * _DP[0]) - j * _DP[1]) - j * _DP[2]  # x - j pi/4, in [-pi/4, pi/4]
+    zz = z * z
+    s = ((_SIN[0] * zz + _SIN[1]) * zz + _SIN[2]) * zz * z + z
+    c = ((_COS[0] * zz + _COS[1]) * zz + _COS[2]) * zz * zz - _F32(0.5) * zz + _F32(1.0)
+    q = j - _F32(8.0) * jnp.floor(j * _F32(0.125))  # octant 0, 2, 4 or 6
+    swap = (q == 2.0) | (q == 6.0)
+    s, c = jnp.where(swap, c, s), jnp.where(swap, s, c)
+    s = jnp.where((q >= 4.0) != (a < 0.0), -s, s)
+    c = jnp.where((q == 2.0) | (q == 4.0), -c, c)
+    return s, c
+
+
 def vector_field(
     state: jnp.ndarray,
     F_cmd: jnp.ndarray,
@@ -65,29 +110,36 @@ def vector_field(
 ) -> jnp.ndarray:
     """Time derivative of the 16-state plant (thesis eq. 4-13 with eq. 3-7 actuators).
 
+    Every argument may carry trailing batch axes, shared by all of them: a state of shape
+    (16, B) with parameters of shape (B,), commands (4, B), eff (4, B) and wind (3, B) is B
+    vehicles at once, with the batch as the fastest-varying axis (what the batched rollout
+    uses, so that each state component is a contiguous vector). Vectors without the batch
+    axes, e.g. eff (4,), broadcast.
+
     Args:
-        state: (16,) plant state, see the module docstring.
-        F_cmd: (4,) saturated force command of each rotor, Ka * PWM [N].
-        p: the true (sampled) parameters.
-        eff: (4,) effectiveness of each rotor, 1 - k_i (1 healthy, 0 lost).
+        state: (16, ...) plant state, see the module docstring.
+        F_cmd: (4, ...) saturated force command of each rotor, Ka * PWM [N].
+        p: the true (sampled) parameters, scalars or (...).
+        eff: (4, ...) effectiveness of each rotor, 1 - k_i (1 healthy, 0 lost).
         Omega: net rotor speed Omega1 + Omega2 - Omega3 - Omega4 of the gyroscopic term [rad/s].
-        wind: (3,) external acceleration from wind [m/s^2], earth frame.
+        wind: (3, ...) external acceleration from wind [m/s^2], earth frame.
 
     Returns:
-        (16,) d state / dt.
+        (16, ...) d state / dt.
     """
     xd, yd, zd = state[XD], state[YD], state[ZD]
     th, thd = state[TH], state[THD]
     ph, phd = state[PH], state[PHD]
     ps, psd = state[PS], state[PSD]
     F_lag = state[F_SLICE]
+    batch = state.shape[1:]
+    eff = _columns(eff, batch)
+    F_cmd = _columns(F_cmd, batch)
 
     F = eff * F_lag  # forces actually delivered
     u1 = (F[0] + F[1] + F[2] + F[3]) / p.m
-    sth, cth = jnp.sin(th), jnp.cos(th)
-    sph, cph = jnp.sin(ph), jnp.cos(ph)
-    sps, cps = jnp.sin(ps), jnp.cos(ps)
-    wind = jnp.broadcast_to(jnp.asarray(wind, state.dtype), (3,))
+    (sth, sph, sps), (cth, cph, cps) = sincos(jnp.stack([th, ph, ps]))
+    wind = jnp.broadcast_to(_columns(jnp.asarray(wind, state.dtype), batch), (3, *batch))
 
     xdd = u1 * (cph * sth * cps + sph * sps) - p.dx * xd + wind[0]
     ydd = u1 * (cph * sth * sps - sph * cps) - p.dy * yd + wind[1]
@@ -120,14 +172,15 @@ def vector_field(
 
 
 def ground_contact(state: jnp.ndarray) -> jnp.ndarray:
-    """Project a state that sank below the ground back onto it.
+    """Project a state (16, ...) that sank below the ground back onto it.
 
     The landing gear sits flat on level ground: below z = 0 the vehicle is put back at z = 0
     and the ground takes its downward speed, its horizontal speed (friction) and its tilt and
     tilt rates. Lift-off happens by itself once thrust exceeds weight.
     """
     below = state[Z] < 0.0
-    on = jnp.array([0, 1, 0, 1, 1, 1, 1, 1, 1, 1, 0, 1] + [0] * 4, dtype=bool)
+    on = _columns(jnp.array([0, 1, 0, 1, 1, 1, 1, 1, 1, 1, 0, 1] + [0] * 4, dtype=bool),
+                  state.shape[1:])
     grounded = jnp.where(on, 0.0, state)
     grounded = grounded.at[ZD].set(jnp.maximum(state[ZD], 0.0))
     return jnp.where(below, grounded, state)

@@ -33,6 +33,8 @@ from qbjax.params import Params
 from qbjax.reference import Square, reference, reference_window_stats, window_masks
 from qbjax.scenario import Scenario, effectiveness, gyro_speed, wind_accel
 
+NOISE_RNGS = ("threefry", "philox")
+
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
@@ -69,6 +71,7 @@ class SimConfig:
     recovery_tol: float = 0.05
     dtype: str = "float32"
     smooth: float = 0.0
+    noise_rng: str = "threefry"
 
     def __post_init__(self):
         if not self.dt > 0:
@@ -79,6 +82,8 @@ class SimConfig:
             raise ConfigError(f"integrator: must be one of {sorted(INTEGRATORS)}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype: must be float32 or float64, got {self.dtype!r}")
+        if self.noise_rng not in NOISE_RNGS:
+            raise ConfigError(f"noise_rng: must be one of {NOISE_RNGS}, got {self.noise_rng!r}")
         if self.max_delay < 0 or self.record_every < 0:
             raise ConfigError("max_delay and record_every must be >= 0")
         n = self.n_control
@@ -151,29 +156,145 @@ def _init_acc(dtype) -> Acc:
     )
 
 
-def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
+def _threefry2x32(k1, k2, x1, x2):
+    """The Threefry-2x32 hash (20 rounds), unrolled; bit-identical to `jax.random`'s.
+
+    JAX lowers its own threefry on the CPU as a rolled loop; inside the rollout's scan that
+    loop costs a dozen small kernels per control period. Written out, XLA fuses it into the
+    surrounding elementwise code.
+    """
+    rotations = ((13, 15, 26, 6), (17, 29, 16, 24))
+    ks = (k1, k2, k1 ^ k2 ^ np.uint32(0x1BD11BDA))
+    x1 = x1 + ks[0]
+    x2 = x2 + ks[1]
+    for i in range(5):
+        for r in rotations[i % 2]:
+            x1 = x1 + x2
+            x2 = (x2 << np.uint32(r)) | (x2 >> np.uint32(32 - r))
+            x2 = x1 ^ x2
+        x1 = x1 + ks[(i + 1) % 3]
+        x2 = x2 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x1, x2
+
+
+_PHILOX_M = (np.uint32(0xD2511F53), np.uint32(0xCD9E8D57))
+_PHILOX_W = (np.uint32(0x9E3779B9), np.uint32(0xBB67AE85))
+
+
+def _philox4x32(k0, k1, x0, x1, x2, x3):
+    """The Philox-4x32-10 counter-based generator (Salmon et al. 2011, Random123)."""
+    for r in range(10):
+        if r:
+            k0 = k0 + _PHILOX_W[0]
+            k1 = k1 + _PHILOX_W[1]
+        lo0, hi0 = x0 * _PHILOX_M[0], jax.lax.mulhi(x0, jnp.full_like(x0, _PHILOX_M[0]))
+        lo1, hi1 = x2 * _PHILOX_M[1], jax.lax.mulhi(x2, jnp.full_like(x2, _PHILOX_M[1]))
+        x0, x1, x2, x3 = hi1 ^ x1 ^ k0, lo1, hi0 ^ x3 ^ k1, lo0
+    return x0, x1, x2, x3
+
+
+def _bits_to_normal(bits: jnp.ndarray, dtype) -> jnp.ndarray:
+    """Standard normal from uniform 32-bit words, exactly as `jax.random.normal` does it."""
+    dtype = jnp.dtype(dtype)
+    nbits = 8 * dtype.itemsize
+    nmant = jnp.finfo(dtype).nmant
+    uint = jnp.uint32 if nbits == 32 else jnp.uint64
+    if nbits == 64:
+        bits = bits.astype(uint) << np.uint64(32) | bits.astype(uint)
+    one = np.array(1.0, dtype).view(uint)
+    floats = jax.lax.bitcast_convert_type((bits >> uint(nbits - nmant)) | one, dtype) - 1.0
+    lo = np.nextafter(np.array(-1.0, dtype), np.array(0.0, dtype), dtype=dtype)
+    u = jnp.maximum(lo, floats * (np.array(1.0, dtype) - lo) + lo)
+    return np.array(np.sqrt(2.0), dtype) * jax.lax.erf_inv(u)
+
+
+def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarray:
+    """Standard-normal sensor noise (12, ...) of control period k for each rollout's key.
+
+    A rollout's noise depends only on its own key and k: not on the batch it is flown in,
+    nor on where a time block starts.
+
+    Args:
+        key: (2, ...) uint32 key data of each rollout (the `Scenario.key`, batch last).
+        k: control-period index (int32 scalar).
+        rng: "threefry": the values of ``jax.random.normal(jax.random.fold_in(key, k),
+            (12,))``; "philox": Philox-4x32-10 on the counter (k, j, 0, 0), j = 0, 1, 2, the
+            12 words turned into normals the same way.
+        dtype: float dtype of the result.
+    """
+    k0, k1 = key[0], key[1]
+    shape = k0.shape
+    ku = jnp.broadcast_to(k.astype(jnp.uint32), shape)
+    zero = jnp.zeros(shape, jnp.uint32)
+    if rng == "threefry":
+        f1, f2 = _threefry2x32(k0, k1, zero, ku)  # fold_in(key, k)
+        j = jnp.arange(plant.N_RIGID, dtype=jnp.uint32).reshape((-1,) + (1,) * len(shape))
+        b1, b2 = _threefry2x32(f1[None], f2[None], jnp.zeros_like(j), j)
+        bits = b1 ^ b2
+    elif rng == "philox":
+        words = [
+            _philox4x32(k0, k1, ku, jnp.full(shape, j, jnp.uint32), zero, zero) for j in range(3)
+        ]
+        bits = jnp.stack([w for four in words for w in four])
+    else:
+        raise ConfigError(f"noise_rng: unknown {rng!r}")
+    return _bits_to_normal(bits, dtype)
+
+
+def _batch_last(tree):
+    return jax.tree.map(lambda v: jnp.moveaxis(v, 0, -1) if jnp.ndim(v) else v, tree)
+
+
+def _batch_first(tree):
+    return jax.tree.map(lambda v: jnp.moveaxis(v, -1, 0), tree)
+
+
+def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Scenario):
+    """Fly a batch of scenarios (batch axis first on every leaf) under one scan.
+
+    Inside, every per-rollout array keeps the batch as its last (fastest) axis: the state is
+    (16, B), so that each state component is one contiguous vector of B vehicles and the
+    plant's arithmetic runs as straight SIMD loops. The controller is vmapped with the batch
+    axis last; the reference, the window masks and the fault clock depend only on t and are
+    computed once per control period for the whole batch.
+    """
     dtype = jnp.dtype(cfg.dtype)
     step = INTEGRATORS[cfg.integrator]
     dt, dtc = cfg.dt, cfg.dt_control
+    B = scenarios.init.shape[0]
+    sc = _batch_last(scenarios)
     p = sc.params
-    key = jax.random.wrap_key_data(sc.key)
     shift_np, _ = reference_window_stats(cfg.square, dtc)
-    # Window sums are centred on the reference's window means, for float32 precision.
-    shift = jnp.asarray(np.nan_to_num(shift_np), dtype)
+    shift = jnp.asarray(shift_np, dtype)  # centre window sums on the reference (precision)
+    smooth_kw = {"smooth": cfg.smooth} if cfg.smooth else {}
 
-    x0 = jnp.concatenate([sc.init.astype(dtype), jnp.zeros(4, dtype)])
-    buf0 = jnp.broadcast_to(sc.init.astype(dtype), (cfg.max_delay + 1, plant.N_RIGID))
-    carry0 = Carry(x0, ctrl.init_state(gains, nominal, sc), _init_acc(dtype), buf0)
+    def control(meas, ref, cstate, t):
+        return ctrl.control(gains, nominal, meas, ref, cstate, t, dtc, **smooth_kw)
+
+    vcontrol = jax.vmap(control, in_axes=(-1, None, -1, None), out_axes=-1)
+    cstate0 = jax.vmap(ctrl.init_state, in_axes=(None, None, 0), out_axes=-1)(
+        gains, nominal, scenarios)
+
+    init = sc.init.astype(dtype)  # (12, B)
+    x0 = jnp.concatenate([init, jnp.zeros((4, B), dtype)])
+    buf0 = jnp.broadcast_to(init, (cfg.max_delay + 1, plant.N_RIGID, B))
+    acc0 = jax.tree.map(lambda v: jnp.broadcast_to(v[..., None], (*v.shape, B)), _init_acc(dtype))
+    carry0 = Carry(x0, cstate0, acc0, buf0)
+    delay = jnp.clip(sc.noise.delay, 0, cfg.max_delay)
 
     def physics(x, F_cmd, eff, Omega, wind):
-        def sub(carry, _):
-            x, hit = carry
+        def sub(x, hit):
             x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind)
             hard = (x_new[plant.Z] < 0.0) & (x_new[plant.ZD] < -cfg.touchdown_crash)
-            x_new = plant.ground_contact(x_new)
-            return (x_new, hit | hard), None
+            return plant.ground_contact(x_new), hit | hard
 
-        (x, hard), _ = jax.lax.scan(sub, (x, jnp.asarray(False)), None, length=cfg.substeps)
+        hard = jnp.zeros((B,), bool)
+        if cfg.substeps <= _UNROLL_SUBSTEPS:
+            for _ in range(cfg.substeps):
+                x, hard = sub(x, hard)
+        else:
+            (x, hard), _ = jax.lax.scan(lambda c, _: (sub(*c), None), (x, hard), None,
+                                        length=cfg.substeps)
         return x, hard
 
     def control_step(carry: Carry, k):
@@ -184,31 +305,32 @@ def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
         # Sensors: noise, bias and delay on the rigid-body state.
         meas_now = x[: plant.N_RIGID] + sc.noise.bias
         if cfg.noise:
-            w = jax.random.normal(jax.random.fold_in(key, k), (plant.N_RIGID,), dtype)
+            w = sensor_noise(sc.key, k, cfg.noise_rng, dtype)
             meas_now = meas_now + sc.noise.sigma * w
         if cfg.max_delay:
             buf = jnp.concatenate([meas_now[None], buf[:-1]])
-            meas = buf[jnp.clip(sc.noise.delay, 0, cfg.max_delay)]
+            meas = buf[0]
+            for d in range(1, cfg.max_delay + 1):
+                meas = jnp.where(delay == d, buf[d], meas)
         else:
             meas = meas_now
 
         ref = reference(t, cfg.square)
-        F_cmd, cstate_new = ctrl.control(gains, nominal, meas, ref, cstate, t, dtc,
-                                         **({"smooth": cfg.smooth} if cfg.smooth else {}))
+        F_cmd, cstate_new = vcontrol(meas, ref, cstate, t)
         F_sat = plant.saturate(p, F_cmd)
         eff = effectiveness(sc.fault, t)
 
         # Metrics of the state at t, before it is advanced.
-        pos = x[plant.POS]
-        e = ref.pos - pos
-        e2 = jnp.sum(e * e)
+        pos = x[plant.POS]  # (3, B)
+        e = ref.pos[:, None] - pos
+        e2 = jnp.sum(e * e, axis=0)
         en = jnp.sqrt(e2)
         a = alive.astype(dtype)
-        wm = window_masks(t, cfg.square.duration).astype(dtype) * a
-        d = pos[None, :] - shift
+        wm = window_masks(t, cfg.square.duration).astype(dtype)[:, None] * a  # (6, B)
+        d = pos[None] - shift[:, :, None]  # (6, 3, B)
         after = (t >= sc.fault.onset) & alive
         af = after.astype(dtype)
-        at_limit = jnp.any((F_cmd <= 0.0) | (F_cmd >= p.F_max))
+        at_limit = jnp.any((F_cmd <= 0.0) | (F_cmd >= p.F_max), axis=0)
         acc = acc._replace(
             win_n=acc.win_n + wm,
             win_sum=acc.win_sum + wm[:, None] * d,
@@ -217,7 +339,7 @@ def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
             err_sq=acc.err_sq + a * e2,
             err_sq_xyz=acc.err_sq_xyz + a * e * e,
             err_max=jnp.where(alive, jnp.maximum(acc.err_max, en), acc.err_max),
-            effort=acc.effort + a * jnp.sum(F_sat * F_sat),
+            effort=acc.effort + a * jnp.sum(F_sat * F_sat, axis=0),
             sat=acc.sat + a * at_limit.astype(dtype),
             pf_n=acc.pf_n + af,
             pf_err_sq=acc.pf_err_sq + af * e2,
@@ -230,7 +352,7 @@ def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
         x_new, hard = physics(x, F_sat, eff, gyro_speed(sc.dist, t), wind_accel(sc.dist, t))
         tilt = jnp.maximum(jnp.abs(x_new[plant.TH]), jnp.abs(x_new[plant.PH])) > cfg.tilt_crash
         away = en > cfg.flyaway
-        bad = ~jnp.all(jnp.isfinite(x_new))
+        bad = ~jnp.all(jnp.isfinite(x_new), axis=0)
         cause = jnp.where(bad, 4, jnp.where(tilt, 1, jnp.where(hard, 2, jnp.where(away, 3, 0))))
         crash_now = alive & (cause > 0)
         acc = acc._replace(
@@ -245,9 +367,10 @@ def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
 
         sample = None
         if cfg.record_every:
-            U = plant.mixer(nominal, F_cmd)
+            U = jax.vmap(plant.mixer, in_axes=(None, -1), out_axes=-1)(nominal, F_cmd)
             sample = {
-                "t": t, "state": x[: plant.N_RIGID], "ref": ref.pos, "meas": meas,
+                "t": jnp.broadcast_to(t, (B,)), "state": x[: plant.N_RIGID],
+                "ref": jnp.broadcast_to(ref.pos[:, None], (3, B)), "meas": meas,
                 "U": U, "F_cmd": F_sat, "F": eff * x[plant.F_SLICE],
             }
         return Carry(x_next, cstate_next, acc, buf), sample
@@ -261,15 +384,22 @@ def _single_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, sc: Scenario):
             return carry, jax.tree.map(lambda s: s[0], samples)
 
         carry, record = jax.lax.scan(block, carry0, blocks)
+        record = jax.tree.map(lambda r: jnp.moveaxis(r, -1, 0), record)  # (B, n_rec, ...)
     else:
-        carry, _ = jax.lax.scan(lambda c, k: (control_step(c, k)[0], None), carry0, ks)
+        carry, _ = jax.lax.scan(lambda c, k: (control_step(c, k)[0], None), carry0, ks,
+                                unroll=_UNROLL_SCAN)
         record = None
 
-    out = finalize(carry.acc, cfg, sc, shift)
-    out["ctrl"] = ctrl.diagnostics(carry.cstate)
+    out = jax.vmap(lambda acc, s: finalize(acc, cfg, s, shift), in_axes=(-1, 0))(
+        carry.acc, scenarios)
+    out["ctrl"] = jax.vmap(ctrl.diagnostics, in_axes=-1)(carry.cstate)
     if record is not None:
         out["record"] = record
     return out
+
+
+_UNROLL_SUBSTEPS = 4  # physics substeps written out (not scanned) up to this many
+_UNROLL_SCAN = 1  # control periods per iteration of the time loop
 
 
 def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
@@ -314,8 +444,7 @@ def make_rollout(cfg: SimConfig, controller: str):
         axis first; `gains` and `nominal` are shared by the whole batch (and differentiable).
     """
     ctrl = get_controller(controller)
-    single = functools.partial(_single_rollout, cfg, ctrl)
-    return jax.jit(jax.vmap(single, in_axes=(None, None, 0)))
+    return jax.jit(functools.partial(_batched_rollout, cfg, ctrl))
 
 
 def rollout_one(cfg: SimConfig, controller: str, gains, nominal: Params, scenario: Scenario):
