@@ -1,0 +1,225 @@
+"""Active fault-tolerant sliding-mode control (thesis §5.2.2, eq. 5-4..5-21).
+
+Two sliding-mode controllers and a switch on the fault knowledge:
+
+- before a fault is known: the nominal SMC of eq. 4-24 (`qbjax.controllers.smc`), its
+  forces allocated by F = Gamma^-1 U;
+- once it is known: a reconfigured SMC with its own gains whose forces "eliminate the lost
+  force": delivered forces are (I - K) F (eq. 5-9), so demanding
+  F = (I - K)^-1 Gamma^-1 U (eq. 5-13..5-19) restores the virtual inputs U, within the
+  thrust limits (`allocate`).
+
+The knowledge K comes from one of two sources, chosen when the controller is built:
+
+- ``"oracle"`` (registered as ``aftc_oracle``): told the true fault through
+  ``init_state(gains, nominal, scenario)`` (``scenario.fault``), as in the thesis, which
+  switches at the known time with the known magnitude. It switches at the onset of a
+  non-zero fault and compensates the fault's true current loss k_i(t).
+- ``"fdd"`` (registered as ``aftc``): the effectiveness estimator of `qbjax.fdd`, fed only
+  the measured states and the commanded forces. It switches when the estimator flags a
+  rotor and compensates the flagged rotors' current estimated loss.
+
+No Python branching on traced values: both controllers run every period and `jnp.where`
+picks one; they share one error integral (the reconfigured SMC takes over the nominal's
+integral at the switch, a bumpless transfer).
+
+Gains. The nominal controller keeps SMC's defaults, so before a fault AFTC flies exactly
+like SMC. The reconfigured controller takes PFTC's loop shape and layer authority
+(`qbjax.controllers.pftc`, sized for 1.5 times a 25 % single-rotor loss): with the loss
+compensated only the knowledge error (FDD's estimate lags an abrupt fault for ~0.1 s and
+scatters by ~0.01 after it) is left to reject, and keeping PFTC's authority means a wrong
+estimate is rejected at least as well as PFTC rejects an unknown fault. Against PFTC the
+post-fault difference is then the compensation alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from qbjax import fdd
+from qbjax.controllers import pftc, smc
+from qbjax.controllers.base import Controller
+from qbjax.controllers.smc import SMCGains, smc_inputs
+from qbjax.params import Params
+from qbjax.plant import mixer_inv
+from qbjax.scenario import Fault, fault_profile, no_fault
+
+SOURCES = ("fdd", "oracle")
+K_MAX = 0.9  # largest loss the allocation compensates: (1 - k)^-1 stays <= 10
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class AFTCGains:
+    """Gains of both controllers and the estimator's tuning.
+
+    Attributes:
+        nominal: SMC gains used before a fault is known (eq. 4-24, 4-25).
+        reconf: SMC gains of the reconfigured controller (lambda_ai, k_api, k_asi of
+            eq. 5-21), in SMC's form ``ks sat(s / delta)``.
+        fdd: the effectiveness estimator's tuning (`qbjax.fdd.FDDParams`).
+        k_max: largest loss the allocation compensates, in [0, 1).
+    """
+
+    nominal: SMCGains
+    reconf: SMCGains
+    fdd: fdd.FDDParams
+    k_max: jax.Array
+
+
+def default_gains() -> AFTCGains:
+    return AFTCGains(
+        nominal=smc.default_gains(),
+        reconf=pftc.as_smc_gains(pftc.default_gains()),
+        fdd=fdd.default_params(),
+        k_max=jnp.asarray(K_MAX),
+    )
+
+
+class AFTCState(NamedTuple):
+    """Controller state.
+
+    Attributes:
+        int_e: (6,) error integral shared by both SMCs.
+        fdd: the estimator's state (it runs under either knowledge source).
+        oracle: the true fault, known to the oracle source only (a healthy placeholder for
+            the FDD source, which never reads it).
+        switch_time: time the reconfigured controller took over [s]; +inf before.
+    """
+
+    int_e: jnp.ndarray
+    fdd: fdd.FDDState
+    oracle: Fault
+    switch_time: jnp.ndarray
+
+
+def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndarray:
+    """Rotor commands F that deliver U through the losses k, within the thrust limits.
+
+    The delivered forces ``Fd = Gamma^-1 U`` split into an attitude part a (from u2, u3),
+    a collective c (from u1) and a yaw part y sigma (from u4, sigma = [1, 1, -1, -1]). Each
+    rotor can deliver ``0 <= Fd_i <= (1 - k_i) F_max``. When the demand does not fit, it
+    is given up in the order yaw, then collective, then attitude:
+
+    1. the attitude part is scaled by the largest beta in [0, 1] for which some collective
+       fits it (pitch and roll keep the vehicle upright and the position loop working);
+    2. the collective is clipped to the range that fits beta a (e.g. it is scaled down
+       when the compensated demand on the faulty rotor would exceed its limit);
+    3. the yaw part is scaled by the largest gamma in [0, 1] that still fits (a
+       quadrotor survives a slow yaw drift; it does not survive losing altitude or tilt).
+
+    Finally ``F = Fd / (1 - k)`` (eq. 5-19). Without saturation this is exactly
+    ``(I - K)^-1 Gamma^-1 U``.
+
+    Args:
+        nominal: model parameters (m, Jx, Jy, Jz, F_max).
+        U: (4,) virtual inputs (u1, u2, u3, u4).
+        k: (4,) loss to compensate, each in [0, 1].
+        k_max: losses are capped at this value before inverting.
+
+    Returns:
+        (4,) rotor force commands [N], in [0, F_max].
+    """
+    p = nominal
+    eta = 1.0 - jnp.clip(k, 0.0, k_max)
+    hi = eta * p.F_max
+    u1, u2, u3, u4 = U[0], U[1], U[2], U[3]
+    zero = jnp.zeros_like(u2)
+    a = jnp.stack([p.Jx * u2, -p.Jx * u2, p.Jy * u3, -p.Jy * u3]) * 0.5
+    c = p.m * u1 / 4.0
+    sigma = jnp.array([1.0, 1.0, -1.0, -1.0], U.dtype)
+    y = p.Jz * u4 / 4.0
+
+    # 1. Attitude: some c fits beta a iff beta (a_j - a_i) <= hi_j - 0 for all i, j.
+    da = a[None, :] - a[:, None]  # a_j - a_i
+    ratio = jnp.where(da > 0, hi[None, :] / jnp.where(da > 0, da, 1.0), jnp.inf)
+    beta = jnp.clip(jnp.min(ratio), 0.0, 1.0)
+    att = beta * a
+
+    # 2. Collective within [max(-att), min(hi - att)].
+    c_lo = jnp.max(-att)
+    c_hi = jnp.maximum(jnp.min(hi - att), c_lo)
+    base = att + jnp.clip(c, c_lo, c_hi)
+
+    # 3. Yaw: the largest gamma with 0 <= base + gamma y sigma <= hi.
+    ys = y * sigma
+    room = jnp.where(ys > 0, hi - base, base)
+    gam = jnp.where(jnp.abs(ys) > 0, room / jnp.where(jnp.abs(ys) > 0, jnp.abs(ys), 1.0),
+                    jnp.inf)
+    gamma = jnp.clip(jnp.min(gam), 0.0, 1.0)
+    Fd = base + gamma * ys + zero
+    return jnp.clip(Fd / eta, 0.0, p.F_max)
+
+
+def _init_state(gains: AFTCGains, nominal: Params, scenario, source: str) -> AFTCState:
+    dtype = jnp.result_type(nominal.m, jnp.float32)
+    if source == "oracle":
+        if scenario is None:
+            raise ValueError("aftc_oracle: init_state needs the scenario (its fault)")
+        oracle = jax.tree.map(lambda v: jnp.asarray(v), scenario.fault)
+    else:
+        oracle = no_fault(dtype)
+    return AFTCState(
+        int_e=jnp.zeros(6, dtype),
+        fdd=fdd.init(gains.fdd, nominal, dtype),
+        oracle=oracle,
+        switch_time=jnp.asarray(jnp.inf, dtype),
+    )
+
+
+def knowledge(state: AFTCState, fdd_state: fdd.FDDState, t, source: str):
+    """(known, k): whether a fault is known at time t and the loss to compensate (4,)."""
+    if source == "oracle":
+        f = state.oracle
+        known = (t >= f.onset) & jnp.any(f.k > 0)
+        return known, f.k * fault_profile(f, jnp.asarray(t, f.k.dtype))
+    return jnp.any(fdd_state.flags), fdd.known_loss(fdd_state)
+
+
+def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, dt,
+             smooth=False, *, source: str):
+    fdd_state = fdd.update(gains.fdd, nominal, state.fdd, meas, t, dt)
+    known, k = knowledge(state, fdd_state, t, source)
+
+    U_n, int_n = smc_inputs(gains.nominal, nominal, meas, ref, state.int_e, dt, smooth)
+    U_r, int_r = smc_inputs(gains.reconf, nominal, meas, ref, state.int_e, dt, smooth)
+    F_n = mixer_inv(nominal, U_n)
+    F_r = allocate(nominal, U_r, k.astype(U_r.dtype), gains.k_max)
+
+    F = jnp.where(known, F_r, F_n)
+    int_e = jnp.where(known, int_r, int_n)
+    switch_time = jnp.where(known & ~jnp.isfinite(state.switch_time),
+                            jnp.asarray(t, state.switch_time.dtype), state.switch_time)
+    fdd_state = fdd.record_command(nominal, fdd_state, F)
+    return F, state._replace(int_e=int_e, fdd=fdd_state, switch_time=switch_time)
+
+
+def diagnostics(state: AFTCState) -> dict[str, jnp.ndarray]:
+    """FDD record (`qbjax.fdd.diagnostics`) and the time the reconfigured SMC took over."""
+    out = fdd.diagnostics(state.fdd)
+    out["switch_time"] = state.switch_time
+    return out
+
+
+def make_controller(source: str = "fdd") -> Controller:
+    """AFTC with the given knowledge source, ``"fdd"`` or ``"oracle"``."""
+    if source not in SOURCES:
+        raise ValueError(f"source: must be one of {SOURCES}, got {source!r}")
+    name = "aftc" if source == "fdd" else "aftc_oracle"
+
+    def init_state(gains, nominal, scenario=None):
+        return _init_state(gains, nominal, scenario, source)
+
+    def control(gains, nominal, meas, ref, state, t, dt, smooth=False):
+        return _control(gains, nominal, meas, ref, state, t, dt, smooth, source=source)
+
+    return Controller(name=name, gains_type=AFTCGains, default_gains=default_gains,
+                      init_state=init_state, control=control, diagnostics=diagnostics)
+
+
+CONTROLLER = make_controller("fdd")
+ORACLE = make_controller("oracle")
