@@ -524,9 +524,12 @@ def save_checkpoint(path: str | os.PathLike, state: TuneState,
     """Write `state` (and `meta`) atomically: a killed run leaves the previous checkpoint."""
     path = os.fspath(path)
     tmp = f"{path}.tmp{os.getpid()}"
-    payload = {"state": state._asdict(), "meta": dict(meta or {})}
+    # Only the array leaves go through device_get (it would sort the history rows' keys).
+    st = state._replace(z=jax.device_get(state.z), opt_state=jax.device_get(state.opt_state),
+                        best_z=jax.device_get(state.best_z))
+    payload = {"state": st._asdict(), "meta": dict(meta or {})}
     with open(tmp, "wb") as f:
-        pickle.dump(jax.device_get(payload), f)
+        pickle.dump(payload, f)
     os.replace(tmp, path)
 
 

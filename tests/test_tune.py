@@ -304,3 +304,75 @@ def test_baseline_stays_within_budget(small_problem):
     assert np.isfinite(hist[-1]["best_val"])
     g = small_problem.space.gains(z)
     assert np.all(np.asarray(g.lam) > 0)
+
+
+# --- Configs and the CLI -----------------------------------------------------------------
+
+
+def _tiny_config(tmp_path, **tune_over):
+    import yaml
+
+    cfg = {
+        "study": {"name": "tiny", "seed": 3, "rollouts": 2, "sim": {"duration": 2.0},
+                  "uncertainty": {"m": {"dist": "uniform", "pct": 10}},
+                  "noise": {"preset": "default"}},
+        "tune": {"controller": "smc", "duration": 2.0, "steps": 2, "batch": 2,
+                 "smooth": [[0.0, 1.0]], "validation": {"rollouts": 2, "every": 1},
+                 "test": {"rollouts": 2}, "checkpoint_every": 1,
+                 "baseline": {"batch": 1, "popsize": 2, "every": 1},
+                 "output": str(tmp_path / "out"), "gains": str(tmp_path / "gains" / "smc.yaml")},
+    }
+    for k, v in tune_over.items():
+        cfg["tune"][k] = v
+    path = tmp_path / "tune_tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"stepz": 3}, "tune.stepz: unknown key"),
+    ({"seed": 3}, "seeds must differ"),
+    ({"objective": {"aggregate": "max"}}, "tune.objective"),
+    ({"bounds": {"fields": {"lam": {"lo": 100.0}}}}, "lo < default < hi"),
+    ({"duration": 1.0001}, "whole number of control periods"),
+    ({"controller": "pid"}, "tune.controller"),
+    ({"smooth": [[0.5, 1.0]]}, "smooth"),
+])
+def test_bad_tune_configs_are_rejected(tmp_path, change, match):
+    from qbjax.tune_io import load_tune_config
+
+    with pytest.raises(ConfigError, match=match):
+        load_tune_config(_tiny_config(tmp_path, **change))
+
+
+def test_cli_tune_end_to_end(tmp_path, capsys):
+    import pandas as pd
+
+    from qbjax.cli.main import main
+    from qbjax.config import load_gains
+
+    cfg = _tiny_config(tmp_path)
+    assert main(["tune", str(cfg), "--quiet", "--baseline", "--test"]) == 0
+    out = tmp_path / "out"
+    for f in ("history.csv", "history.parquet", "gains.yaml", "resolved.yaml",
+              "checkpoint.pkl", "baseline_history.csv", "heldout.parquet",
+              "heldout_summary.csv"):
+        assert (out / f).is_file(), f
+    hist = pd.read_parquet(out / "history.parquet")
+    assert list(hist["step"]) == [-1, 0, 1] and hist["val_loss"].notna().all()
+    g = load_gains("smc", tmp_path / "gains" / "smc.yaml")
+    space = tune.make_space("smc")
+    for name in ("lam", "kp", "ks", "delta"):
+        v = np.asarray(getattr(g, name))
+        assert np.all(v >= np.float32(getattr(space.lo, name)))
+        assert np.all(v <= np.float32(getattr(space.hi, name)))
+    summary = pd.read_csv(out / "heldout_summary.csv")
+    assert list(summary["b"]) == ["tuned", "baseline"] and (summary["n"] == 2).all()
+    # A second run into the same folder must be asked for; --resume of a finished run
+    # keeps its history.
+    assert main(["tune", str(cfg), "--quiet"]) == 2
+    assert "--resume continues it" in capsys.readouterr().err
+    assert main(["tune", str(cfg), "--quiet", "--resume", "--no-install"]) == 0
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "history.parquet"), hist)
+    # A resume under a changed config is refused.
+    assert main(["tune", str(_tiny_config(tmp_path, lr=0.5)), "--quiet", "--resume"]) == 2
