@@ -29,13 +29,13 @@ acceleration and raises the roll and yaw accelerations; no other single-rotor lo
 that signature.
 
 Detection: rotor i is flagged when its estimated loss relative to the most effective rotor,
-1 - eta_i / max_j eta_j, stays above `threshold` for `persist` consecutive control periods
-(relative, because a mass or thrust-constant error of the model scales all four estimates
-alike and is no rotor fault: the vertical loop's integral absorbs it); the first flag is the
-detection, the rotor with the largest estimated loss among those flagged then is the
-isolated one. The estimator is
-frozen while the vehicle is on or near the ground (`z_gate`), where the ground reaction
-makes the free-flight model wrong.
+1 - eta_i / max_j eta_j, stays above `threshold` for `persist` consecutive control periods,
+and cleared when it falls under half the threshold (relative, because a mass or
+thrust-constant error of the model scales all four estimates alike and is no rotor fault:
+the vertical loop's integral absorbs it). The first flag is the detection (latched), the
+rotor with the largest estimated loss among those flagged then is the isolated one. The
+estimator is frozen while the vehicle is on or near the ground (`z_gate`), where the
+ground reaction makes the free-flight model wrong.
 
 All functions are pure and jit/vmap-safe; the state is a NamedTuple that travels in the
 controller state.
@@ -111,8 +111,8 @@ class FDDState(NamedTuple):
         meas_prev: (12,) the last measurement (for the model's known part and tilt).
         started: whether a measurement has been seen yet.
         count: (4,) consecutive periods each rotor's loss has exceeded the threshold.
-        flags: (4,) rotors flagged faulty (latched).
-        det_time: time of the first flag [s]; +inf until then.
+        flags: (4,) rotors currently flagged faulty.
+        det_time: time of the first flag [s]; +inf until then (latched).
         det_rotor: isolated rotor, 1-based; 0 until a detection.
         k_at_det: estimated loss of the isolated rotor at detection.
         t: time of the last update [s].
@@ -235,8 +235,11 @@ def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, 
     k_hat = relative_loss(xhat[N_V:])
     over = live & (k_hat > prm.threshold)
     count = jnp.where(over, st.count + 1, 0)
-    flags = st.flags | (count >= prm.persist)
-    first = jnp.any(flags) & ~jnp.any(st.flags)
+    # A flag clears again once the estimate falls under half the threshold (hysteresis): an
+    # intermittent fault that has gone, or a healthy rotor that the transient of another
+    # rotor's abrupt loss dragged over the threshold.
+    flags = (st.flags & ~(live & (k_hat < 0.5 * prm.threshold))) | (count >= prm.persist)
+    first = jnp.any(flags) & ~jnp.isfinite(st.det_time)
     worst = jnp.argmax(jnp.where(flags, k_hat, -jnp.inf))
     return st._replace(
         xhat=xhat, P=P, F_lag=F_lag, meas_prev=meas, started=jnp.asarray(True),
@@ -261,6 +264,11 @@ def relative_loss(eta: jnp.ndarray) -> jnp.ndarray:
 def loss_estimate(st: FDDState) -> jnp.ndarray:
     """(4,) current estimated loss of effectiveness, relative to the healthiest rotor."""
     return relative_loss(st.xhat[N_V:])
+
+
+def detected(st: FDDState) -> jnp.ndarray:
+    """Whether a fault has been detected (latched at the first flag)."""
+    return jnp.isfinite(st.det_time)
 
 
 def known_loss(st: FDDState) -> jnp.ndarray:

@@ -16,8 +16,10 @@ The knowledge K comes from one of two sources, chosen when the controller is bui
   switches at the known time with the known magnitude. It switches at the onset of a
   non-zero fault and compensates the fault's true current loss k_i(t).
 - ``"fdd"`` (registered as ``aftc``): the effectiveness estimator of `qbjax.fdd`, fed only
-  the measured states and the commanded forces. It switches when the estimator flags a
-  rotor and compensates the flagged rotors' current estimated loss.
+  the measured states and the commanded forces. It switches at the first detection and
+  from then on compensates the current estimated loss of the rotors flagged at that moment
+  (the flags follow the estimate; see `qbjax.fdd`), so an intermittent fault is compensated
+  while it is present and the reconfigured SMC alone rejects what is left.
 
 No Python branching on traced values: both controllers run every period and `jnp.where`
 picks one; they share one error integral (the reconfigured SMC takes over the nominal's
@@ -177,7 +179,7 @@ def knowledge(state: AFTCState, fdd_state: fdd.FDDState, t, source: str):
         f = state.oracle
         known = (t >= f.onset) & jnp.any(f.k > 0)
         return known, f.k * fault_profile(f, jnp.asarray(t, f.k.dtype))
-    return jnp.any(fdd_state.flags), fdd.known_loss(fdd_state)
+    return fdd.detected(fdd_state), fdd.known_loss(fdd_state)
 
 
 def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, dt,
