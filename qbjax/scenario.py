@@ -53,23 +53,74 @@ def no_fault(dtype=jnp.float32) -> Fault:
     )
 
 
-def rotor_fault(rotor: int, k: float, onset: float, shape: str = "abrupt", ramp: float = 1.0,
-                period: float = 1.0, duty: float = 0.5, dtype=jnp.float32) -> Fault:
-    """A loss `k` of one rotor (1-based, as in the thesis: rotor 4 is index 3)."""
-    if not 1 <= rotor <= 4:
-        raise ValueError(f"rotor must be 1..4, got {rotor}")
+def _check_fault_args(shape: str, ramp: float, period: float, duty: float) -> int:
+    if shape not in FAULT_SHAPES:
+        raise ValueError(f"shape must be one of {sorted(FAULT_SHAPES)}, got {shape!r}")
+    if not ramp > 0.0:
+        raise ValueError(f"ramp must be > 0 s, got {ramp}")
+    if not period > 0.0:
+        raise ValueError(f"period must be > 0 s, got {period}")
+    if not 0.0 <= duty <= 1.0:
+        raise ValueError(f"duty must be in [0, 1], got {duty}")
+    return FAULT_SHAPES[shape]
+
+
+def make_fault(k, onset: float, shape: str = "abrupt", ramp: float = 1.0, period: float = 1.0,
+          duty: float = 0.5, dtype=jnp.float32) -> Fault:
+    """A loss of effectiveness of any rotors, all with the same onset and shape.
+
+    Args:
+        k: (4,) loss of rotors 1..4 once fully developed, each in [0, 1].
+        onset: time the fault begins [s].
+        shape: "abrupt" (a step at onset), "incipient" (a linear ramp from 0 at onset to k
+            at onset + ramp) or "intermittent" (k during the first `duty` fraction of every
+            `period` after onset, 0 in the rest).
+        ramp: ramp duration of an incipient fault [s], > 0.
+        period: period of an intermittent fault [s], > 0.
+        duty: fraction of each period an intermittent fault is present, in [0, 1].
+        dtype: float dtype of the leaves.
+
+    Example:
+        >>> f = make_fault([0.0, 0.0, 0.1, 0.15], onset=20.0)     # rotors 3 and 4 at 20 s
+    """
+    code = _check_fault_args(shape, ramp, period, duty)
+    k = jnp.asarray(k, dtype)
+    if k.shape != (4,):
+        raise ValueError(f"k must have shape (4,), got {k.shape}")
+    if not isinstance(k, jax.core.Tracer) and not bool(jnp.all((k >= 0.0) & (k <= 1.0))):
+        raise ValueError(f"every loss must be in [0, 1], got {k.tolist()}")
     return Fault(
-        k=jnp.zeros(4, dtype).at[rotor - 1].set(k),
+        k=k,
         onset=jnp.asarray(onset, dtype),
-        shape=jnp.asarray(FAULT_SHAPES[shape], jnp.int32),
+        shape=jnp.asarray(code, jnp.int32),
         ramp=jnp.asarray(ramp, dtype),
         period=jnp.asarray(period, dtype),
         duty=jnp.asarray(duty, dtype),
     )
 
 
-def fault_profile(fault: Fault, t: jnp.ndarray) -> jnp.ndarray:
-    """How much of the fault is present at time t, in [0, 1] (scalar)."""
+def rotor_fault(rotor: int, k: float, onset: float, shape: str = "abrupt", ramp: float = 1.0,
+                period: float = 1.0, duty: float = 0.5, dtype=jnp.float32) -> Fault:
+    """A loss `k` of one rotor (1-based, as in the thesis: rotor 4 is index 3).
+
+    The other arguments are those of `make_fault`.
+    """
+    if not 1 <= rotor <= 4:
+        raise ValueError(f"rotor must be 1..4, got {rotor}")
+    ks = [0.0] * 4
+    ks[rotor - 1] = k
+    return make_fault(ks, onset, shape, ramp, period, duty, dtype)
+
+
+def fault_profile(fault: Fault, t) -> jnp.ndarray:
+    """How much of the fault is present at time t, in [0, 1].
+
+    Scalar for one fault; with batched leaves (e.g. onset (B,)) the batch shape. Abrupt: 1
+    from the onset on. Incipient: ``clip((t - onset) / ramp, 0, 1)``. Intermittent: 1 while
+    ``((t - onset) mod period) < duty * period``, else 0. Before the onset: 0.
+    """
+    t = jnp.asarray(t)
+    dtype = jnp.result_type(t.dtype, fault.k.dtype)
     since = t - fault.onset
     on = since >= 0.0
     ramp = jnp.clip(since / jnp.maximum(fault.ramp, 1e-9), 0.0, 1.0)
@@ -79,11 +130,11 @@ def fault_profile(fault: Fault, t: jnp.ndarray) -> jnp.ndarray:
     level = jnp.where(
         fault.shape == INCIPIENT, ramp, jnp.where(fault.shape == INTERMITTENT, inter, 1.0)
     )
-    return jnp.where(on, level, 0.0).astype(t.dtype)
+    return jnp.where(on, level, 0.0).astype(dtype)
 
 
-def effectiveness(fault: Fault, t: jnp.ndarray) -> jnp.ndarray:
-    """(4,) effectiveness 1 - k_i(t) of each rotor at time t."""
+def effectiveness(fault: Fault, t) -> jnp.ndarray:
+    """(4,) effectiveness 1 - k_i * profile(t) of each rotor at time t (1 healthy, 0 lost)."""
     return 1.0 - fault.k * fault_profile(fault, t)
 
 
