@@ -1163,8 +1163,12 @@ def study_to_dict(study: Study, *, gains_paths: Mapping[str, str] | None = None)
 
 
 SCENARIO_KEYS = ("seed", "rollouts", "sim", "params", "uncertainty", "noise", "disturbance",
-                 "initial", "fault", "record")
-"""Resolved keys the flown rollouts depend on (with the controllers and their gains)."""
+                 "initial", "fault")
+"""Resolved keys the flown rollouts depend on (with the controllers and their gains).
+
+Success criteria, groups and statistics only change the summary, and the recorded
+trajectories are parts of their own (named by what they record): a rerun with those
+changed reuses every flown chunk."""
 
 
 def _digest(data) -> str:

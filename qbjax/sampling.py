@@ -28,6 +28,7 @@ from qbjax.config import (
     CHANNELS,
     DISTURBANCE_FIELDS,
     FAULT_SHAPE_NAMES,
+    SCENARIO_KEYS,
     Dist,
     Study,
     study_to_dict,
@@ -231,8 +232,7 @@ def make_sampler(study: Study):
     Compiled samplers are cached by the study's resolved config.
     """
     r = study_to_dict(study)
-    key = json.dumps({k: v for k, v in r.items() if k not in ("execution", "output")},
-                     sort_keys=True, default=str)
+    key = json.dumps({k: r[k] for k in SCENARIO_KEYS}, sort_keys=True, default=str)
     if key not in _SAMPLERS:
         if len(_SAMPLERS) >= 8:
             _SAMPLERS.clear()

@@ -8,8 +8,9 @@
 Execution. Rollout indices 0..n-1 are cut into chunks of `execution.chunk` rows. For each
 chunk the scenarios are sampled once (`qbjax.sampling`: they depend only on the seed and the
 rollout index) and flown by each controller under one compiled jit + vmap call, sharded
-over all local devices along the batch axis (`jax.sharding`; a chunk is padded to a multiple
-of the device count and the padding dropped). Memory is bounded by the chunk, however many
+over all local devices along the batch axis (a `jax.sharding` mesh; each device flies its
+slice with the single-device program, see `_Runner`; a chunk is padded to a multiple of the
+device count and the padding dropped). Memory is bounded by the chunk, however many
 rollouts the study asks for. Each (chunk, controller) is written atomically as its own part;
 a rerun with the same study skips the parts that exist, so an interrupted sweep resumes with
 no lost or duplicated rows, and the result is the same whatever the chunk size, the device
@@ -42,7 +43,7 @@ Results folder layout (``<output>/``)::
     traces.parquet           decimated trajectories of the first `record.rollouts` scenarios
     parts/state.json         scenario hash and chunk size the parts belong to
     parts/<label>/c000000.parquet   one chunk of one controller (rollouts rows)
-    parts/<label>/traces.parquet    that controller's recorded trajectories
+    parts/<label>/traces-<n>-<every>.parquet   that controller's recorded trajectories
     parts/run-<process>.json        timing of each run of each process
 
 Rollouts columns: ``controller`` (label), ``rollout`` (scenario index; equal indices are the
@@ -57,8 +58,9 @@ touchdown, flyaway, nonfinite), ``has_fault``, ``pf_rmse``, ``pf_z_rmse``, ``pf_
 ``recovery_time``; ``ctrl_<name>`` for every controller diagnostic (vectors get _1.. or
 _x/_y/_z suffixes); and ``success`` (the study's success criteria).
 
-Traces columns (float32): controller, rollout, t, the 12 states (x .. psid), x_ref, y_ref,
-z_ref, err (|position error|), u1..u4 (nominal mixer of the commands), F1..F4 (delivered).
+Traces columns (float32): controller, rollout, t, crashed (t at or after the crash: the
+vehicle is frozen there), the 12 states (x .. psid), x_ref, y_ref, z_ref, err (|position
+error|), u1..u4 (nominal mixer of the commands), F1..F4 (delivered forces).
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ import pandas as pd
 from qbjax import io
 from qbjax.config import (
     CHANNELS,
+    SCENARIO_KEYS,
     Study,
     load_gains,
     load_study,
@@ -263,14 +266,21 @@ def metric_table(out: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
     return cols
 
 
-def trace_table(label: str, record: Mapping[str, Any], indices: np.ndarray) -> pd.DataFrame:
-    """Long table of recorded trajectories (one row per rollout and sample)."""
+def trace_table(label: str, record: Mapping[str, Any], indices: np.ndarray,
+                crash_time: np.ndarray) -> pd.DataFrame:
+    """Long table of recorded trajectories (one row per rollout and sample).
+
+    After a crash the vehicle is frozen where it crashed while the reference moves on;
+    ``crashed`` marks those samples (t >= the rollout's crash time).
+    """
     t = np.asarray(record["t"])[: len(indices)]
     r, s = t.shape
+    ct = np.repeat(np.asarray(crash_time, np.float64)[:r], s)
     cols: dict[str, Any] = {
         "controller": np.full(r * s, label, dtype=object),
         "rollout": np.repeat(np.asarray(indices, np.int64), s),
         "t": t.reshape(-1).astype(np.float32),
+        "crashed": t.reshape(-1) >= ct,
     }
     state = np.asarray(record["state"])[:r].reshape(r * s, -1)
     for j, c in enumerate(CHANNELS):
@@ -316,7 +326,16 @@ def _cached_compile(key, lower):
 
 
 class _Runner:
-    """One controller's compiled rollout over a device mesh (compiled on first use)."""
+    """One controller's rollout over the local devices: each device flies its slice.
+
+    The chunk is laid out over the device mesh along its batch axis (`NamedSharding`), and
+    every device runs the *single-device* program on its shard, all dispatched before any
+    is awaited, so the devices fly in parallel. A program partitioned over several devices
+    (GSPMD or `shard_map`) is optimised differently by XLA (e.g. a division turned into a
+    multiplication by a reciprocal in one place and not the other), which moves the last
+    bits of some metrics; the single-device program keeps every number independent of the
+    device count. Compiled once per device, concurrently.
+    """
 
     def __init__(self, cfg: SimConfig, name: str, gains, nominal, mesh):
         from jax.sharding import NamedSharding
@@ -324,24 +343,48 @@ class _Runner:
 
         self.cfg, self.name, self.mesh = cfg, name, mesh
         self.fn = make_rollout(cfg, name)
-        rep = NamedSharding(mesh, P())
+        self.devices = list(mesh.devices.flat)
         self.batch = NamedSharding(mesh, P("batch"))
-        self.gains = jax.device_put(gains, rep)
-        self.nominal = jax.device_put(nominal, rep)
+        self.gains = [jax.device_put(gains, d) for d in self.devices]
+        self.nominal = [jax.device_put(nominal, d) for d in self.devices]
         self.compiled = None
         self.compile_s = 0.0
 
-    def __call__(self, scenarios):
+    def _shards(self, scenarios) -> list:
+        """Each device's slice of the batch, as arrays on that device."""
         sc = jax.device_put(scenarios, self.batch)
+        order = {d: i for i, d in enumerate(self.devices)}
+        per: list[list] = [[] for _ in self.devices]
+        leaves, tree = jax.tree.flatten(sc)
+        for leaf in leaves:
+            shards = sorted(leaf.addressable_shards, key=lambda s: order[s.device])
+            for i, sh in enumerate(shards):
+                per[i].append(sh.data)
+        return [jax.tree.unflatten(tree, p) for p in per]
+
+    def __call__(self, scenarios) -> dict:
+        """Fly a batch (its size a multiple of the device count); host arrays back."""
+        shards = self._shards(scenarios)
         if self.compiled is None:
+            from concurrent.futures import ThreadPoolExecutor
+
             t0 = time.perf_counter()
-            b = jax.tree.leaves(sc)[0].shape[0]
-            key = ("rollout", self.cfg, self.name, b, tuple(d.id for d in self.mesh.devices.flat),
-                   jax.tree.structure(self.gains), str(jax.tree.map(lambda x: x.dtype, sc)))
-            self.compiled = _cached_compile(
-                key, lambda: self.fn.lower(self.gains, self.nominal, sc))
+            b = jax.tree.leaves(shards[0])[0].shape[0]
+
+            def compile_on(i):
+                key = ("rollout", self.cfg, self.name, b, self.devices[i].id,
+                       jax.tree.structure(self.gains[i]),
+                       str(jax.tree.map(lambda x: x.dtype, shards[i])))
+                return _cached_compile(
+                    key, lambda: self.fn.lower(self.gains[i], self.nominal[i], shards[i]))
+
+            with ThreadPoolExecutor(len(self.devices)) as pool:
+                self.compiled = list(pool.map(compile_on, range(len(self.devices))))
             self.compile_s = time.perf_counter() - t0
-        return self.compiled(self.gains, self.nominal, sc)
+        outs = [c(g, n, s) for c, g, n, s in zip(self.compiled, self.gains, self.nominal,
+                                                 shards, strict=True)]
+        host = [jax.device_get(o) for o in outs]
+        return jax.tree.map(lambda *xs: np.concatenate(xs), *host)
 
 
 # --- The sweep -------------------------------------------------------------------------
@@ -484,7 +527,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
              if not (parts / lab / f"c{c:06d}.parquet").is_file()]
     rec_n = study.record.rollouts
     traces_todo = [lab for lab in labels if rec_n and pi == 0
-                   and not (parts / lab / "traces.parquet").is_file()]
+                   and not (parts / lab / _traces_name(study)).is_file()]
     skipped = sum(1 for c in range(n_chunks) if c % pc == pi) * len(labels) - len(units)
 
     from jax.sharding import Mesh
@@ -509,7 +552,9 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     sampler = None
     if units:
         t0 = time.perf_counter()
-        key = ("sampler", json.dumps(study_to_dict(study), sort_keys=True, default=str), batch)
+        r = study_to_dict(study)
+        key = ("sampler", json.dumps({k: r[k] for k in SCENARIO_KEYS}, sort_keys=True,
+                                     default=str), batch)
         sampler = _cached_compile(
             key, lambda: make_sampler(study).lower(np.zeros(batch, np.int32)))
         run_rec["compile_s"] += time.perf_counter() - t0
@@ -529,7 +574,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
                 runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh)
             runner = runners[lab]
             c0 = runner.compile_s
-            out = jax.device_get(runner(scen))
+            out = runner(scen)
             df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
                                "rollout": ridx.astype(np.int64), **factors,
                                **metric_table(out, rows)})
@@ -555,9 +600,10 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
             for lab in traces_todo:
                 t0 = time.perf_counter()
                 rr = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh)
-                out = jax.device_get(rr(scen))
-                io.write_parquet(trace_table(lab, out["record"], ridx[:rec_n]),
-                                 parts / lab / "traces.parquet")
+                out = rr(scen)
+                io.write_parquet(trace_table(lab, out["record"], ridx[:rec_n],
+                                             out["crash_time"]),
+                                 parts / lab / _traces_name(study))
                 run_rec["traces_s"] += time.perf_counter() - t0
                 bar.update(1)
     finally:
@@ -575,7 +621,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
             result = _merge(study, folder, labels, chunk_rows, n_chunks, hashes, gains_src)
         multihost_utils.sync_global_devices("qbjax-sweep-merged")
         return result if pi == 0 else SweepResult.load(folder)
-    if not _complete(parts, labels, n_chunks, rec_n):
+    if not _complete(parts, labels, n_chunks, _traces_name(study) if rec_n else None):
         return None
     return _merge(study, folder, labels, chunk_rows, n_chunks, hashes, gains_src)
 
@@ -586,9 +632,14 @@ def _append_run(path: Path, rec: dict) -> None:
     io.write_json(runs, path)
 
 
-def _complete(parts: Path, labels, n_chunks: int, rec_n: int) -> bool:
+def _traces_name(study: Study) -> str:
+    """The traces part of a record setting (another setting records anew)."""
+    return f"traces-{study.record.rollouts}-{study.record.every:g}.parquet"
+
+
+def _complete(parts: Path, labels, n_chunks: int, traces: str | None) -> bool:
     for lab in labels:
-        if rec_n and not (parts / lab / "traces.parquet").is_file():
+        if traces and not (parts / lab / traces).is_file():
             return False
         for c in range(n_chunks):
             if not (parts / lab / f"c{c:06d}.parquet").is_file():
@@ -618,8 +669,8 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
     paired = paired_table(df, labels, groups=study.groups, confidence=st.confidence,
                           n_resamples=st.bootstrap, seed=study.seed)
     if study.record.rollouts:
-        traces = pd.concat([io.read_parquet(parts / lab / "traces.parquet") for lab in labels],
-                           ignore_index=True)
+        traces = pd.concat([io.read_parquet(parts / lab / _traces_name(study))
+                            for lab in labels], ignore_index=True)
         io.write_parquet(traces, folder / "traces.parquet")
     else:
         (folder / "traces.parquet").unlink(missing_ok=True)

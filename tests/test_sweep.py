@@ -1,0 +1,219 @@
+"""Sweeps: reproducible, chunk- and device-independent, resumable, and the CLI end to end.
+
+The studies are tiny (20 rollouts of 20 s flights, Euler at 200 Hz: the sweep machinery does
+not depend on the integrator, and Euler halves compilation); the physics is tested in
+test_rollout.py.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+import qbjax
+from qbjax.cli.main import main
+from qbjax.errors import ConfigError
+from qbjax.sweep import SweepResult, sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+SIM = {"duration": 20.0, "integrator": "euler", "physics_rate": 200.0, "control_rate": 200.0}
+STUDY = {
+    "name": "tiny",
+    "seed": 5,
+    "rollouts": 20,
+    "controllers": ["smc"],
+    "sim": SIM,
+    "uncertainty": {"m": {"dist": "uniform", "pct": 10}, "Jx": {"dist": "normal", "pct": 5}},
+    "noise": {"preset": "default", "delay": {"dist": "choice", "values": [0.0, 0.01]}},
+    "disturbance": {"gyro_mean": {"dist": "uniform", "low": -50, "high": 50}},
+    "fault": {"rotor": "random", "magnitude": {"dist": "uniform", "low": 0.0, "high": 0.6},
+              "onset": {"dist": "uniform", "low": 0.5, "high": 1.5}},
+    "success": {"max_err": 0.3},
+    "groups": [{"by": "fault_k", "bins": [0.0, 0.3, 0.6]}],
+    "stats": {"bootstrap": 200},
+    "execution": {"chunk": 7},
+}
+
+
+def frames_equal(a: SweepResult, b: SweepResult):
+    pd.testing.assert_frame_equal(a.rollouts, b.rollouts)
+    pd.testing.assert_frame_equal(a.summary, b.summary)
+    pd.testing.assert_frame_equal(a.paired, b.paired)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The tiny study, uninterrupted, chunks of 7 (20 rows: 7 + 7 + 6)."""
+    out = tmp_path_factory.mktemp("ref") / "tiny"
+    return sweep(STUDY, out=out)
+
+
+def test_result_tables_and_layout(reference):
+    r = reference
+    df = r.rollouts
+    assert len(df) == 20 and list(df["rollout"]) == list(range(20))
+    assert (df["controller"] == "smc").all()
+    for col in ("p_m", "noise_sigma_z", "noise_delay", "dist_gyro_mean", "fault_rotor",
+                "fault_k", "fault_onset", "rmse", "rmse_x", "max_err", "crashed",
+                "crash_cause", "pf_rmse", "recovery_time", "win_mean_5_15_z",
+                "win_var_overall_x", "effort", "sat_time", "success"):
+        assert col in df.columns, col
+    ok = ~df["crashed"] & ~(df["max_err"] > 0.3)
+    np.testing.assert_array_equal(df["success"].to_numpy(), ok.to_numpy())
+    assert set(df["noise_delay"]) <= {0.0, 0.01}
+    s = r.summary
+    assert set(s["group"]) == {"all", "fault_k"}
+    assert s.loc[s.group == "all", "n"].item() == 20
+    assert s.loc[s.group == "fault_k", "n"].sum() == 20
+    names = {p.name for p in r.folder.iterdir()}
+    assert {"rollouts.parquet", "summary.parquet", "summary.csv", "paired.parquet",
+            "paired.csv", "manifest.json", "config.resolved.yaml", "parts", "gains"} <= names
+    parts = sorted(p.name for p in (r.folder / "parts" / "smc").iterdir())
+    assert parts == ["c000000.parquet", "c000001.parquet", "c000002.parquet"]
+    csv = pd.read_csv(r.folder / "summary.csv")
+    assert csv["success_rate"].to_numpy() == pytest.approx(s["success_rate"].to_numpy())
+    m = r.manifest
+    for key in ("config_hash", "scenario_hash", "seed", "versions", "commit", "devices",
+                "throughput", "runs", "host"):
+        assert key in m, key
+    assert m["seed"] == 5 and m["throughput"]["rollouts_per_s"] > 0
+    assert m["runs"][0]["rollouts_flown"] == 20
+    # The resolved config repeats the study, with the gains it flew.
+    cfg = yaml.safe_load((r.folder / "config.resolved.yaml").read_text())
+    assert cfg["controllers"] == [{"name": "smc", "label": "smc", "gains": "gains/smc.yaml"}]
+    assert (r.folder / "gains" / "smc.yaml").is_file()
+
+
+def test_same_seed_same_tables_whatever_the_chunk(reference, tmp_path):
+    again = qbjax.sweep(STUDY, out=tmp_path / "again")  # the package-level API
+    frames_equal(again, reference)
+    big = sweep(STUDY, out=tmp_path / "big", chunk=64)
+    assert big.manifest["execution"]["chunk"] == 20
+    frames_equal(big, reference)
+    frames_equal(SweepResult.load(reference.folder), reference)
+
+
+def test_rerun_of_a_finished_sweep_flies_nothing(reference):
+    again = sweep(STUDY, out=reference.folder)
+    frames_equal(again, reference)
+    assert again.manifest["runs"] == reference.manifest["runs"]  # no new run recorded
+
+
+def test_interrupted_sweep_resumes_to_the_same_result(reference, tmp_path):
+    out = tmp_path / "cut"
+    with pytest.raises(KeyboardInterrupt):
+        sweep(STUDY, out=out, stop_after=2)
+    assert len(list((out / "parts" / "smc").glob("c*.parquet"))) == 2
+    assert not (out / "rollouts.parquet").exists()
+    # The resumed run may ask for another chunk size: the parts keep theirs.
+    done = sweep(STUDY, out=out, chunk=3)
+    frames_equal(done, reference)
+    runs = done.manifest["runs"]
+    assert [r["units_run"] for r in runs] == [2, 1] and runs[1]["units_skipped"] == 2
+
+
+def test_shards_split_the_chunks_and_merge(reference, tmp_path):
+    out = tmp_path / "sharded"
+    assert sweep(STUDY, out=out, shard=(1, 2)) is None  # chunk 1 only; 0 and 2 remain
+    assert sorted(p.name for p in (out / "parts" / "smc").iterdir()) == ["c000001.parquet"]
+    frames_equal(sweep(STUDY, out=out, shard=(0, 2)), reference)
+
+
+def test_a_different_study_is_refused_and_nothing_written(reference):
+    before = {p: p.stat().st_mtime_ns for p in reference.folder.rglob("*")}
+    with pytest.raises(ConfigError, match="holds the parts of a different study"):
+        sweep({**STUDY, "seed": 6}, out=reference.folder)
+    assert {p: p.stat().st_mtime_ns for p in reference.folder.rglob("*")} == before
+
+
+def test_two_forced_cpu_devices_give_identical_rows(reference, tmp_path):
+    out = tmp_path / "two"
+    code = (
+        "import json, sys, jax\n"
+        "from qbjax.sweep import sweep\n"
+        "assert len(jax.devices()) == 2, jax.devices()\n"
+        "sweep(json.loads(sys.argv[1]), out=sys.argv[2])\n"
+    )
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
+    subprocess.run([sys.executable, "-c", code, json.dumps(STUDY), str(out)], env=env,
+                   check=True, cwd=ROOT, timeout=300)
+    two = SweepResult.load(out)
+    assert two.manifest["devices"]["local"] == 2
+    assert two.manifest["runs"][0]["batch"] == 8  # chunks of 7 padded to the device count
+    frames_equal(two, reference)
+
+
+def test_traces_of_the_recorded_rollouts(reference, tmp_path):
+    r = sweep({**STUDY, "record": {"rollouts": 2, "every": 1.0}}, out=tmp_path / "rec")
+    tr = r.traces
+    assert len(tr) == 2 * 20 and set(tr["rollout"]) == {0, 1}
+    np.testing.assert_allclose(tr.loc[tr.rollout == 0, "t"], np.arange(20) * 1.0, atol=1e-5)
+    pos = tr[["x", "y", "z"]].to_numpy()
+    ref = tr[["x_ref", "y_ref", "z_ref"]].to_numpy()
+    np.testing.assert_allclose(tr["err"], np.linalg.norm(ref - pos, axis=1), atol=1e-6)
+    # Until a crash, the decimated error never exceeds the rollout's maximum over every
+    # control step; from the crash on, the samples are marked.
+    for i in (0, 1):
+        ti = tr[tr.rollout == i]
+        ct = r.rollouts.loc[i, "crash_time"]
+        np.testing.assert_array_equal(ti["crashed"], ti["t"] >= ct)
+        assert ti.loc[~ti.crashed, "err"].max() <= r.rollouts.loc[i, "max_err"] + 1e-6
+    # Recording does not change the rollouts.
+    pd.testing.assert_frame_equal(r.rollouts, reference.rollouts)
+    assert (r.folder / "traces.parquet").is_file()
+
+
+def test_cli_end_to_end(reference, tmp_path, capsys):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(STUDY))
+    assert main(["sweep", str(cfg), "--check"]) == 0
+    assert "name: tiny" in capsys.readouterr().out
+    assert not (tmp_path / "results").exists()
+    out = tmp_path / "cli"
+    assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "20 rollouts x 1 controllers" in text and "success %" in text and "smc" in text
+    frames_equal(SweepResult.load(out), reference)
+    # --n overrides the rollouts (a new study: another folder); its rows are the first 14
+    # scenarios of the 20.
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "n14"), "--n", "14",
+                 "--no-progress"]) == 0
+    r14 = SweepResult.load(tmp_path / "n14").rollouts
+    pd.testing.assert_frame_equal(r14, reference.rollouts.iloc[:14])
+
+
+def test_cli_killed_mid_sweep_resumes(reference, tmp_path):
+    """SIGKILL the command line after some chunks; the rerun completes without loss."""
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(STUDY))
+    out = tmp_path / "killed"
+    parts = out / "parts" / "smc"
+    proc = subprocess.Popen([sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg),
+                             "--out", str(out), "--chunk", "2", "--no-progress"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if parts.is_dir() and len(list(parts.glob("c*.parquet"))) >= 2:
+                break
+            time.sleep(0.001)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    done = len(list(parts.glob("c*.parquet")))
+    if done == 10:
+        pytest.skip("the sweep finished before it could be killed")
+    assert 2 <= done < 10 and not (out / "rollouts.parquet").exists()
+    resumed = sweep(cfg, out=out)  # keeps the chunks of 2 its parts were written with
+    assert resumed.manifest["runs"][-1]["units_skipped"] == done
+    assert resumed.manifest["execution"]["chunk"] == 2
+    frames_equal(resumed, reference)  # which had chunks of 7
