@@ -36,7 +36,7 @@ import math
 import os
 import pickle
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import jax
@@ -84,6 +84,8 @@ class GainSpace:
         """Gains of the unconstrained point `z` (differentiable, jit-safe)."""
 
         def one(zi, d, lo, hi, free, z0):
+            if not np.any(free):  # fixed leaf (integers included): the default, as it is
+                return jnp.asarray(d)
             dtype = zi.dtype
             llo, lhi = np.log(lo), np.log(hi)
             u = jax.nn.sigmoid(zi + jnp.asarray(z0, dtype))
@@ -131,8 +133,28 @@ class GainSpace:
         return jax.tree.unflatten(treedef, out)
 
 
-def _field_names(gains) -> list[str]:
-    return [f.name for f in dataclasses.fields(gains)]
+NOT_TUNED: dict[str, tuple[str, ...]] = {
+    # The fault detector's thresholds act through discrete events (a flag raised after a
+    # persistence count): their gradient is zero almost everywhere, so they stay as designed.
+    "aftc": ("fdd", "k_max"),
+    "aftc_oracle": ("fdd", "k_max"),
+}
+"""Gain fields held fixed by default, per controller (`make_space` ``fields`` overrides)."""
+
+
+def _path_name(path) -> str:
+    parts = []
+    for p in path:
+        for attr in ("name", "key", "idx"):
+            if hasattr(p, attr):
+                parts.append(str(getattr(p, attr)))
+                break
+    return ".".join(parts)
+
+
+def gain_names(gains) -> list[str]:
+    """Dotted names of the leaves of a gains pytree (``"lam"``, ``"reconf.ks"``, ...)."""
+    return [_path_name(p) for p, _ in jax.tree_util.tree_flatten_with_path(gains)[0]]
 
 
 def make_space(controller: str, default: Any = None, ratio: float = 10.0,
@@ -143,26 +165,34 @@ def make_space(controller: str, default: Any = None, ratio: float = 10.0,
         controller: registered controller name.
         default: the gains at ``z = 0``; the controller's own defaults if None.
         ratio: default bounds ``[d / ratio, d * ratio]`` for every positive entry d.
-        fields: per gains field, overrides: ``{"ratio": r}``, ``{"lo": x, "hi": y}`` (scalars
-            or per-entry lists, absolute units) or ``{"fixed": true}``.
+        fields: overrides per gains field, by dotted name (a nested gains tree's
+            ``"reconf.ks"``, or ``"reconf"`` for its whole subtree; the longest matching
+            name wins): ``{"ratio": r}``, ``{"lo": x, "hi": y}`` (scalars or per-entry
+            lists, absolute units), or ``{"fixed": true}``. `NOT_TUNED` adds its fields as
+            fixed unless they are named here.
 
     Raises:
         ConfigError: unknown field, bounds not strictly around the default, ratio <= 1.
     """
     ctrl = get_controller(controller)
     default = ctrl.default_gains() if default is None else default
-    fields = dict(fields or {})
-    names = _field_names(default)
+    fields = {k: dict(v) for k, v in (fields or {}).items()}
+    for name in NOT_TUNED.get(controller, ()):
+        fields.setdefault(name, {"fixed": True})
+    flat, treedef = jax.tree_util.tree_flatten_with_path(default)
+    names = [_path_name(p) for p, _ in flat]
+    prefixes = {".".join(n.split(".")[:i]) for n in names for i in range(1, n.count(".") + 2)}
     for name in fields:
-        if name not in names:
+        if name not in prefixes:
             raise ConfigError(f"bounds.fields: {controller} has no gain {name!r}; "
                               f"known: {', '.join(names)}")
     if not ratio > 1.0:
         raise ConfigError(f"bounds.ratio: must be > 1, got {ratio}")
-    lo_t, hi_t, free_t, z0_t, d_t = {}, {}, {}, {}, {}
-    for name in names:
-        d = np.asarray(getattr(default, name))
-        spec = dict(fields.get(name, {}))
+    lo_l, hi_l, free_l, z0_l, d_l = [], [], [], [], []
+    for name, (_, leaf) in zip(names, flat, strict=True):
+        d = np.asarray(leaf)
+        match = [k for k in fields if name == k or name.startswith(k + ".")]
+        spec = fields[max(match, key=len)] if match else {}
         unknown = set(spec) - {"ratio", "lo", "hi", "fixed"}
         if unknown:
             raise ConfigError(f"bounds.fields.{name}: unknown keys {sorted(unknown)}")
@@ -184,13 +214,13 @@ def make_space(controller: str, default: Any = None, ratio: float = 10.0,
         hi = np.where(free, hi, 2.0)
         dd = np.where(free, d64, 1.5)
         u0 = (np.log(dd) - np.log(lo)) / (np.log(hi) - np.log(lo))
-        lo_t[name], hi_t[name], free_t[name], d_t[name] = lo, hi, free, d64
-        z0_t[name] = np.where(free, np.log(u0) - np.log1p(-u0), 0.0)
-    mk = type(default)
-    return GainSpace(
-        default=mk(**{n: d_t[n] for n in names}),
-        lo=mk(**lo_t), hi=mk(**hi_t), free=mk(**free_t), z0=mk(**z0_t),
-    )
+        lo_l.append(lo)
+        hi_l.append(hi)
+        free_l.append(free)
+        d_l.append(d)
+        z0_l.append(np.where(free, np.log(u0) - np.log1p(-u0), 0.0))
+    mk = functools.partial(jax.tree_util.tree_unflatten, treedef)
+    return GainSpace(default=mk(d_l), lo=mk(lo_l), hi=mk(hi_l), free=mk(free_l), z0=mk(z0_l))
 
 
 # --- Objective ---------------------------------------------------------------------------
@@ -727,26 +757,3 @@ def evaluate(problem: Problem, gains, scenarios: Scenario) -> dict[str, np.ndarr
     res = {k: np.asarray(v) for k, v in out.items() if k not in ("ctrl", "record")}
     res["cost"] = np.asarray(cost)
     return res
-
-
-def gains_to_lists(gains) -> dict[str, list]:
-    """A gains pytree as ``{field: list of numbers}`` (the configs/gains YAML layout)."""
-    return {name: np.asarray(getattr(gains, name)).tolist() for name in _field_names(gains)}
-
-
-def gains_from_lists(controller: str, values: Mapping[str, Sequence[float]]) -> Any:
-    """The inverse of `gains_to_lists`, checked against the controller's gains fields."""
-    default = get_controller(controller).default_gains()
-    names = _field_names(default)
-    unknown = set(values) - set(names)
-    if unknown:
-        raise ConfigError(f"gains: {controller} has no gains {sorted(unknown)}")
-    out = {}
-    for name in names:
-        d = np.asarray(getattr(default, name))
-        v = np.asarray(values.get(name, d), d.dtype)
-        if v.shape != d.shape:
-            raise ConfigError(f"gains.{name}: shape {v.shape}, expected {d.shape}")
-        out[name] = jnp.asarray(v)
-    return type(default)(**out)
-

@@ -296,9 +296,10 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
 
     b = _map(t.get("bounds"), file, "tune.bounds", ("ratio", "fields"))
     ratio = _num(b.get("ratio", 10.0), file, "tune.bounds.ratio", lo=1.0, lo_open=True)
-    fields_raw = _map(b.get("fields"), file, "tune.bounds.fields",
-                      [f.name for f in dataclasses.fields(
-                          get_controller(controller).default_gains())])
+    known = tune.gain_names(get_controller(controller).default_gains())
+    prefixes = sorted({".".join(n.split(".")[:i]) for n in known
+                       for i in range(1, n.count(".") + 2)})
+    fields_raw = _map(b.get("fields"), file, "tune.bounds.fields", prefixes)
     fields = {}
     for name, spec in fields_raw.items():
         spec = _map(spec, file, f"tune.bounds.fields.{name}", ("ratio", "lo", "hi", "fixed"))

@@ -16,7 +16,7 @@ from qbjax.reference import Square
 from qbjax.rollout import SimConfig
 from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
 
-TUNED = ("smc", "flc", "bsc", "pftc", "aftc")
+TUNED = ("smc", "flc", "bsc", "pftc", "aftc", "aftc_oracle")
 FAULT_TOLERANT = ("pftc", "aftc", "aftc_oracle")
 
 
@@ -146,8 +146,8 @@ def test_rollout_cost_terms():
 def test_gradient_matches_central_differences(name):
     """jax.grad of the tuning loss against central differences, float64, smooth = 1.
 
-    A 3 s flight covers lift-off and the start of the climb (the fault-tolerant ones lose
-    15 % of rotor 4 at 1.5 s). Direction: half the normalised gradient plus half a random
+    A 6 s flight covers lift-off and the climb (the fault-tolerant ones lose 15 % of rotor
+    4 at 4 s, in the air, so that the AFTC's detector flags it and reconfigures). Direction: half the normalised gradient plus half a random
     unit vector, so the directional derivative is far from zero. With h = 1e-5 in z the
     central difference has a truncation error of order h^2 |L'''| ~ 1e-10 of the loss; the
     bound 1e-4 (relative) leaves room for the few clip / max kinks of the laws that a step
@@ -156,9 +156,9 @@ def test_gradient_matches_central_differences(name):
     _require(name)
     with jax.enable_x64(True):
         f64 = jnp.float64
-        fault = rotor_fault(4, 0.15, 1.5, dtype=f64) if name in FAULT_TOLERANT else None
+        fault = rotor_fault(4, 0.15, 4.0, dtype=f64) if name in FAULT_TOLERANT else None
         scs = _scenarios(2, dtype=f64, fault=fault, seed=5)
-        cfg = SimConfig(square=Square(duration=3.0), dtype="float64", smooth=1.0)
+        cfg = SimConfig(square=Square(duration=6.0), dtype="float64", smooth=1.0)
         nom = nominal_params().astype(f64)
         space = tune.make_space(name)
         loss = tune.make_loss(cfg, name, space, tune.Objective())
@@ -177,6 +177,8 @@ def test_gradient_matches_central_differences(name):
         zm = space.unflatten(space.flatten(z) - h * d, f64)
         fd = (float(vg(zp)[0]) - float(vg(zm)[0])) / (2 * h)
         ad = float(gv @ d)
+        print(f"{name}: central difference {fd:.10e}, grad {ad:.10e}, "
+              f"relative error {abs(fd - ad) / abs(ad):.2e}")
         assert abs(fd - ad) <= 1e-4 * abs(ad), (fd, ad)
 
 
