@@ -1,0 +1,42 @@
+"""`qbjax report RESULTS_DIR`: figures and tables for papers from a sweep or tuning folder."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="figures and tables (Markdown, LaTeX, CSV) and one HTML page from a results folder",
+        description="Turn a sweep (or tuning) results folder into a report folder: figures as "
+        "PNG and PDF (error envelopes, RMSE distributions, success against fault magnitude "
+        "and onset, sensitivity, FDD delays), tables in the thesis' layout and the robustness "
+        "summary as Markdown, LaTeX (booktabs) and CSV, and a self-contained report.html. "
+        "A figure the study has no data for is left out, and the report says why.",
+    )
+    p.add_argument("results", help="results folder written by `qbjax sweep` or `qbjax tune`")
+    p.add_argument("--out", default=None,
+                   help="report folder (default: <parent>/reports/<name> of RESULTS, e.g. "
+                   "results/reports/fault15); an older report there is replaced")
+    p.add_argument("--formats", default="png,pdf",
+                   help="figure formats, comma-separated, of png and pdf (default: png,pdf)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from qbjax.report import build_report
+
+    formats = [f for f in args.formats.split(",")]
+    rep = build_report(args.results, args.out, formats)
+    out = rep.folder
+    try:
+        shown = Path(os.path.relpath(out))
+    except ValueError:
+        shown = out
+    print(f"qbjax report: {len(rep.figures)} figures, {len(rep.tables)} tables -> {shown}/")
+    print(f"  open {shown / 'report.html'}")
+    for name, why in rep.notes.items():
+        print(f"  left out {name}: {why}")
+    return 0
