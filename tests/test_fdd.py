@@ -1,0 +1,130 @@
+"""The effectiveness estimator: its model against the plant, isolation, delay, false alarms."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qbjax import fdd
+from qbjax.controllers import get_controller
+from qbjax.params import nominal_params
+from qbjax.reference import Square
+from qbjax.rollout import SimConfig, make_rollout
+from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
+
+P = nominal_params()
+AFTC = get_controller("aftc")
+
+
+def _estimate_offline(meas, F_cmd, dt, prm=None):
+    """Run the estimator over a recorded flight (the commands the plant was sent)."""
+    prm = fdd.default_params() if prm is None else prm
+
+    def step(st, xs):
+        m, f, t = xs
+        st = fdd.update(prm, P, st, m, t, dt)
+        return fdd.record_command(P, st, f), st.xhat[fdd.N_V:]
+
+    ts = jnp.arange(meas.shape[0], dtype=meas.dtype) * dt
+    return jax.lax.scan(step, fdd.init(prm, P), (meas, F_cmd, ts))
+
+
+def test_rotor_lag_copy_is_exact_for_a_held_command():
+    """F_bar is the mean of F_cmd + (F0 - F_cmd) exp(-omega t) over the period (by quadrature)."""
+    prm = fdd.default_params()
+    st = fdd.init(prm, P)._replace(F_lag=jnp.array([1.0, 2.0, 3.0, 4.0]),
+                                   F_prev=jnp.array([3.5, 3.5, 0.0, 8.0]))
+    dt = 0.005
+    st1 = fdd.update(prm, P, st, jnp.zeros(12), 0.0, dt)
+    w = float(P.omega_act)
+    tau = np.linspace(0.0, dt, 20001)
+    F0, Fc = np.asarray(st.F_lag, float), np.asarray(st.F_prev, float)
+    traj = Fc[:, None] + (F0 - Fc)[:, None] * np.exp(-w * tau)[None, :]
+    np.testing.assert_allclose(np.asarray(st1.F_lag), traj[:, -1], rtol=1e-6)
+    # Mean over the period (the estimator's F_bar), recomputed from the state it returns.
+    F_bar = Fc + (F0 - Fc) * (1 - np.exp(-w * dt)) / (w * dt)
+    np.testing.assert_allclose(np.trapezoid(traj, tau, axis=1) / dt, F_bar, rtol=1e-8)
+
+
+def test_input_matrix_is_gamma_up_to_row_scales():
+    M = np.asarray(fdd.input_matrix(P, jnp.zeros(12)))
+    expect = np.array([
+        np.ones(4) / P.m,
+        np.array([1, -1, 0, 0]) * P.l / P.Jx,
+        np.array([0, 0, 1, -1]) * P.l / P.Jy,
+        np.array([1, 1, -1, -1]) * P.c / P.Jz,
+    ])
+    np.testing.assert_allclose(M, expect, rtol=1e-6)
+    assert abs(np.linalg.det(M)) > 1e-3  # four channels separate four rotors
+
+
+def test_noise_free_estimate_converges_to_the_true_effectiveness():
+    """Offline on a recorded noise-free flight: healthy rotors stay at 1, rotor 3 goes to 0.8."""
+    cfg = SimConfig(square=Square(altitude=0.5, duration=20.0), noise=False, record_every=1)
+    sc = make_scenario(P, fault=rotor_fault(3, 0.2, 10.0))
+    out = make_rollout(cfg, "smc")(get_controller("smc").default_gains(), P,
+                                   jax.tree.map(lambda v: v[None], sc))
+    rec = out["record"]
+    st, eta = _estimate_offline(rec["meas"][0], rec["F_cmd"][0], cfg.dt_control)
+    eta = np.asarray(eta)
+    t = np.arange(len(eta)) * cfg.dt_control
+    before = (t > 6.0) & (t < 10.0)
+    after = t > 12.0
+    np.testing.assert_allclose(eta[before], 1.0, atol=2e-3)
+    np.testing.assert_allclose(eta[after], np.broadcast_to([1.0, 1.0, 0.8, 1.0], eta[after].shape),
+                               atol=2e-3)
+    assert int(st.det_rotor) == 3 and 10.0 <= float(st.det_time) < 10.3
+
+
+def test_isolates_abrupt_faults_quickly_at_default_noise():
+    """20 seeds of 15 % on rotor 4 (and 4 each on rotors 1..3), onset 12 s, 16 s flights.
+
+    Requirement: the right rotor, median delay <= 0.3 s; published estimators detect real
+    propeller losses in 30-130 ms.
+    """
+    cfg = SimConfig(square=Square(altitude=0.5, duration=16.0))
+    rotors = [4] * 20 + [1, 2, 3] * 4
+    scs = [make_scenario(P, noise=default_noise(), seed=100 + i,
+                         fault=rotor_fault(r, 0.15, 12.0 + 0.013 * i))
+           for i, r in enumerate(rotors)]
+    batch = stack(scs)
+    out = make_rollout(cfg, "aftc")(AFTC.default_gains(), P, batch)
+    rep = fdd.detection_report(out["ctrl"], batch.fault)
+    np.testing.assert_array_equal(np.asarray(out["ctrl"]["fdd_rotor"]), rotors)
+    assert not np.any(np.asarray(rep["false_alarm"]))
+    assert np.all(np.asarray(rep["correct"]))
+    delay = np.asarray(rep["delay"])
+    assert np.median(delay[:20]) <= 0.3
+    assert np.max(delay) < 0.3
+    # The estimate after 4 s of faulty flight, within 3 points of the true 15 %.
+    np.testing.assert_allclose(np.asarray(out["ctrl"]["fdd_k"]), 0.15, atol=0.03)
+    assert not np.any(np.asarray(out["crashed"]))
+
+
+def test_no_false_alarm_in_100_noisy_fault_free_squares():
+    """The full square (84 s), default noise, 100 seeds: no detection at all."""
+    cfg = SimConfig(square=Square(altitude=0.5))
+    scs = [make_scenario(P, noise=default_noise(), seed=1000 + i) for i in range(100)]
+    batch = stack(scs)
+    out = make_rollout(cfg, "aftc")(AFTC.default_gains(), P, batch)
+    c = out["ctrl"]
+    assert not np.any(np.asarray(c["fdd_detected"]))
+    assert np.all(np.isinf(np.asarray(c["switch_time"])))
+    # The estimates end near 1 (the landing freezes them): a margin to the 7 % threshold.
+    for i in range(1, 5):
+        assert np.max(np.abs(np.asarray(c[f"fdd_k{i}"]))) < 0.035
+    assert not np.any(np.asarray(fdd.detection_report(c, batch.fault)["false_alarm"]))
+
+
+def test_detection_report_by_hand():
+    diag = {"fdd_time": jnp.array([19.0, 20.1, jnp.inf, 5.0]),
+            "fdd_rotor": jnp.array([4, 4, 0, 2], jnp.int32)}
+    faults = stack([rotor_fault(4, 0.15, 20.0), rotor_fault(4, 0.15, 20.0),
+                    rotor_fault(4, 0.15, 20.0), no_fault()])
+    rep = fdd.detection_report(diag, faults)
+    np.testing.assert_array_equal(np.asarray(rep["false_alarm"]), [True, False, False, True])
+    np.testing.assert_array_equal(np.asarray(rep["correct"]), [False, True, False, False])
+    d = np.asarray(rep["delay"])
+    assert d[1] == pytest.approx(0.1, abs=1e-5) and np.isnan(d[[0, 2, 3]]).all()
+    one = fdd.detection_report(jax.tree.map(lambda v: v[1], diag), rotor_fault(4, 0.15, 20.0))
+    assert bool(one["correct"]) and float(one["delay"]) == pytest.approx(0.1, abs=1e-5)
