@@ -102,17 +102,22 @@ class AFTCState(NamedTuple):
 def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndarray:
     """Rotor commands F that deliver U through the losses k, within the thrust limits.
 
-    The delivered forces ``Fd = Gamma^-1 U`` split into an attitude part a (from u2, u3),
-    a collective c (from u1) and a yaw part y sigma (from u4, sigma = [1, 1, -1, -1]). Each
-    rotor can deliver ``0 <= Fd_i <= (1 - k_i) F_max``. When the demand does not fit, it
-    is given up in the order yaw, then collective, then attitude:
+    The delivered forces ``Fd = Gamma^-1 U`` split into an attitude part a (from u2, u3:
+    ``+-Jx u2 / 2`` on rotors 1, 2 and ``+-Jy u3 / 2`` on rotors 3, 4), a collective c
+    (``m u1 / 4`` on each) and a yaw part ``y sigma`` (``y = Jz u4 / 4``,
+    ``sigma = [1, 1, -1, -1]``). Each rotor can deliver ``0 <= Fd_i <= (1 - k_i) F_max``.
+    With ``p = c + y`` (rotors 1, 2) and ``q = c - y`` (rotors 3, 4) the limits are two
+    independent intervals, ``p in [P_lo, P_hi]`` and ``q in [Q_lo, Q_hi]``, so the demand is
+    met in the order attitude, collective, yaw, each in closed form:
 
-    1. the attitude part is scaled by the largest beta in [0, 1] for which some collective
-       fits it (pitch and roll keep the vehicle upright and the position loop working);
-    2. the collective is clipped to the range that fits beta a (e.g. it is scaled down
-       when the compensated demand on the faulty rotor would exceed its limit);
-    3. the yaw part is scaled by the largest gamma in [0, 1] that still fits (a
-       quadrotor survives a slow yaw drift; it does not survive losing altitude or tilt).
+    1. attitude: scaled by the largest beta in [0, 1] for which both intervals are
+       non-empty (pitch and roll keep the vehicle upright and the position loop working);
+    2. collective: clipped to ``[(P_lo + Q_lo) / 2, (P_hi + Q_hi) / 2]``, all it can be
+       once yaw is free (it is scaled down when the compensated demand exceeds F_max);
+    3. yaw: clipped to what is left, ``[max(P_lo - c, c - Q_hi), min(P_hi - c, c - Q_lo)]``.
+       A quadrotor survives a yaw drift; it does not survive losing altitude or tilt. (A
+       rotor that cannot carry its hover share, e.g. beyond a ~56 % loss, forces a yaw
+       torque: the vehicle hovers but spins up.)
 
     Finally ``F = Fd / (1 - k)`` (eq. 5-19). Without saturation this is exactly
     ``(I - K)^-1 Gamma^-1 U``.
@@ -130,30 +135,33 @@ def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndar
     eta = 1.0 - jnp.clip(k, 0.0, k_max)
     hi = eta * p.F_max
     u1, u2, u3, u4 = U[0], U[1], U[2], U[3]
-    zero = jnp.zeros_like(u2)
-    a = jnp.stack([p.Jx * u2, -p.Jx * u2, p.Jy * u3, -p.Jy * u3]) * 0.5
+    h12, h34 = 0.5 * p.Jx * u2, 0.5 * p.Jy * u3  # attitude forces (+h, -h) per pair
     c = p.m * u1 / 4.0
-    sigma = jnp.array([1.0, 1.0, -1.0, -1.0], U.dtype)
     y = p.Jz * u4 / 4.0
 
-    # 1. Attitude: some c fits beta a iff beta (a_j - a_i) <= hi_j - 0 for all i, j.
-    da = a[None, :] - a[:, None]  # a_j - a_i
-    ratio = jnp.where(da > 0, hi[None, :] / jnp.where(da > 0, da, 1.0), jnp.inf)
-    beta = jnp.clip(jnp.min(ratio), 0.0, 1.0)
-    att = beta * a
+    # 1. Attitude: a pair (+b h, -b h) fits a common p in [0, hi] iff 2 b |h| <= hi of the
+    # rotor that h pushes up.
+    def pair_limit(h, hi_plus, hi_minus):
+        top = jnp.where(h >= 0, hi_plus, hi_minus)
+        return jnp.where(jnp.abs(h) > 0, top / jnp.maximum(2.0 * jnp.abs(h), 1e-30), jnp.inf)
 
-    # 2. Collective within [max(-att), min(hi - att)].
-    c_lo = jnp.max(-att)
-    c_hi = jnp.maximum(jnp.min(hi - att), c_lo)
-    base = att + jnp.clip(c, c_lo, c_hi)
+    beta = jnp.clip(jnp.minimum(pair_limit(h12, hi[0], hi[1]), pair_limit(h34, hi[2], hi[3])),
+                    0.0, 1.0)
+    att = beta * jnp.stack([h12, -h12, h34, -h34])
 
-    # 3. Yaw: the largest gamma with 0 <= base + gamma y sigma <= hi.
-    ys = y * sigma
-    room = jnp.where(ys > 0, hi - base, base)
-    gam = jnp.where(jnp.abs(ys) > 0, room / jnp.where(jnp.abs(ys) > 0, jnp.abs(ys), 1.0),
-                    jnp.inf)
-    gamma = jnp.clip(jnp.min(gam), 0.0, 1.0)
-    Fd = base + gamma * ys + zero
+    # 2. Collective, with p = c + y on rotors 1, 2 and q = c - y on rotors 3, 4.
+    P_lo, P_hi = jnp.maximum(-att[0], -att[1]), jnp.minimum(hi[0] - att[0], hi[1] - att[1])
+    Q_lo, Q_hi = jnp.maximum(-att[2], -att[3]), jnp.minimum(hi[2] - att[2], hi[3] - att[3])
+    P_hi, Q_hi = jnp.maximum(P_hi, P_lo), jnp.maximum(Q_hi, Q_lo)  # rounding
+    c = jnp.clip(c, 0.5 * (P_lo + Q_lo), 0.5 * (P_hi + Q_hi))
+
+    # 3. Yaw: what is left.
+    y_lo = jnp.maximum(P_lo - c, c - Q_hi)
+    y_hi = jnp.maximum(jnp.minimum(P_hi - c, c - Q_lo), y_lo)
+    y = jnp.clip(y, y_lo, y_hi)
+
+    sigma = jnp.array([1.0, 1.0, -1.0, -1.0], U.dtype)
+    Fd = att + c + y * sigma
     return jnp.clip(Fd / eta, 0.0, p.F_max)
 
 
