@@ -357,7 +357,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     assert main(["tune", str(cfg), "--quiet", "--baseline", "--test"]) == 0
     out = tmp_path / "out"
     for f in ("history.csv", "history.parquet", "gains.yaml", "resolved.yaml",
-              "checkpoint.pkl", "baseline_history.csv", "heldout.parquet",
+              "checkpoints/tune.pkl", "baseline_history.csv", "heldout.parquet",
               "heldout_summary.csv"):
         assert (out / f).is_file(), f
     hist = pd.read_parquet(out / "history.parquet")

@@ -2,8 +2,9 @@
 
 Writes into the output folder: ``history.parquet`` / ``history.csv`` (one row per step:
 training loss, gradient norm, tanh width, validated loss every few steps), ``gains.yaml``
-(the best validated gains), ``resolved.yaml`` (every setting) and ``checkpoint.pkl``
-(parameters, optimiser state, step; ``--resume`` continues from it). The best gains are
+(the best validated gains), ``resolved.yaml`` (every setting) and
+``checkpoints/tune.pkl`` (parameters, optimiser state, step and history; ``--resume``
+continues from it). The best gains are
 installed where the config's ``tune.gains`` says (by default ``configs/gains/<name>.yaml``,
 which sweeps and ``simulate`` load) unless ``--no-install``. ``--baseline`` also runs the
 gradient-free baseline on the same objective and budget; ``--test`` compares the gains on
@@ -63,7 +64,7 @@ def run(args) -> int:
     if args.test_n is not None and args.test_n < 1:
         raise ConfigError(f"--test-n: must be >= 1, got {args.test_n}")
     out = Path(tc.output)
-    ck = out / "checkpoint.pkl"
+    ck = out / "checkpoints" / "tune.pkl"
     run_hash = tc.run_hash()
     state = None
     if ck.is_file():
@@ -75,7 +76,7 @@ def run(args) -> int:
                                   "--force starts over")
         elif not args.force:
             raise ConfigError(f"{out}: holds a run; --resume continues it, --force starts over")
-    out.mkdir(parents=True, exist_ok=True)
+    ck.parent.mkdir(parents=True, exist_ok=True)
     write_yaml(tc.resolved(), out / "resolved.yaml")
 
     problem = tio.build_problem(tc)
@@ -152,6 +153,7 @@ def run(args) -> int:
         sc = tio.heldout_scenarios(tc, args.test_n)
         table = tio.heldout_table(tc, problem, jax.device_get(candidates), sc)
         write_parquet(table, out / "heldout.parquet")
+        write_csv(table, out / "heldout.csv")
         import pandas as pd
 
         rows = [tio.compare(table, "default", b) for b in candidates if b != "default"]
