@@ -56,6 +56,15 @@ class SimConfig:
         dtype: "float32" or "float64".
         smooth: 0 for the true control laws; > 0 replaces sign / saturation by tanh of that
             relative width (only while tuning gains by gradient).
+        noise_rng: generator of the sensor noise (see `sensor_noise`): "threefry" gives
+            exactly ``jax.random.normal(fold_in(key, k), (12,))``; "philox" is cheaper.
+        remat: checkpoint reverse-mode differentiation per block of control periods: the
+            backward pass then stores one carry per block and recomputes inside a block, so
+            ``jax.grad`` of a full flight needs memory ~ sqrt(n_control) steps instead of all.
+            Results are unchanged.
+        block: control periods per block of the time loop (0: chosen; `record_every` when
+            recording, about sqrt(n_control) with `remat`, else a few). Must divide
+            n_control. Results do not depend on it.
     """
 
     square: Square = Square()
@@ -72,6 +81,8 @@ class SimConfig:
     dtype: str = "float32"
     smooth: float = 0.0
     noise_rng: str = "threefry"
+    remat: bool = False
+    block: int = 0
 
     def __post_init__(self):
         if not self.dt > 0:
@@ -96,6 +107,10 @@ class SimConfig:
             raise ConfigError(
                 f"record_every: {self.record_every} does not divide the {n} control periods"
             )
+        if self.block < 0 or (self.block and n % self.block):
+            raise ConfigError(f"block: {self.block} does not divide the {n} control periods")
+        if self.block and self.record_every and self.block != self.record_every:
+            raise ConfigError("block: must equal record_every when recording")
 
     @property
     def dt_control(self) -> float:
@@ -106,11 +121,30 @@ class SimConfig:
         return int(round(self.square.duration / self.dt_control))
 
     @property
+    def block_length(self) -> int:
+        """Control periods per block of the time loop (see `block`)."""
+        if self.block:
+            return self.block
+        if self.record_every:
+            return self.record_every
+        target = math.isqrt(self.n_control) if self.remat else _NOISE_BLOCK
+        return _divisor_near(self.n_control, target)
+
+    @property
     def n_physics(self) -> int:
         return self.n_control * self.substeps
 
     def replace(self, **changes) -> SimConfig:
         return dataclasses.replace(self, **changes)
+
+
+_NOISE_BLOCK = 8  # default block length: noise of 8 periods is 8 * 48 bytes per rollout
+
+
+def _divisor_near(n: int, target: int) -> int:
+    """The divisor of n closest to target (the smaller one on a tie)."""
+    divs = [d for d in range(1, n + 1) if n % d == 0]
+    return min(divs, key=lambda d: (abs(d - target), d))
 
 
 class Acc(NamedTuple):
@@ -297,7 +331,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
                                         length=cfg.substeps)
         return x, hard
 
-    def control_step(carry: Carry, k):
+    def control_step(carry: Carry, kw):
+        k, w = kw
         x, cstate, acc, buf = carry
         t = k.astype(dtype) * dtc
         alive = ~acc.crashed
@@ -305,7 +340,6 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         # Sensors: noise, bias and delay on the rigid-body state.
         meas_now = x[: plant.N_RIGID] + sc.noise.bias
         if cfg.noise:
-            w = sensor_noise(sc.key, k, cfg.noise_rng, dtype)
             meas_now = meas_now + sc.noise.sigma * w
         if cfg.max_delay:
             buf = jnp.concatenate([meas_now[None], buf[:-1]])
@@ -375,20 +409,26 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             }
         return Carry(x_next, cstate_next, acc, buf), sample
 
-    ks = jnp.arange(cfg.n_control, dtype=jnp.int32)
+    # Time advances in blocks of L control periods: the sensor noise of a whole block is
+    # drawn at its start (one fused kernel instead of the hash being re-derived inside every
+    # consumer of the measurement), a recorded sample is taken at its start, and with
+    # `remat` each block is one checkpoint of reverse-mode differentiation.
+    L = cfg.block_length
+    blocks = jnp.arange(cfg.n_control, dtype=jnp.int32).reshape(-1, L)
+
+    def block(carry, kb):
+        if cfg.noise:
+            W = jax.vmap(lambda k: sensor_noise(sc.key, k, cfg.noise_rng, dtype))(kb)
+        else:
+            W = jnp.zeros((L, 0), dtype)
+        carry, samples = jax.lax.scan(control_step, carry, (kb, W), unroll=min(_UNROLL_SCAN, L))
+        return carry, (jax.tree.map(lambda s: s[0], samples) if cfg.record_every else None)
+
+    if cfg.remat:
+        block = jax.checkpoint(block, prevent_cse=False)
+    carry, record = jax.lax.scan(block, carry0, blocks)
     if cfg.record_every:
-        blocks = ks.reshape(-1, cfg.record_every)
-
-        def block(carry, kb):
-            carry, samples = jax.lax.scan(control_step, carry, kb)
-            return carry, jax.tree.map(lambda s: s[0], samples)
-
-        carry, record = jax.lax.scan(block, carry0, blocks)
         record = jax.tree.map(lambda r: jnp.moveaxis(r, -1, 0), record)  # (B, n_rec, ...)
-    else:
-        carry, _ = jax.lax.scan(lambda c, k: (control_step(c, k)[0], None), carry0, ks,
-                                unroll=_UNROLL_SCAN)
-        record = None
 
     out = jax.vmap(lambda acc, s: finalize(acc, cfg, s, shift), in_axes=(-1, 0))(
         carry.acc, scenarios)
