@@ -362,29 +362,37 @@ class _Runner:
                 per[i].append(sh.data)
         return [jax.tree.unflatten(tree, p) for p in per]
 
+    def compile(self, scenarios) -> None:
+        """Compile for batches shaped like `scenarios` (once per device, concurrently)."""
+        if self.compiled is None:
+            self._compile(self._shards(scenarios))
+
     def __call__(self, scenarios) -> dict:
         """Fly a batch (its size a multiple of the device count); host arrays back."""
         shards = self._shards(scenarios)
         if self.compiled is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            t0 = time.perf_counter()
-            b = jax.tree.leaves(shards[0])[0].shape[0]
-
-            def compile_on(i):
-                key = ("rollout", self.cfg, self.name, b, self.devices[i].id,
-                       jax.tree.structure(self.gains[i]),
-                       str(jax.tree.map(lambda x: x.dtype, shards[i])))
-                return _cached_compile(
-                    key, lambda: self.fn.lower(self.gains[i], self.nominal[i], shards[i]))
-
-            with ThreadPoolExecutor(len(self.devices)) as pool:
-                self.compiled = list(pool.map(compile_on, range(len(self.devices))))
-            self.compile_s = time.perf_counter() - t0
+            self._compile(shards)
         outs = [c(g, n, s) for c, g, n, s in zip(self.compiled, self.gains, self.nominal,
                                                  shards, strict=True)]
         host = [jax.device_get(o) for o in outs]
         return jax.tree.map(lambda *xs: np.concatenate(xs), *host)
+
+    def _compile(self, shards) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        t0 = time.perf_counter()
+        b = jax.tree.leaves(shards[0])[0].shape[0]
+
+        def compile_on(i):
+            key = ("rollout", self.cfg, self.name, b, self.devices[i].id,
+                   jax.tree.structure(self.gains[i]),
+                   str(jax.tree.map(lambda x: x.dtype, shards[i])))
+            return _cached_compile(
+                key, lambda: self.fn.lower(self.gains[i], self.nominal[i], shards[i]))
+
+        with ThreadPoolExecutor(len(self.devices)) as pool:
+            self.compiled = list(pool.map(compile_on, range(len(self.devices))))
+        self.compile_s = time.perf_counter() - t0
 
 
 # --- The sweep -------------------------------------------------------------------------
@@ -542,7 +550,8 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     run_rec = {"process": pi, "processes": pc, "started": datetime.now(UTC).isoformat(),
                "devices": [str(d) for d in devs], "chunk": chunk_rows, "batch": batch,
                "units_run": 0, "units_skipped": skipped, "rollouts_flown": 0,
-               "fly_s": 0.0, "compile_s": 0.0, "traces_s": 0.0}
+               "fly_s": 0.0, "compile_s": 0.0, "traces_s": 0.0, "traces_run": 0,
+               "unit_s": []}
 
     from tqdm.auto import tqdm
 
@@ -550,15 +559,39 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
                desc=study.name, dynamic_ncols=True, leave=True)
     written = 0
     sampler = None
+    t0 = time.perf_counter()
     if units:
-        t0 = time.perf_counter()
         r = study_to_dict(study)
         key = ("sampler", json.dumps({k: r[k] for k in SCENARIO_KEYS}, sort_keys=True,
                                      default=str), batch)
         sampler = _cached_compile(
             key, lambda: make_sampler(study).lower(np.zeros(batch, np.int32)))
-        run_rec["compile_s"] += time.perf_counter() - t0
+    # Compile every program this run needs at once, on as many threads as cores: XLA
+    # compiles one program on one core, and a five-controller study needs ten.
+    compile_jobs = []
+    for lab in dict.fromkeys(lab for _, lab in units):
+        runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh)
+        compile_jobs.append((runners[lab], lambda c=units[0][0]: sampler(
+            np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
+    rec_runners: dict[str, _Runner] = {}
+    if traces_todo:
+        every = int(round(study.record.every / study.sim.dt_control))
+        rcfg = sim_config(study, record_every=every)
+        rb = -(-rec_n // ndev) * ndev
+        rec_idx = np.arange(rb, dtype=np.int32)
+        rec_scen, _ = sample_scenarios(study, rec_idx)
+        for lab in traces_todo:
+            rec_runners[lab] = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh)
+            compile_jobs.append((rec_runners[lab], lambda: rec_scen))
     try:
+        if compile_jobs:
+            from concurrent.futures import ThreadPoolExecutor
+
+            bar.set_description_str(f"{study.name} (compiling {len(compile_jobs)})")
+            with ThreadPoolExecutor(min(len(compile_jobs), os.cpu_count() or 1)) as pool:
+                list(pool.map(lambda job: job[0].compile(job[1]()), compile_jobs))
+            bar.set_description_str(study.name)
+        run_rec["compile_s"] += time.perf_counter() - t0
         current = None
         for c, lab in units:
             t0 = time.perf_counter()
@@ -570,18 +603,13 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
                 factors = factor_table(scen, extra, study.sim.dt_control, rows)
                 current = (c, scen, factors, rows, idx[:rows])
             _, scen, factors, rows, ridx = current
-            if lab not in runners:
-                runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh)
-            runner = runners[lab]
-            c0 = runner.compile_s
-            out = runner(scen)
+            out = runners[lab](scen)
             df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
                                "rollout": ridx.astype(np.int64), **factors,
                                **metric_table(out, rows)})
             io.write_parquet(df, parts / lab / f"c{c:06d}.parquet")
-            dt = time.perf_counter() - t0 - (runner.compile_s - c0)
-            run_rec["compile_s"] += runner.compile_s - c0
-            run_rec["fly_s"] += dt
+            run_rec["fly_s"] += time.perf_counter() - t0
+            run_rec["unit_s"].append(round(time.perf_counter() - t0, 4))
             run_rec["units_run"] += 1
             run_rec["rollouts_flown"] += rows
             written += 1
@@ -591,26 +619,19 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
                                     "rollouts/s")
             if stop_after is not None and written >= stop_after:
                 raise KeyboardInterrupt(f"stopped after {written} parts (stop_after)")
-        if traces_todo:
-            every = int(round(study.record.every / study.sim.dt_control))
-            rcfg = sim_config(study, record_every=every)
-            rb = -(-rec_n // ndev) * ndev
-            ridx = np.arange(rb, dtype=np.int32)
-            scen, _ = sample_scenarios(study, ridx)
-            for lab in traces_todo:
-                t0 = time.perf_counter()
-                rr = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh)
-                out = rr(scen)
-                io.write_parquet(trace_table(lab, out["record"], ridx[:rec_n],
-                                             out["crash_time"]),
-                                 parts / lab / _traces_name(study))
-                run_rec["traces_s"] += time.perf_counter() - t0
-                bar.update(1)
+        for lab in traces_todo:
+            t0 = time.perf_counter()
+            out = rec_runners[lab](rec_scen)
+            io.write_parquet(trace_table(lab, out["record"], rec_idx[:rec_n], out["crash_time"]),
+                             parts / lab / _traces_name(study))
+            run_rec["traces_s"] += time.perf_counter() - t0
+            run_rec["traces_run"] += 1
+            bar.update(1)
     finally:
         bar.close()
         run_rec["wall_s"] = time.perf_counter() - t_start
         run_rec["peak_rss_mib"] = io.peak_rss_mib()
-        if run_rec["units_run"] or traces_todo:
+        if run_rec["units_run"] or run_rec["traces_run"]:
             _append_run(parts / f"run-{pi}.json", run_rec)
 
     if distributed:
