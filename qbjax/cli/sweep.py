@@ -7,6 +7,7 @@ number of CPU devices before the backend starts.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from qbjax.errors import ConfigError
@@ -20,15 +21,23 @@ def _shard(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected I/N such as 0/4, got {text!r}") from None
 
 
+DESCRIPTION = (
+    "Fly every controller of a study over the same sampled scenarios, in resumable chunks, "
+    "and write rollouts.parquet, summary.parquet/.csv, paired differences, traces and "
+    "manifest.json into the results folder. Rerunning an interrupted sweep resumes it."
+)
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "sweep",
         help="run a Monte Carlo study (YAML) and write its rollouts and summary tables",
-        description="Fly every controller of a study over the same sampled scenarios, in "
-        "resumable chunks, and write rollouts.parquet, summary.parquet/.csv, paired "
-        "differences, traces and manifest.json into the results folder. Rerunning an "
-        "interrupted sweep resumes it.",
+        description=DESCRIPTION,
     )
+    _arguments(p)
+
+
+def _arguments(p) -> None:
     p.add_argument("config", help="study YAML file (see qbjax.config)")
     p.add_argument("--out", default=None, help="results folder (overrides `output`)")
     p.add_argument("--n", type=int, default=None, help="rollouts per controller")
@@ -54,7 +63,39 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _setup_backend(args) -> None:
+    """CPU device count and jax.distributed, which must precede JAX's backend start.
+
+    Importing parts of qbjax (and of other commands) may already have started the backend;
+    then the command reruns itself as ``python -m qbjax.cli.sweep``, which imports nothing
+    of JAX before this point.
+    """
+    if args.host_devices is None and not args.distributed:
+        return
+    if args.host_devices is not None and args.host_devices < 1:
+        raise ConfigError(f"--host-devices: must be >= 1, got {args.host_devices}")
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        if os.environ.get("QBJAX_SWEEP_REEXEC"):
+            raise RuntimeError("the JAX backend started before --host-devices/--distributed")
+        os.environ["QBJAX_SWEEP_REEXEC"] = "1"
+        argv = sys.argv[sys.argv.index("sweep") + 1:] if "sweep" in sys.argv else sys.argv[1:]
+        os.execv(sys.executable, [sys.executable, "-m", "qbjax.cli.sweep", *argv])
+    import jax
+
+    if args.host_devices is not None:
+        jax.config.update("jax_num_cpu_devices", args.host_devices)
+    if args.distributed:
+        kw = {}
+        if args.coordinator is not None:
+            kw = {"coordinator_address": args.coordinator, "num_processes": args.num_processes,
+                  "process_id": args.process_id}
+        jax.distributed.initialize(**kw)
+
+
 def run(args) -> int:
+    _setup_backend(args)
     from qbjax.config import load_study
 
     study = load_study(args.config, rollouts=args.n, output=args.out)
@@ -64,17 +105,6 @@ def run(args) -> int:
         print(yaml.safe_dump(study.resolved(), sort_keys=False, default_flow_style=None))
         return 0
     import jax
-
-    if args.host_devices is not None:
-        if args.host_devices < 1:
-            raise ConfigError(f"--host-devices: must be >= 1, got {args.host_devices}")
-        jax.config.update("jax_num_cpu_devices", args.host_devices)
-    if args.distributed:
-        kw = {}
-        if args.coordinator is not None:
-            kw = {"coordinator_address": args.coordinator, "num_processes": args.num_processes,
-                  "process_id": args.process_id}
-        jax.distributed.initialize(**kw)
 
     from qbjax.sweep import format_summary, sweep
 
@@ -93,3 +123,22 @@ def run(args) -> int:
           f"({tp.get('drone_steps_per_s', float('nan')) / 1e6:.2f} M drone-steps/s)\n")
     print(format_summary(result.summary, args.group))
     return 0
+
+
+def _standalone(argv=None) -> int:
+    """``python -m qbjax.cli.sweep ...``: the sweep command alone (no other imports)."""
+    p = argparse.ArgumentParser(prog="qbjax sweep", description=DESCRIPTION)
+    _arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return int(run(args) or 0)
+    except ConfigError as exc:
+        print(f"qbjax sweep: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("qbjax sweep: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(_standalone())
