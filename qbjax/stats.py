@@ -251,7 +251,8 @@ def summarize(rollouts: pd.DataFrame, labels: Sequence[str], *, groups=(),
     n_crash_free; over crash-free rollouts: rmse mean with bootstrap ``rmse_mean_lo/hi``,
     median, p95 and CVaR95; max error median, p95 and max; post-fault RMSE and peak error;
     recovery time median and p95; effort and saturation time means; the median of every
-    ``ctrl_*`` diagnostic; and against the baseline controller (default: the first) the
+    numeric ``ctrl_*`` diagnostic and the rate of every boolean one (over the controllers
+    that report it); and against the baseline controller (default: the first) the
     paired differences ``d_success`` and ``d_rmse`` (this minus baseline) with bootstrap
     intervals. Group bounds are in ``<column>_lo/_hi`` (or ``<column>`` for value groups).
 
@@ -265,7 +266,9 @@ def summarize(rollouts: pd.DataFrame, labels: Sequence[str], *, groups=(),
         baseline: controller the differences are taken against.
     """
     baseline = baseline or labels[0]
-    ctrl_cols = [c for c in rollouts.columns if c.startswith("ctrl_")
+    ctrl_cols = [c for c in rollouts.columns if c.startswith("ctrl_")]
+    ctrl_flags = [c for c in ctrl_cols if pd.api.types.is_bool_dtype(rollouts[c])]
+    ctrl_nums = [c for c in ctrl_cols if c not in ctrl_flags
                  and pd.api.types.is_numeric_dtype(rollouts[c])]
     rows = []
     for gname, blabel, bounds, sub in _iter_groups(rollouts, groups):
@@ -307,8 +310,11 @@ def summarize(rollouts: pd.DataFrame, labels: Sequence[str], *, groups=(),
             row["recovery_time_p95"] = _q(rt, 0.95)
             row["effort_mean"] = _mean(d["effort"].to_numpy(float)[ok])
             row["sat_time_mean"] = _mean(d["sat_time"].to_numpy(float)[ok])
-            for cc in ctrl_cols:
-                row[f"{cc}_median"] = _q(d[cc].to_numpy(float), 0.5)
+            for cc in ctrl_nums:
+                row[f"{cc}_median"] = _q(d[cc].to_numpy(float, na_value=np.nan), 0.5)
+            for cc in ctrl_flags:
+                v = d[cc].dropna()
+                row[f"{cc}_rate"] = float(v.astype(bool).mean()) if len(v) else math.nan
             row["baseline"] = baseline
             if c == baseline or len(base) != n:
                 row.update(d_success=0.0 if c == baseline else math.nan, d_success_lo=math.nan,

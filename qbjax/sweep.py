@@ -683,6 +683,14 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
                                " exactly once; rerun with --force")
         frames.append(d.sort_values("rollout", kind="stable"))
     df = pd.concat(frames, ignore_index=True)
+    for col in df.columns:
+        # A diagnostic only some controllers report is missing (NA) for the others; keep
+        # flags boolean rather than object.
+        if col.startswith("ctrl_") and df[col].dtype == object:
+            try:
+                df[col] = df[col].astype("boolean")
+            except (TypeError, ValueError):
+                pass
     df["success"] = success_column(df, study)
     st = study.stats
     summary = summarize(df, labels, groups=study.groups, confidence=st.confidence,

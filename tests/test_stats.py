@@ -113,6 +113,8 @@ def _table(n=40, seed=0):
             "recovery_time": np.full(n, 1.0), "effort": np.full(n, 50.0), "sat_time": 0.0,
             "crashed": crashed, "success": ~crashed, "ctrl_delay": np.full(n, 0.1),
         }))
+    # A flag only controller a reports (as an FDD's detection): NA for b.
+    rows[0]["ctrl_detected"] = pd.array(np.arange(n) % 4 == 0, dtype="boolean")
     return pd.concat(rows, ignore_index=True), crashed_a
 
 
@@ -128,6 +130,7 @@ def test_summary_counts_intervals_and_paired_differences():
     assert a.rmse_mean == pytest.approx(df[(df.controller == "a") & ~df.crashed].rmse.mean())
     assert a.rmse_mean_lo < a.rmse_mean < a.rmse_mean_hi
     assert a.ctrl_delay_median == pytest.approx(0.1)
+    assert a.ctrl_detected_rate == pytest.approx(0.25) and math.isnan(b.ctrl_detected_rate)
     # b minus baseline a over the scenarios both flew crash-free: exactly +0.01 m.
     assert b.d_rmse == pytest.approx(0.01)
     assert b.d_rmse_lo == pytest.approx(0.01) and b.d_rmse_hi == pytest.approx(0.01)
