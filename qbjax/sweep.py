@@ -508,6 +508,11 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         raise ConfigError(f"--devices: 1..{len(all_devs)} local devices, got {devices}")
     devs = all_devs[:devices] if devices else all_devs
     state = _check_folder(folder, hashes["scenario"], force)
+    cfg = sim_config(study)  # may still refuse the settings
+    rcfg = None
+    if study.record.rollouts:
+        rcfg = sim_config(study, record_every=int(round(study.record.every
+                                                        / study.sim.dt_control)))
 
     # Nothing is written before this point: a bad config leaves the disk untouched.
     if state is None and force and folder.exists() and pi == 0:
@@ -543,7 +548,6 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     mesh = Mesh(np.array(devs), ("batch",))
     ndev = len(devs)
     batch = -(-chunk_rows // ndev) * ndev
-    cfg = sim_config(study)
     nominal = study.nominal().astype(study.sim.dtype)
     by_name = {c.label: c.name for c in study.controllers}
     runners: dict[str, _Runner] = {}
@@ -575,8 +579,6 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
             np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
     rec_runners: dict[str, _Runner] = {}
     if traces_todo:
-        every = int(round(study.record.every / study.sim.dt_control))
-        rcfg = sim_config(study, record_every=every)
         rb = -(-rec_n // ndev) * ndev
         rec_idx = np.arange(rb, dtype=np.int32)
         rec_scen, _ = sample_scenarios(study, rec_idx)
