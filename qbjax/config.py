@@ -414,10 +414,8 @@ def parse_dist(raw, ctx: _Ctx, *, nominal: float | None = None, param: str | Non
         return Dist("choice", values=values, weights=weights)
     if kind == "randint":
         need("low", "high")
-        lo, hi = int(num["low"]), int(num["high"])
-        if isinstance(d["low"], float) or isinstance(d["high"], float):
-            if not (float(d["low"]).is_integer() and float(d["high"]).is_integer()):
-                raise ctx.error("randint bounds must be integers")
+        lo = _number(d["low"], ctx["low"], integer=True)
+        hi = _number(d["high"], ctx["high"], integer=True)
         if hi < lo:
             raise ctx["high"].error(f"must be >= low ({lo}), got {hi}")
         return Dist("randint", low=lo, high=hi)

@@ -593,6 +593,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
             with ThreadPoolExecutor(min(len(compile_jobs), os.cpu_count() or 1)) as pool:
                 list(pool.map(lambda job: job[0].compile(job[1]()), compile_jobs))
             bar.set_description_str(study.name)
+            bar.reset(total=bar.total)  # the time left from flying, not compiling
         run_rec["compile_s"] += time.perf_counter() - t0
         current = None
         for c, lab in units:
