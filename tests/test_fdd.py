@@ -94,6 +94,9 @@ def test_isolates_abrupt_faults_quickly_at_default_noise():
     assert not np.any(np.asarray(rep["false_alarm"]))
     assert np.all(np.asarray(rep["correct"]))
     delay = np.asarray(rep["delay"])
+    # The controller's own per-rollout record says the same.
+    np.testing.assert_allclose(np.asarray(out["ctrl"]["fdd_delay"]), delay, atol=1e-5)
+    assert not np.any(np.asarray(out["ctrl"]["fdd_false_alarm"]))
     assert np.median(delay[:20]) <= 0.3
     assert np.max(delay) < 0.3
     # The estimate after 4 s of faulty flight, within 3 points of the true 15 %.
@@ -113,6 +116,7 @@ def test_no_false_alarm_in_100_noisy_fault_free_squares():
     # The estimates end near 1 (the landing freezes them): a margin to the 7 % threshold.
     for i in range(1, 5):
         assert np.max(np.abs(np.asarray(c[f"fdd_k{i}"]))) < 0.035
+    assert not np.any(np.asarray(c["fdd_false_alarm"]))
     assert not np.any(np.asarray(fdd.detection_report(c, batch.fault)["false_alarm"]))
 
 

@@ -88,14 +88,15 @@ class AFTCState(NamedTuple):
     Attributes:
         int_e: (6,) error integral shared by both SMCs.
         fdd: the estimator's state (it runs under either knowledge source).
-        oracle: the true fault, known to the oracle source only (a healthy placeholder for
-            the FDD source, which never reads it).
+        truth: the scenario's true fault (healthy when init_state got no scenario). The
+            oracle source's knowledge reads it; under the FDD source the controller never
+            does: only `diagnostics` does, to report the detection delay and false alarms.
         switch_time: time the reconfigured controller took over [s]; +inf before.
     """
 
     int_e: jnp.ndarray
     fdd: fdd.FDDState
-    oracle: Fault
+    truth: Fault
     switch_time: jnp.ndarray
 
 
@@ -167,16 +168,16 @@ def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndar
 
 def _init_state(gains: AFTCGains, nominal: Params, scenario, source: str) -> AFTCState:
     dtype = jnp.result_type(nominal.m, jnp.float32)
-    if source == "oracle":
-        if scenario is None:
+    if scenario is None:
+        if source == "oracle":
             raise ValueError("aftc_oracle: init_state needs the scenario (its fault)")
-        oracle = jax.tree.map(lambda v: jnp.asarray(v), scenario.fault)
+        truth = no_fault(dtype)
     else:
-        oracle = no_fault(dtype)
+        truth = jax.tree.map(lambda v: jnp.asarray(v), scenario.fault)
     return AFTCState(
         int_e=jnp.zeros(6, dtype),
         fdd=fdd.init(gains.fdd, nominal, dtype),
-        oracle=oracle,
+        truth=truth,
         switch_time=jnp.asarray(jnp.inf, dtype),
     )
 
@@ -184,7 +185,7 @@ def _init_state(gains: AFTCGains, nominal: Params, scenario, source: str) -> AFT
 def knowledge(state: AFTCState, fdd_state: fdd.FDDState, t, source: str):
     """(known, k): whether a fault is known at time t and the loss to compensate (4,)."""
     if source == "oracle":
-        f = state.oracle
+        f = state.truth
         known = (t >= f.onset) & jnp.any(f.k > 0)
         return known, f.k * fault_profile(f, jnp.asarray(t, f.k.dtype))
     return fdd.detected(fdd_state), fdd.known_loss(fdd_state)
@@ -209,8 +210,18 @@ def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, 
 
 
 def diagnostics(state: AFTCState) -> dict[str, jnp.ndarray]:
-    """FDD record (`qbjax.fdd.diagnostics`) and the time the reconfigured SMC took over."""
+    """FDD record (`qbjax.fdd.diagnostics`), its verdict against the true fault, and the
+    time the reconfigured SMC took over.
+
+    Adds ``fdd_delay`` (detection - onset; NaN without a detection after the onset),
+    ``fdd_false_alarm`` (a detection before the onset, or any detection in a fault-free
+    flight) and ``fdd_correct`` (detected after the onset on a rotor that has a loss).
+    """
     out = fdd.diagnostics(state.fdd)
+    rep = fdd.detection_report(out, state.truth)
+    out["fdd_delay"] = rep["delay"]
+    out["fdd_false_alarm"] = rep["false_alarm"]
+    out["fdd_correct"] = rep["correct"]
     out["switch_time"] = state.switch_time
     return out
 
