@@ -3,20 +3,20 @@
 # study: 15 % loss of rotor 4 at 20 s under parameter uncertainty, sensor noise and a random
 # gyroscopic disturbance. Tuned: the nominal SMC's gains (flown until the fault is flagged)
 # and the reconfigured SMC's; the detector's thresholds act through discrete events and stay
-# as designed (qbjax.tune.NOT_TUNED). Each step flies a fresh batch of the study's scenarios
-# over the first 50 s of the square (take-off, hover, the fault at 20 s, the first two
-# legs); validation and the held-out test (the study's own 200 rollouts, never seen by the
-# tuner) fly the full 84 s with the true laws.
+# as designed (qbjax.tune.NOT_TUNED). Each step flies a fresh batch of 16 of the study's
+# scenarios over the full 84 s square; the first half of the steps replaces the boundary
+# layers by their tanh surrogate, the second half differentiates the true law. Validation
+# (every 5 steps) and the held-out test (the study's own 200 rollouts, never seen by the
+# tuner) fly the true laws.
 study: fault15.yaml
 tune:
   controller: aftc
-  duration: 50.0
   steps: 60
-  batch: 24
+  batch: 16
   seed: 2012
   lr: 0.08
   warmup: 5
-  smooth: [[0.0, 1.0], [0.4, 0.5], [0.75, 0.25]]
+  smooth: [[0.0, 1.0], [0.5, 0.0]]   # tanh(s / delta) first, then the true sat(s / delta)
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
               crash_weight: 1.0, aggregate: mean}
   bounds: {ratio: 10, fields: {fdd: {fixed: true}, k_max: {fixed: true}}}

@@ -2,20 +2,18 @@
 # configs/tune_flc.yaml) against the Chapter 4 noise study: random drag, gyroscopic
 # disturbance and noise on every sensor channel. The gains are the coefficients of the
 # per-axis error polynomials (x, y, z: fourth order; yaw: second order); each stays within
-# a factor 10 of its hand-chosen value. Each step flies a fresh batch of the study's
-# scenarios over the first 50 s of the square (take-off, hover and the first two legs);
-# validation and the held-out test (the study's own 200 rollouts, never seen by the tuner)
-# fly the full 84 s with the true control laws.
+# a factor 10 of its hand-chosen value. Each step flies a fresh batch of 16 of the study's
+# scenarios over the full 84 s square; validation (every 5 steps) and the held-out test (the
+# study's own 200 rollouts, never seen by the tuner) fly the same law.
 study: noise.yaml
 tune:
   controller: flc
-  duration: 50.0
   steps: 60
-  batch: 24
+  batch: 16
   seed: 104
   lr: 0.08
   warmup: 5
-  smooth: [[0.0, 1.0], [0.4, 0.5], [0.75, 0.25]]
+  smooth: [[0.0, 0.0]]           # the law has no switching: nothing to smooth
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
               crash_weight: 1.0, aggregate: mean}
   bounds: {ratio: 10}

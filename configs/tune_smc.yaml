@@ -1,19 +1,19 @@
 # Gradient tuning of the SMC's gains (qbjax tune configs/tune_smc.yaml) against the Chapter 4
 # noise study: random drag, gyroscopic disturbance and noise on every sensor channel. Each
-# step flies a fresh batch of the study's scenarios (training seed) over the first 50 s of
-# the square (take-off, hover and the first two legs); validation and the held-out test fly
-# the full 84 s with the true control laws. The test set is the study's own 200 rollouts,
+# step flies a fresh batch of 16 of the study's scenarios (training seed) over the full 84 s
+# square; the first half of the steps replaces the boundary layers sat(s / delta) by
+# tanh(s / delta), the second half differentiates the true law. Validation (every 5 steps)
+# and the held-out test fly the true laws. The test set is the study's own 200 rollouts,
 # which the tuner never sees.
 study: noise.yaml
 tune:
   controller: smc
-  duration: 50.0
   steps: 60
-  batch: 24
+  batch: 16
   seed: 104
   lr: 0.08
   warmup: 5
-  smooth: [[0.0, 1.0], [0.4, 0.5], [0.75, 0.25]]
+  smooth: [[0.0, 1.0], [0.5, 0.0]]   # tanh(s / delta) first, then the true sat(s / delta)
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
               crash_weight: 1.0, aggregate: mean}
   bounds: {ratio: 10}

@@ -19,8 +19,14 @@ with ``z = 0`` at the hand-chosen default. Entries whose default is not positive
 ``delta <= 0`` that selects sign switching) and integer leaves are held fixed.
 
 Sign and saturation inside the controllers are replaced by tanh only while tuning
-(`SimConfig.smooth`, annealed by the schedule `smooth`); validation, best-gain selection and
-every reported number use the true control laws (``smooth = 0``) on the full flight.
+(`SimConfig.smooth`, set per stage by the schedule `smooth`); validation, best-gain selection
+and every reported number use the true control laws (``smooth = 0``) on the full flight. The
+width factor w of `qbjax.controllers.base.switch` turns sign(s) into tanh(s / (0.01 w)) and a
+boundary layer sat(s / delta) into tanh(s / (delta w)). For a sign law, decreasing widths
+anneal towards the true law. A boundary layer is already Lipschitz, and shrinking w would
+move its surrogate towards sign, away from it; so the default schedule flies tanh(s / delta)
+(w = 1) for the first half of the steps and the exact law (w = 0, whose gradient exists
+almost everywhere) for the second.
 
 Everything here is host-side orchestration of jitted JAX functions and NumPy; the history is a
 list of plain dicts (`qbjax.tune_io` turns it into a dataframe).
@@ -356,7 +362,7 @@ class Schedule:
     warmup: int = 5
     final_lr: float = 0.1
     clip: float = 1.0
-    smooth: tuple[tuple[float, float], ...] = ((0.0, 1.0), (0.4, 0.5), (0.75, 0.25))
+    smooth: tuple[tuple[float, float], ...] = ((0.0, 1.0), (0.5, 0.0))
     val_every: int = 5
     checkpoint_every: int = 5
 

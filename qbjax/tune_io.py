@@ -6,15 +6,16 @@ the tuner's own settings::
     study: noise.yaml              # path relative to this file, or an inline study mapping
     tune:
       controller: smc              # registry name (need not be among the study's controllers)
-      duration: 50.0               # tuning flight [s] (validation and test fly the study's)
+      duration: 84.0               # tuning flight [s] (default and at most the study's;
+                                   # validation and test always fly the study's)
       steps: 60                    # gradient steps
-      batch: 24                    # training scenarios per step (fresh every step)
+      batch: 16                    # training scenarios per step (fresh every step)
       seed: 5                      # training stream: the study's sampler with this seed
       lr: 0.08                     # peak Adam step in the unconstrained gain space
       warmup: 5                    # linear warm-up steps, then cosine decay
       final_lr: 0.1                # fraction of lr left at the end
       clip: 1.0                    # global-norm gradient clip
-      smooth: [[0.0, 1.0], [0.4, 0.5], [0.75, 0.25]]   # (fraction of steps, tanh width)
+      smooth: [[0.0, 1.0], [0.5, 0.0]]   # (fraction of steps, tanh width; 0: true law)
       start: default               # default (the hand-chosen gains) or a gains YAML file
       objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05,
                   envelope_weight: 1.0, crash_weight: 1.0, aggregate: mean, alpha: 0.2}
@@ -245,7 +246,7 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
     n_steps = _num(t.get("steps", 60), file, "tune.steps", integer=True, lo=1)
     if steps is not None:
         n_steps = _num(steps, None, "--steps", integer=True, lo=1)
-    batch = _num(t.get("batch", 24), file, "tune.batch", integer=True, lo=1)
+    batch = _num(t.get("batch", 16), file, "tune.batch", integer=True, lo=1)
     seed = _num(t.get("seed", study.seed + 1), file, "tune.seed", integer=True, lo=0,
                 hi=2**31 - 1)
 
