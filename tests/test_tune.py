@@ -147,8 +147,9 @@ def test_gradient_matches_central_differences(name):
     """jax.grad of the tuning loss against central differences, float64, smooth = 1.
 
     A 6 s flight covers lift-off and the climb (the fault-tolerant ones lose 15 % of rotor
-    4 at 4 s, in the air, so that the AFTC's detector flags it and reconfigures). Direction: half the normalised gradient plus half a random
-    unit vector, so the directional derivative is far from zero. With h = 1e-5 in z the
+    4 at 4 s, in the air, so that the AFTC's detector flags it and reconfigures).
+    Direction: half the normalised gradient plus half a random unit vector, so the
+    directional derivative is far from zero. With h = 1e-5 in z the
     central difference has a truncation error of order h^2 |L'''| ~ 1e-10 of the loss; the
     bound 1e-4 (relative) leaves room for the few clip / max kinks of the laws that a step
     of h may cross.
