@@ -406,7 +406,8 @@ def spearman(x: np.ndarray, y: np.ndarray, confidence: float = 0.95
     z = NormalDist().inv_cdf(0.5 + confidence / 2)
     se = math.sqrt((1 + rho * rho / 2) / (n - 3))
     a = math.atanh(min(max(rho, -0.999999), 0.999999))
-    return rho, math.tanh(a - z * se), math.tanh(a + z * se)
+    # At |rho| = 1 the clipped atanh can put a bound a rounding step inside rho.
+    return rho, min(math.tanh(a - z * se), rho), max(math.tanh(a + z * se), rho)
 
 
 def varied_factors(rollouts: pd.DataFrame, study) -> list[str]:
@@ -580,9 +581,9 @@ class _Writer:
 
     def table(self, name: str, caption: str, display: pd.DataFrame,
               numeric: pd.DataFrame | None = None, latex: bool = True, sig: int = 4,
-              sparse: bool = False) -> None:
+              sparse: bool = False, show: bool = True) -> None:
         """Write a table as Markdown, LaTeX and CSV (`numeric` at full precision, else the
-        display table itself)."""
+        display table itself); `show` puts it on the page (else the page links it)."""
         d = self.root / "tables"
         d.mkdir(parents=True, exist_ok=True)
         md = T.to_markdown(display, sig=sig, sparse=sparse, number=T.fmt_sig)
@@ -599,8 +600,8 @@ class _Writer:
         self.files.append(f"tables/{name}.csv")
         self.tables[name] = caption
         self.table_md[name] = md
-        self.table_html[name] = _html_table(display, sig, sparse)
-        self.order.append(("table", name))
+        self.table_html[name] = _html_table(display, sig)
+        self.order.append(("table" if show else "link", name))
 
     def data(self, name: str, df: pd.DataFrame) -> None:
         """A CSV of data behind a figure (full precision), not shown on the page."""
@@ -614,12 +615,13 @@ class _Writer:
         self.order.append(("note", name))
 
 
-def _html_table(df: pd.DataFrame, sig: int, sparse: bool) -> str:
+def _html_table(df: pd.DataFrame, sig: int) -> str:
     shown = df.copy()
     for c in shown.columns:
         shown[c] = [T._cell(v, sig, T.fmt_sig) for v in shown[c]]
-    text = shown.to_html(escape=True, border=0, classes="tbl", na_rep="–")
-    return text
+    if not isinstance(shown.index, pd.RangeIndex):
+        shown = shown.reset_index()  # index labels as plain columns: one header row
+    return shown.to_html(escape=True, border=0, classes="tbl", na_rep="–", index=False)
 
 
 def _staging(out: Path) -> Path:
@@ -730,12 +732,14 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
         n_rec = len(rec_ids)
         mark = ("" if onset is None else " The red dotted line marks the fault onset."
                 if onset[1] - onset[0] < 1e-9 else
-                " The red span covers the fault onsets of the recorded rollouts.")
+                " The red bar along the top of each panel spans the fault onsets of the "
+                "recorded rollouts (the figure aligned on each rollout's onset follows).")
         w.figure("error_envelope",
                  f"Norm of the position error against time for the first {n_rec} rollouts of each "
                  "controller (the same scenarios for each): median and 5–95 % band over the "
-                 "rollouts still flying; a crashed rollout leaves the envelope at its crash "
-                 f"time.{mark}",
+                 "rollouts still flying (a crashed rollout leaves the envelope at its crash "
+                 "time; times at which under a quarter of them fly are not drawn), or each "
+                 f"rollout when there are under 10.{mark}",
                  lambda: rf.envelope_figure(env, labels, names, onset, crashed, few))
         if onset is not None and onset[1] - onset[0] > 1e-9:
             errs_on = error_traces(s.traces, rec_f, align_onset=True)
@@ -747,7 +751,8 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
             w.figure("error_envelope_onset",
                      "Norm of the position error against time since each rollout's own fault onset "
                      "(at 0, red line): median and 5–95 % band of the recorded faulty "
-                     "rollouts.",
+                     "rollouts, from 5 s before the onset; late onsets leave little flight "
+                     "after them, so the band ends where under a quarter of the rollouts fly.",
                      lambda: rf.envelope_figure(env_on, labels, names, (0.0, 0.0), crashed_f,
                                                 few_on, x_label="time since fault onset [s]",
                                                 title_suffix=" (aligned on fault onset)"))
@@ -878,7 +883,8 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
         disp, num = T.robustness_table(s.summary, labels, g.name, names)
         if len(disp):
             w.table(f"robustness_{_slug(g.name)}",
-                    f"Robustness summary per bin of {g.name.replace('*', ' × ')}", disp, num)
+                    f"Robustness summary per bin of {g.name.replace('*', ' × ')}", disp, num,
+                    show=len(g.by) == 1)
     if len(labels) > 1 and len(s.paired):
         disp, num = T.paired_display(s.paired, "all", names)
         if len(disp):
@@ -890,11 +896,17 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
 
     return {
         "title": f"{study.name}: {n_per} rollouts × {len(labels)} controllers",
-        "study": study.name, "source": str(s.folder), "controllers": labels,
+        "study": study.name, "source": _shown(s.folder), "controllers": labels,
         "rollouts_per_controller": n_per, "config_text": s.config_text,
         "manifest": s.manifest,
         "lead": _lead(study, labels, names, n_per),
     }
+
+
+def _shown(folder: Path) -> str:
+    """A folder as the command line would name it: relative to here when inside."""
+    rel = os.path.relpath(Path(folder).resolve())
+    return rel if not rel.startswith("..") else str(folder)
 
 
 def _slug(name: str) -> str:
@@ -1096,7 +1108,7 @@ def _tuning_report(t: TuningData, w: _Writer) -> dict[str, Any]:
     lead = (f"Gain tuning of {ctrl or name}: "
             + "; ".join(f"{m}: {steps[m]} rows, {flown.get(m, 0)} training rollouts"
                         for m in steps) + ".")
-    return {"title": f"Gain tuning: {ctrl or name}", "study": name, "source": str(t.folder),
+    return {"title": f"Gain tuning: {ctrl or name}", "study": name, "source": _shown(t.folder),
             "controllers": [t.controller] if t.controller else [],
             "config_text": t.config_text, "manifest": t.manifest, "lead": lead}
 
@@ -1142,7 +1154,8 @@ table.tbl{border-collapse:collapse;font-size:.82rem;margin:.6rem 0 1.2rem}
 table.tbl th,table.tbl td{padding:.2rem .5rem;text-align:right;border:0}
 table.tbl thead th{border-bottom:1.5px solid #333}table.tbl tbody tr:last-child td,
 table.tbl tbody tr:last-child th{border-bottom:1.5px solid #333}
-table.tbl tbody th{text-align:left}.caption{font-size:.9rem;font-weight:600;margin-bottom:0}
+table.tbl tbody th,table.tbl td:first-child,table.tbl th:first-child{text-align:left}
+.caption{font-size:.9rem;font-weight:600;margin-bottom:0}
 .note{background:#f6f6f6;border-left:3px solid #bbb;padding:.4rem .8rem;font-size:.9rem}
 pre{background:#f6f6f6;padding:.7rem;overflow-x:auto;font-size:.78rem}
 """
@@ -1181,6 +1194,11 @@ def _write_pages(w: _Writer, meta: Mapping[str, Any], kind: str) -> None:
             md += [f"### Table: {name}", "", f"**{w.tables[name]}**", "", w.table_md[name],
                    f"Files: [md](tables/{name}.md), [tex](tables/{name}.tex), "
                    f"[csv](tables/{name}.csv)", ""]
+    links = [n for k, n in w.order if k == "link"]
+    if links:
+        md += ["## More tables", ""] + [
+            f"- {w.tables[n]}: [md](tables/{n}.md), [tex](tables/{n}.tex), "
+            f"[csv](tables/{n}.csv)" for n in links] + [""]
     if notes:
         md += ["## Left out", ""] + [f"- **{n}**: {r}" for n, r in notes] + [""]
     if meta.get("config_text"):
@@ -1206,6 +1224,10 @@ def _write_pages(w: _Writer, meta: Mapping[str, Any], kind: str) -> None:
                      f"<figcaption>{esc(w.figures[name])}</figcaption></figure>"]
         elif k == "table":
             body += [f'<p class="caption">{esc(w.tables[name])}</p>', w.table_html[name]]
+    if links:
+        body.append("<h2>More tables</h2>")
+        body += [f"<details><summary>{esc(w.tables[n])}</summary>{w.table_html[n]}</details>"
+                 for n in links]
     if notes:
         body.append("<h2>Left out</h2>")
         body += [f'<p class="note"><b>{esc(n)}</b>: {esc(r)}</p>' for n, r in notes]

@@ -29,7 +29,7 @@ from qbjax.plotting import STYLE  # noqa: E402
 REPORT_STYLE = {
     **STYLE,
     "figure.dpi": 100,
-    "savefig.dpi": 200,
+    "savefig.dpi": 160,
     "font.size": 9,
     "axes.titlesize": 9,
     "axes.labelsize": 9,
@@ -105,9 +105,16 @@ def _mark_onset(ax, onset: tuple[float, float] | None, label: bool = True) -> No
     if hi - lo < 1e-9:
         ax.axvline(lo, color=FAULT_COLOR, linestyle=":", linewidth=1.2,
                    label="fault onset" if label else None)
-    else:
-        ax.axvspan(lo, hi, color=FAULT_COLOR, alpha=0.08, linewidth=0,
+    else:  # a bar along the top: shading most of the flight would hide the data's colour
+        ax.axvspan(lo, hi, ymin=0.965, ymax=1.0, color=FAULT_COLOR, alpha=0.55, linewidth=0,
                    label="fault onset range" if label else None)
+
+
+def _err(v, lo, hi) -> np.ndarray:
+    """Error-bar lengths (2, n) of intervals [lo, hi] around v; rounding can put a bound a
+    hair inside its estimate (a Wilson bound at a rate of 1), so lengths are floored at 0."""
+    v, lo, hi = (np.atleast_1d(np.asarray(a, float)) for a in (v, lo, hi))
+    return np.clip(np.vstack([v - lo, hi - v]), 0.0, None)
 
 
 def _grid(n: int) -> tuple[int, int]:
@@ -140,8 +147,9 @@ def envelope_figure(env: pd.DataFrame, labels: Sequence[str], names: Mapping[str
         raise NothingToDraw("no recorded trajectories")
     pos = env[["q05", "q50", "q95"]].to_numpy(float)
     pos = pos[np.isfinite(pos) & (pos > 0)]
+    floor = max(float(np.quantile(pos, 0.01)), 1e-5) if pos.size else 1e-5
     if log is None:
-        log = pos.size > 0 and np.quantile(pos, 0.99) / max(np.quantile(pos, 0.01), 1e-6) > 100
+        log = pos.size > 0 and np.quantile(pos, 0.99) / floor > 100
     rows, cols = _grid(len(labels))
     kinds: set[str] = set()
     with plt.rc_context(REPORT_STYLE):
@@ -159,15 +167,17 @@ def envelope_figure(env: pd.DataFrame, labels: Sequence[str], names: Mapping[str
             if few:
                 kinds.add("each")
                 for tt, ee, crash in traces[lab]:
-                    ax.plot(tt, np.maximum(ee, 1e-5) if log else ee, color=c, linewidth=0.8,
-                            alpha=0.8)
+                    ax.plot(tt, ee, color=c, linewidth=0.8, alpha=0.8)
                     if crash and tt.size:
                         kinds.add("crash")
-                        ax.plot(tt[-1], max(ee[-1], 1e-5), marker="x", color="k",
-                                markersize=5, linestyle="none")
+                        ax.plot(tt[-1], ee[-1], marker="x", color="k", markersize=5,
+                                linestyle="none")
             else:
                 kinds.add("band")
-                lo = np.maximum(e["q05"], 1e-5) if log else e["q05"]
+                # Quantiles of the last few survivors would draw noise: keep the times at
+                # which at least a quarter of the rollouts (and 3) are still flying.
+                e = e[e["n"] >= max(3, math.ceil(0.25 * n_max))]
+                lo = np.maximum(e["q05"], floor) if log else e["q05"]
                 ax.fill_between(e["t"], lo, e["q95"], color=c, alpha=0.25, linewidth=0)
                 ax.plot(e["t"], e["q50"], color=c, linewidth=1.3)
             _mark_onset(ax, onset, label=False)
@@ -178,12 +188,17 @@ def envelope_figure(env: pd.DataFrame, labels: Sequence[str], names: Mapping[str
             ax.set_title(f"{names.get(lab, lab)}  (n = {n_rec}{extra})", loc="left")
             if k % cols == 0:
                 ax.set_ylabel("|position error| [m]")
+        if log:  # errors under the floor (1e-5 m or the 1st percentile) run off the axis
+            top = max(float(pos.max()), *(float(np.nanmax(ee)) for tr in (traces or {}).values()
+                                          for _, ee, _ in tr if ee.size)) if pos.size else 1.0
+            axs[0, 0].set_ylim(floor, top * 1.6)
         for ax in axs[-1, :]:
             ax.set_xlabel(x_label)
         if cols == 2 and len(labels) % 2:
             axs[-2, 1].xaxis.set_tick_params(labelbottom=True)
             axs[-2, 1].set_xlabel(x_label)
-        fig.suptitle("Position-error envelope over time" + title_suffix, x=0.01, ha="left",
+        what = "Position error" if kinds == {"each"} else "Position-error envelope"
+        fig.suptitle(f"{what} over time" + title_suffix, x=0.01, ha="left",
                      fontweight="bold")
         # Room for one legend line between the title and the panels' own titles.
         height = fig.get_figheight()
@@ -212,8 +227,8 @@ def _envelope_legend(fig, kinds: set[str], onset, top: float) -> None:
             h.append(Line2D([], [], color=FAULT_COLOR, linestyle=":", linewidth=1.2,
                             label="fault onset"))
         else:
-            h.append(Patch(color=FAULT_COLOR, alpha=0.15, linewidth=0,
-                           label="fault onset range"))
+            h.append(Patch(color=FAULT_COLOR, alpha=0.55, linewidth=0,
+                           label="fault onset range (bar at the top)"))
     fig.legend(handles=h, loc="upper left", ncol=len(h), bbox_to_anchor=(0.0, top),
                borderaxespad=0.1)
 
@@ -284,11 +299,15 @@ def overall_figure(summary: pd.DataFrame, labels: Sequence[str], names: Mapping[
         for yi, (lab, r) in zip(y, s.iterrows(), strict=True):
             c = controller_color(lab, labels)
             p, lo, hi = 100 * r["success_rate"], 100 * r["success_lo"], 100 * r["success_hi"]
-            a1.errorbar(p, yi, xerr=[[p - lo], [hi - p]], fmt="o", color=c, capsize=3)
+            a1.errorbar(p, yi, xerr=_err(p, lo, hi), fmt="o", color=c, capsize=3)
             m, mlo, mhi = r["rmse_mean"], r["rmse_mean_lo"], r["rmse_mean_hi"]
             if np.isfinite(m):
-                a2.errorbar(m, yi, xerr=[[m - mlo], [mhi - m]] if np.isfinite(mlo) else None,
+                a2.errorbar(m, yi, xerr=_err(m, mlo, mhi) if np.isfinite(mlo) else None,
                             fmt="o", color=c, capsize=3)
+        rm = s[["rmse_mean", "rmse_mean_lo", "rmse_mean_hi"]].to_numpy(float)
+        rm = rm[np.isfinite(rm) & (rm > 0)]
+        if rm.size and rm.max() / rm.min() > 30:
+            a2.set_xscale("log")
         a1.set_yticks(y, [names.get(k, k) for k in s.index])
         a1.set_ylim(-0.6, len(s) - 0.4)
         a1.set_xlim(-3, 103)
@@ -324,7 +343,7 @@ def success_curve_figure(table: pd.DataFrame, labels: Sequence[str], names: Mapp
             x = 0.5 * (d["lo"] + d["hi"]).to_numpy() * scale
             x = x + (j - (len(keep) - 1) / 2) * 0.06 * width  # dodge: intervals stay apart
             p = 100 * d["rate"].to_numpy()
-            err = [p - 100 * d["rate_lo"].to_numpy(), 100 * d["rate_hi"].to_numpy() - p]
+            err = _err(p, 100 * d["rate_lo"].to_numpy(), 100 * d["rate_hi"].to_numpy())
             ax.errorbar(x, p, yerr=err, fmt="o-", color=controller_color(lab, labels),
                         capsize=2.5, markersize=4, linewidth=1.2, label=names.get(lab, lab))
         edges = np.unique(np.concatenate([t["lo"], t["hi"]])) * scale
@@ -338,7 +357,7 @@ def success_curve_figure(table: pd.DataFrame, labels: Sequence[str], names: Mapp
         ax.set_ylim(-3, 103)
         ax.set_xlabel(x_label)
         ax.set_ylabel("success rate [%]")
-        ax.legend(loc="best", ncol=min(3, len(keep)))
+        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5))
         ax.set_title(f"Success rate per bin (Wilson {100 * confidence:.0f} % intervals)",
                      loc="left", pad=12)
         fig.tight_layout()
@@ -432,8 +451,8 @@ def tornado_figure(sens: pd.DataFrame, labels: Sequence[str], names: Mapping[str
             rho = d["rho"].to_numpy(float)
             c = controller_color(lab, labels)
             ax.barh(y, rho, color=c, alpha=0.8, height=0.65)
-            err = np.vstack([rho - d["rho_lo"].to_numpy(float), d["rho_hi"].to_numpy(float)
-                             - rho])
+            err = np.clip(np.vstack([rho - d["rho_lo"].to_numpy(float),
+                                     d["rho_hi"].to_numpy(float) - rho]), 0, None)
             ax.errorbar(rho, y, xerr=err, fmt="none", ecolor="0.2", capsize=1.5,
                         linewidth=0.8)
             ax.axvline(0, color="0.3", linewidth=0.8)
@@ -468,14 +487,19 @@ def fdd_delay_figure(delays: pd.DataFrame, labels: Sequence[str], names: Mapping
         fig, axs = plt.subplots(1, 2 if vary else 1, figsize=(WIDTH if vary else WIDTH * 0.6,
                                                              2.8), squeeze=False)
         ax = axs[0, 0]
-        hi = float(np.quantile(d["delay"], 0.99)) if len(d) > 1 else float(d["delay"].max())
-        bins = np.linspace(0, max(hi, 1e-3) * 1.05, 25)
+        allv = d["delay"].to_numpy(float)
+        lo, hi = float(allv.min()), float(allv.max())
+        log = lo > 0 and hi / lo > 20  # a few slow detections beside many fast ones
+        bins = (np.geomspace(lo / 1.1, hi * 1.1, 30) if log
+                else np.linspace(0.0, max(hi, 1e-3) * 1.05, 25))
         for lab in keep:
             v = d.loc[d["controller"] == lab, "delay"].to_numpy(float)
             c = controller_color(lab, labels)
-            ax.hist(np.clip(v, 0, bins[-1]), bins=bins, histtype="stepfilled", alpha=0.35,
-                    color=c, edgecolor=c, linewidth=1.0,
-                    label=f"{names.get(lab, lab)} (median {np.median(v):.2f} s, n = {len(v)})")
+            ax.hist(v, bins=bins, histtype="stepfilled", alpha=0.35, color=c, edgecolor=c,
+                    linewidth=1.0,
+                    label=f"{names.get(lab, lab)} (median {np.median(v):.3g} s, n = {len(v)})")
+        if log:
+            ax.set_xscale("log")
         ax.set_xlabel("detection delay after fault onset [s]")
         ax.set_ylabel("rollouts")
         ax.legend(loc="upper right")
@@ -489,6 +513,8 @@ def fdd_delay_figure(delays: pd.DataFrame, labels: Sequence[str], names: Mapping
                            linewidths=0)
             ax.set_xlabel("loss of effectiveness k [%]")
             ax.set_ylabel("detection delay [s]")
+            if log:
+                ax.set_yscale("log")
             ax.set_title("Delay against fault magnitude", loc="left")
             if len(keep) > 1:
                 ax.legend(loc="upper right")
