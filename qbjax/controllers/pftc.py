@@ -30,10 +30,12 @@ every flight, the authority and the stiffness the worst fault it is meant for ne
    and -3.2 +- 13.8j (SMC's: -1.0, -5.5, -4.3 +- 12.7j), and the peak tilt of a step torque
    falls from 0.013 to 0.010 rad per rad/s^2 and settles in 1.2 s instead of 2.7 s. The
    position integral weight is doubled (kp 1) so x, y recover the offset the transient
-   leaves; z takes lambda 4, kp 4, K 4. Among the candidates flown in
-   ``studies/chapter5.py`` (``pftc_design.csv``: healthy, 15-45 % on rotor 4, 15 and 30 %
-   on rotor 1, default noise) this shape had the smallest post-fault peak error at every
-   magnitude without a worse healthy flight.
+   leaves; z takes lambda 4, kp 4, K 4. Candidates flown in ``studies/chapter5.py``
+   (``results/chapter5/pftc_design.csv``: healthy, 15-45 % on rotor 4, 15 and 30 % on
+   rotor 1, default noise): SMC's loop shape with this authority peaks at 56 mm after a 15 %
+   loss and at 0.92 m after 35 %; this shape at 29 mm and 0.18 m, the smallest peak at 25 %
+   and 45 % and within 4 mm of the best candidate at 15 and 30 % (attitude kp 24 does 0.16 m
+   at 35 % but 0.91 m at 45 %); healthy, 12 mm against SMC's 17 mm.
 
 The trade-off the thesis names is the authority: a wider layer rejects larger faults but
 also lets large errors (take-off, corners) command proportionally more, where SMC's
