@@ -15,6 +15,9 @@ REGISTRY: dict[str, str] = {
     "smc": "qbjax.controllers.smc",
     "flc": "qbjax.controllers.flc",
     "bsc": "qbjax.controllers.bsc",
+    "pftc": "qbjax.controllers.pftc",
+    "aftc": "qbjax.controllers.aftc",
+    "aftc_oracle": "qbjax.controllers.aftc_oracle",
 }
 
 
