@@ -275,6 +275,55 @@ def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarr
     return _bits_to_normal(bits, dtype)
 
 
+def _finite_or_no_gradient(f, batch_last: bool = False):
+    """`f` whose reverse-mode gradient is zero for every rollout whose outputs of `f` are not
+    all finite.
+
+    A vehicle whose step blows up (inf or NaN) is frozen by the rollout, so that step
+    contributes nothing to any metric, and the cotangent reaching it is zero; but the
+    linearisation of the step itself holds the infinities, and 0 * inf is NaN, which would
+    then flow into the gains shared by the whole batch. Masking the input cotangents of such
+    rollouts after the step's own VJP removes them. The forward computation is `f` itself;
+    forward-mode differentiation is not supported through it.
+
+    Args:
+        f: the function; with `batch_last` every array argument and output carries the
+            batch as its last axis, else `f` sees one rollout (e.g. inside a vmap).
+        batch_last: see `f`.
+    """
+
+    def ok_of(out):
+        ok = jnp.asarray(True)
+        for v in jax.tree.leaves(out):
+            if jnp.issubdtype(v.dtype, jnp.inexact):
+                fin = jnp.isfinite(v)
+                lead = tuple(range(v.ndim - 1)) if batch_last else None
+                ok = ok & (jnp.all(fin, axis=lead) if (v.ndim > 1 or not batch_last) else fin)
+        return ok
+
+    @jax.custom_vjp
+    def g(*args):
+        return f(*args)
+
+    def fwd(*args):
+        out, vjp = jax.vjp(f, *args)
+        return out, (vjp, ok_of(out))
+
+    def bwd(res, ct):
+        vjp, ok = res
+        cts = vjp(ct)
+
+        def mask(c):
+            if not jnp.issubdtype(c.dtype, jnp.inexact):
+                return c
+            return jnp.where(ok, c, jnp.zeros_like(c))  # ok: () or (B,) against (..., B)
+
+        return jax.tree.map(mask, cts)
+
+    g.defvjp(fwd, bwd)
+    return g
+
+
 def _batch_last(tree):
     return jax.tree.map(lambda v: jnp.moveaxis(v, 0, -1) if jnp.ndim(v) else v, tree)
 
@@ -302,10 +351,11 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     shift = jnp.asarray(shift_np, dtype)  # centre window sums on the reference (precision)
     smooth_kw = {"smooth": cfg.smooth} if cfg.smooth else {}
 
-    def control(meas, ref, cstate, t):
+    def control(gains, nominal, meas, ref, cstate, t):
         return ctrl.control(gains, nominal, meas, ref, cstate, t, dtc, **smooth_kw)
 
-    vcontrol = jax.vmap(control, in_axes=(-1, None, -1, None), out_axes=-1)
+    vcontrol = jax.vmap(_finite_or_no_gradient(control), in_axes=(None, None, -1, None, -1, None),
+                        out_axes=-1)
     cstate0 = jax.vmap(ctrl.init_state, in_axes=(None, None, 0), out_axes=-1)(
         gains, nominal, scenarios)
 
@@ -316,7 +366,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     carry0 = Carry(x0, cstate0, acc0, buf0)
     delay = jnp.clip(sc.noise.delay, 0, cfg.max_delay)
 
-    def physics(x, F_cmd, eff, Omega, wind):
+    @functools.partial(_finite_or_no_gradient, batch_last=True)
+    def physics(x, F_cmd, p, eff, Omega, wind):
         def sub(x, hit):
             x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind)
             hard = (x_new[plant.Z] < 0.0) & (x_new[plant.ZD] < -cfg.touchdown_crash)
@@ -350,7 +401,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             meas = meas_now
 
         ref = reference(t, cfg.square)
-        F_cmd, cstate_new = vcontrol(meas, ref, cstate, t)
+        F_cmd, cstate_new = vcontrol(gains, nominal, meas, ref, cstate, t)
         F_sat = plant.saturate(p, F_cmd)
         eff = effectiveness(sc.fault, t)
 
@@ -358,7 +409,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         pos = x[plant.POS]  # (3, B)
         e = ref.pos[:, None] - pos
         e2 = jnp.sum(e * e, axis=0)
-        en = jnp.sqrt(e2)
+        pos_e2 = e2 > 0.0  # sqrt'(0) is infinite: keep it out of the gradient (e = 0 at t = 0)
+        en = jnp.where(pos_e2, jnp.sqrt(jnp.where(pos_e2, e2, 1.0)), 0.0)
         a = alive.astype(dtype)
         wm = window_masks(t, cfg.square.duration).astype(dtype)[:, None] * a  # (6, B)
         d = pos[None] - shift[:, :, None]  # (6, 3, B)
@@ -383,7 +435,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         )
 
         # Advance the plant over one control period with the command held.
-        x_new, hard = physics(x, F_sat, eff, gyro_speed(sc.dist, t), wind_accel(sc.dist, t))
+        x_new, hard = physics(x, F_sat, p, eff, gyro_speed(sc.dist, t), wind_accel(sc.dist, t))
         tilt = jnp.maximum(jnp.abs(x_new[plant.TH]), jnp.abs(x_new[plant.PH])) > cfg.tilt_crash
         away = en > cfg.flyaway
         bad = ~jnp.all(jnp.isfinite(x_new), axis=0)

@@ -1,0 +1,133 @@
+"""Rollout gradients (blow-ups, remat), the blocked time loop and the sensor-noise generators."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qbjax.controllers import get_controller
+from qbjax.params import nominal_params
+from qbjax.reference import Square
+from qbjax.rollout import SimConfig, _philox4x32, make_rollout, sensor_noise
+from qbjax.scenario import Noise, make_scenario, stack
+
+SMC = get_controller("smc")
+SIGMA = jnp.array([2e-3, 1e-2, 2e-3, 1e-2, 2e-3, 1e-2, 5e-3, 2e-2, 5e-3, 2e-2, 5e-3, 2e-2])
+METRICS = ("rmse", "rmse_xyz", "max_err", "effort", "sat_time", "win_mean", "win_var",
+           "crash_time", "crash_cause", "flight_time")
+
+
+def _noisy(p, seed):
+    return make_scenario(p, noise=Noise(SIGMA, jnp.zeros(12), jnp.asarray(0, jnp.int32)),
+                         seed=seed)
+
+
+def _per_rollout_loss(out):
+    """A scalar per rollout built from metrics that stay finite for a frozen vehicle."""
+    return out["rmse"] + 1e-3 * out["effort"] + out["max_err"]
+
+
+def test_gradient_is_finite_when_a_vehicle_blows_up():
+    """A vehicle with zero true mass turns its state non-finite in the first control period.
+
+    It is frozen there (crash cause 4) with finite metrics; the gradient w.r.t. the shared
+    gains stays finite, and the healthy rollout's part of it is exactly what it is without
+    the blow-up beside it (so nothing leaked from the frozen vehicle).
+    """
+    p = nominal_params()
+    cfg = SimConfig(square=Square(duration=2.0), noise=False, smooth=1.0)
+    f = make_rollout(cfg, "smc")
+
+    def loss(g, scs, w):
+        return jnp.sum(w * _per_rollout_loss(f(g, p, scs)))
+
+    healthy, blown = make_scenario(p), make_scenario(p.replace(m=0.0))
+    out = f(SMC.default_gains(), p, stack([healthy, blown]))
+    assert bool(out["crashed"][1]) and int(out["crash_cause"][1]) == 4
+    assert float(out["crash_time"][1]) == pytest.approx(cfg.dt_control)
+    assert np.all(np.isfinite(np.asarray(_per_rollout_loss(out))))
+
+    grad = jax.jit(jax.grad(loss))
+    g = SMC.default_gains()
+    both = grad(g, stack([healthy, blown]), jnp.array([1.0, 1.0]))
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(both))
+    alone = grad(g, stack([healthy, healthy]), jnp.array([1.0, 0.0]))
+    beside = grad(g, stack([healthy, blown]), jnp.array([1.0, 0.0]))
+    for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(beside), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert any(np.any(np.asarray(v) != 0) for v in jax.tree.leaves(alone))
+
+
+@pytest.mark.slow
+def test_remat_gives_the_same_values_and_gradients():
+    """Checkpointing per block recomputes the same arithmetic: equal metrics and gradients.
+
+    The forward pass is bit-identical; the backward pass accumulates the cotangents of a
+    block in another order, so gradients agree to float32 rounding of their largest entry.
+    """
+    p = nominal_params()
+    scs = stack([_noisy(p, 1), _noisy(p.replace(m=1.5), 2)])
+    res = {}
+    for remat in (False, True):
+        cfg = SimConfig(square=Square(duration=1.5), smooth=1.0, remat=remat)
+        f = make_rollout(cfg, "smc")
+        res[remat] = jax.jit(jax.value_and_grad(
+            lambda g, f=f: jnp.sum(_per_rollout_loss(f(g, p, scs)))))(SMC.default_gains())
+        res[remat, "out"] = f(SMC.default_gains(), p, scs)
+    assert SimConfig(square=Square(duration=1.5), remat=True).block_length == 15  # ~sqrt(300)
+    for k in METRICS:
+        np.testing.assert_array_equal(np.asarray(res[False, "out"][k]),
+                                      np.asarray(res[True, "out"][k]), err_msg=k)
+    assert float(res[True][0]) == pytest.approx(float(res[False][0]), rel=1e-6)
+    for a, b in zip(jax.tree.leaves(res[False][1]), jax.tree.leaves(res[True][1]), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * np.abs(a).max())
+
+
+def test_results_do_not_depend_on_the_block_length():
+    """Noise is a function of (key, k) only: blocks of 1 or 40 periods fly the same."""
+    p = nominal_params()
+    scs = stack([_noisy(p, 3), _noisy(p, 4)])
+    outs = [make_rollout(SimConfig(square=Square(duration=2.0), block=b), "smc")(
+        SMC.default_gains(), p, scs) for b in (1, 40)]
+    for o in outs[1:]:
+        for k in METRICS:
+            np.testing.assert_array_equal(np.asarray(o[k]), np.asarray(outs[0][k]), err_msg=k)
+
+
+def test_threefry_noise_is_jax_random_normal():
+    keys = jax.random.key_data(jax.random.split(jax.random.key(42), 5))  # (5, 2)
+    for k in (0, 1, 7, 16799):
+        ours = sensor_noise(keys.T, jnp.asarray(k, jnp.int32), "threefry", jnp.float32)
+        theirs = jax.vmap(lambda kd, k=k: jax.random.normal(
+            jax.random.fold_in(jax.random.wrap_key_data(kd), k), (12,)))(keys)
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs).T)
+
+
+def test_philox_matches_the_random123_known_answers():
+    """Philox-4x32-10 known-answer vectors of the Random123 distribution (kat_vectors)."""
+    cases = [
+        ((0, 0, 0, 0), (0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
+        ((0xFFFFFFFF,) * 4, (0xFFFFFFFF,) * 2, (0x408F276D, 0x41C83B0E, 0xA20BC7C6, 0x6D5451FD)),
+        ((0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344), (0xA4093822, 0x299F31D0),
+         (0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1)),
+    ]
+    u = lambda v: jnp.asarray(np.uint32(v))  # noqa: E731
+    for ctr, key, expect in cases:
+        out = _philox4x32(*map(u, key), *map(u, ctr))
+        assert tuple(int(o) for o in out) == expect
+
+
+def test_philox_noise_is_standard_normal_and_independent():
+    """Moments over 2000 rollouts x 50 periods, and no correlation between channels/steps."""
+    keys = jax.random.key_data(jax.random.split(jax.random.key(0), 2000)).T
+    w = np.stack([np.asarray(sensor_noise(keys, jnp.asarray(k, jnp.int32), "philox",
+                                          jnp.float32)) for k in range(50)])  # (50, 12, B)
+    flat = w.reshape(-1)
+    assert abs(flat.mean()) < 5 * 1.0 / np.sqrt(flat.size)
+    assert flat.std() == pytest.approx(1.0, abs=0.01)
+    assert np.mean(np.abs(flat) > 3.0) == pytest.approx(0.0027, abs=0.0006)
+    chan = np.corrcoef(w.transpose(1, 0, 2).reshape(12, -1))
+    assert np.max(np.abs(chan - np.eye(12))) < 0.02
+    lag = np.corrcoef(w[:-1].reshape(-1), w[1:].reshape(-1))[0, 1]
+    assert abs(lag) < 0.01
