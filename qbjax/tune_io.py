@@ -24,6 +24,8 @@ the tuner's own settings::
       test: {rollouts: 200}        # the study's own first rollouts (what a sweep flies)
       baseline: {method: cmaes, batch: 6, popsize: 0, sigma0: 0.5, seed: 7, every: 2}
       checkpoint_every: 5
+      remat: false                 # checkpointed backward pass (SimConfig.remat): memory
+                                   # ~ sqrt(flight length) instead of ~ flight length
       output: results/tuning/smc   # relative to the working directory (--out overrides)
       gains: gains/smc.yaml        # where the tuned gains are installed (relative to this file)
 
@@ -58,7 +60,7 @@ from qbjax.sampling import make_sampler
 TUNE_KEYS = (
     "controller", "duration", "steps", "batch", "seed", "lr", "warmup", "final_lr", "clip",
     "smooth", "start", "objective", "bounds", "validation", "test", "baseline",
-    "checkpoint_every", "output", "gains",
+    "checkpoint_every", "output", "gains", "remat",
 )
 OBJECTIVE_KEYS = tuple(f.name for f in dataclasses.fields(tune.Objective))
 VALIDATION_KEYS = ("rollouts", "every", "seed")
@@ -85,6 +87,7 @@ class TuneConfig:
         baseline: the gradient-free baseline (its budget: steps * batch rollouts unless set).
         output: results folder.
         gains: where the tuned gains are installed.
+        remat: rematerialise the tuning rollouts' backward pass (`SimConfig.remat`).
         source: the file it was read from.
     """
 
@@ -104,6 +107,7 @@ class TuneConfig:
     baseline: tune.Baseline
     output: str
     gains: str
+    remat: bool = False
     source: str | None = None
 
     def resolved(self) -> dict[str, Any]:
@@ -127,7 +131,8 @@ class TuneConfig:
                 "baseline": {"method": b.method, "batch": b.batch, "popsize": b.popsize,
                              "sigma0": b.sigma0, "seed": b.seed, "every": b.val_every,
                              "rollouts": b.rollouts},
-                "checkpoint_every": s.checkpoint_every, "output": self.output,
+                "checkpoint_every": s.checkpoint_every, "remat": self.remat,
+                "output": self.output,
                 "gains": _rel(self.gains),
             },
         }
@@ -135,7 +140,7 @@ class TuneConfig:
     def run_hash(self) -> str:
         """Hash of what determines a run's history (not its output folder or install path)."""
         r = self.resolved()
-        for k in ("output", "gains", "test", "baseline", "checkpoint_every"):
+        for k in ("output", "gains", "test", "baseline", "checkpoint_every", "remat"):
             r["tune"].pop(k)
         r["study"] = {k: v for k, v in r["study"].items()
                       if k not in ("output", "execution", "record", "rollouts", "groups",
@@ -333,7 +338,12 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
     gains = t.get("gains", f"gains/{controller}.yaml")
     gains = str((base / _str(gains, file, "tune.gains")).resolve())
 
-    tc = TuneConfig(controller=controller, study=study, duration=duration, batch=batch,
+    remat = t.get("remat", False)
+    if not isinstance(remat, bool):
+        raise _err(file, "tune.remat", f"expected true or false, got {remat!r}")
+    if remat and "remat" not in {f.name for f in dataclasses.fields(SimConfig)}:
+        raise _err(file, "tune.remat", "this qbjax's rollout has no remat option")
+    tc = TuneConfig(controller=controller, remat=remat, study=study, duration=duration, batch=batch,
                     seed=seed, schedule=sched, objective=objective, ratio=ratio,
                     fields=fields, start=start, val_rollouts=val_n, val_seed=val_seed,
                     test_rollouts=test_n, baseline=baseline, output=out, gains=gains,
@@ -345,12 +355,15 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
 # --- Problems ----------------------------------------------------------------------------
 
 
-def sim_configs(study: Study, duration: float) -> tuple[SimConfig, SimConfig]:
+def sim_configs(study: Study, duration: float,
+                remat: bool = False) -> tuple[SimConfig, SimConfig]:
     """(tuning, evaluation) rollout configs: the study's, the first cut to `duration`."""
     from qbjax.sweep import sim_config
 
     full = sim_config(study)
     short = full.replace(square=dataclasses.replace(full.square, duration=duration))
+    if remat:
+        short = short.replace(remat=True)
     return short, full
 
 
@@ -373,7 +386,7 @@ def start_gains(tc: TuneConfig):
 
 def build_problem(tc: TuneConfig) -> tune.Problem:
     """The `qbjax.tune.Problem` of a tuning config."""
-    sim, full = sim_configs(tc.study, tc.duration)
+    sim, full = sim_configs(tc.study, tc.duration, tc.remat)
     space = tune.make_space(tc.controller, default=start_gains(tc), ratio=tc.ratio,
                             fields=tc.fields)
     return tune.Problem(
