@@ -490,6 +490,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     return out
 
 
+_MIN_PER_DEVICE = 128  # smaller batches stay on one device (splitting them costs more)
 _UNROLL_SUBSTEPS = 4  # physics substeps written out (not scanned) up to this many
 _UNROLL_SCAN = 1  # control periods per iteration of the time loop
 
@@ -531,12 +532,39 @@ def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
 def make_rollout(cfg: SimConfig, controller: str):
     """The jitted, vmapped rollout of `controller` under `cfg`.
 
+    With several local devices (e.g. the CPU split into cores by
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=2``), a batch of at least 128 rollouts
+    per device is split evenly across them (`jax.shard_map`; padded with copies of its last
+    scenario when it does not divide).
+    Rollouts are independent and their results do not depend on the batch they fly in, so
+    this changes the speed only.
+
     Returns:
         ``rollout(gains, nominal, scenarios) -> dict`` of per-rollout arrays with the batch
         axis first; `gains` and `nominal` are shared by the whole batch (and differentiable).
     """
     ctrl = get_controller(controller)
-    return jax.jit(functools.partial(_batched_rollout, cfg, ctrl))
+    batched = functools.partial(_batched_rollout, cfg, ctrl)
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return jax.jit(batched)
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    spec = jax.sharding.PartitionSpec
+    split = jax.shard_map(batched, mesh=mesh, in_specs=(spec(), spec(), spec("batch")),
+                          out_specs=spec("batch"), check_vma=False)
+
+    def sharded(gains, nominal, scenarios):
+        B = scenarios.init.shape[0]
+        if B < _MIN_PER_DEVICE * len(devices):
+            return batched(gains, nominal, scenarios)
+        pad = -B % len(devices)
+        if pad:
+            scenarios = jax.tree.map(
+                lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]), scenarios)
+        out = split(gains, nominal, scenarios)
+        return jax.tree.map(lambda v: v[:B], out) if pad else out
+
+    return jax.jit(sharded)
 
 
 def rollout_one(cfg: SimConfig, controller: str, gains, nominal: Params, scenario: Scenario):
