@@ -16,6 +16,7 @@ from qbjax.params import Params
 from qbjax.plant import N_RIGID
 
 ABRUPT, INCIPIENT, INTERMITTENT = 0, 1, 2
+EDGE_TOL = 1e-4  # s: resolution of an intermittent fault's edges (control period: 5 ms)
 FAULT_SHAPES = {"abrupt": ABRUPT, "incipient": INCIPIENT, "intermittent": INTERMITTENT}
 
 
@@ -117,16 +118,21 @@ def fault_profile(fault: Fault, t) -> jnp.ndarray:
 
     Scalar for one fault; with batched leaves (e.g. onset (B,)) the batch shape. Abrupt: 1
     from the onset on. Incipient: ``clip((t - onset) / ramp, 0, 1)``. Intermittent: 1 while
-    ``((t - onset) mod period) < duty * period``, else 0. Before the onset: 0.
+    ``((t - onset) mod period) < duty * period``, else 0, with the edges resolved to
+    `EDGE_TOL`. Before the onset: 0.
     """
     t = jnp.asarray(t)
     dtype = jnp.result_type(t.dtype, fault.k.dtype)
     since = t - fault.onset
     on = since >= 0.0
     ramp = jnp.clip(since / jnp.maximum(fault.ramp, 1e-9), 0.0, 1.0)
+    # Intermittent edges are resolved to EDGE_TOL: an edge that falls on a control instant
+    # (onset 20 s, period 2 s) is then decided the same way by every compiled form of this
+    # arithmetic, instead of by the last bit of since / period.
     period = jnp.maximum(fault.period, 1e-9)
-    phase = jnp.mod(jnp.maximum(since, 0.0), period) / period
-    inter = phase < fault.duty
+    cycles = jnp.floor((jnp.maximum(since, 0.0) + EDGE_TOL) / period)
+    phase = jnp.maximum(since, 0.0) - cycles * period  # in [-EDGE_TOL, period - EDGE_TOL)
+    inter = phase < fault.duty * period - EDGE_TOL
     level = jnp.where(
         fault.shape == INCIPIENT, ramp, jnp.where(fault.shape == INTERMITTENT, inter, 1.0)
     )
