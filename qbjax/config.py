@@ -741,7 +741,7 @@ def load_study(path: str | os.PathLike, *, rollouts: int | None = None,
     raw = _read_yaml(path)
     if raw is None:
         raw = {}
-    return parse_study(raw, file=str(path), base=path.parent, default_name=path.stem,
+    return parse_study(raw, file=str(path), base=path.parent.resolve(), default_name=path.stem,
                        rollouts=rollouts, output=output, check_registry=check_registry)
 
 

@@ -547,7 +547,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
 
     mesh = Mesh(np.array(devs), ("batch",))
     ndev = len(devs)
-    batch = -(-chunk_rows // ndev) * ndev
+    batch = _padded(chunk_rows, ndev)
     nominal = study.nominal().astype(study.sim.dtype)
     by_name = {c.label: c.name for c in study.controllers}
     runners: dict[str, _Runner] = {}
@@ -579,7 +579,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
             np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
     rec_runners: dict[str, _Runner] = {}
     if traces_todo:
-        rb = -(-rec_n // ndev) * ndev
+        rb = _padded(rec_n, ndev)
         rec_idx = np.arange(rb, dtype=np.int32)
         rec_scen, _ = sample_scenarios(study, rec_idx)
         for lab in traces_todo:
@@ -654,6 +654,17 @@ def _append_run(path: Path, rec: dict) -> None:
     runs = json.loads(path.read_text()) if path.is_file() else []
     runs.append(rec)
     io.write_json(runs, path)
+
+
+MIN_DEVICE_BATCH = 2
+"""Fewest rollouts a device flies per call. XLA compiles a batch of one differently (with
+a sensor delay, its metrics differed in the last bits from the same rollout in a larger
+batch); from two on, a rollout's numbers do not depend on the batch it is flown in."""
+
+
+def _padded(rows: int, ndev: int) -> int:
+    """Compiled batch for `rows` rollouts over `ndev` devices (a multiple of ndev)."""
+    return max(-(-rows // ndev), MIN_DEVICE_BATCH) * ndev
 
 
 def _traces_name(study: Study) -> str:

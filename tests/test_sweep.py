@@ -134,24 +134,6 @@ def test_a_different_study_is_refused_and_nothing_written(reference):
     assert {p: p.stat().st_mtime_ns for p in reference.folder.rglob("*")} == before
 
 
-def test_two_forced_cpu_devices_give_identical_rows(reference, tmp_path):
-    out = tmp_path / "two"
-    code = (
-        "import json, sys, jax\n"
-        "from qbjax.sweep import sweep\n"
-        "assert len(jax.devices()) == 2, jax.devices()\n"
-        "sweep(json.loads(sys.argv[1]), out=sys.argv[2])\n"
-    )
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-           "JAX_PLATFORMS": "cpu"}
-    subprocess.run([sys.executable, "-c", code, json.dumps(STUDY), str(out)], env=env,
-                   check=True, cwd=ROOT, timeout=300)
-    two = SweepResult.load(out)
-    assert two.manifest["devices"]["local"] == 2
-    assert two.manifest["runs"][0]["batch"] == 8  # chunks of 7 padded to the device count
-    frames_equal(two, reference)
-
-
 def test_traces_of_the_recorded_rollouts(reference, tmp_path):
     r = sweep({**STUDY, "record": {"rollouts": 2, "every": 1.0}}, out=tmp_path / "rec")
     tr = r.traces
@@ -191,15 +173,20 @@ def test_cli_end_to_end(reference, tmp_path, capsys):
     pd.testing.assert_frame_equal(r14, reference.rollouts.iloc[:14])
 
 
-def test_cli_killed_mid_sweep_resumes(reference, tmp_path):
-    """SIGKILL the command line after some chunks; the rerun completes without loss."""
+def test_killed_on_two_devices_resumes_on_one_to_the_same_rows(reference, tmp_path):
+    """The command line on 2 forced CPU devices, SIGKILLed after some chunks, then resumed
+    in this (1-device) process: every part, and the whole, equal the uninterrupted
+    1-device reference flown in chunks of 7.
+    """
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump(STUDY))
     out = tmp_path / "killed"
     parts = out / "parts" / "smc"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
     proc = subprocess.Popen([sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg),
                              "--out", str(out), "--chunk", "2", "--no-progress"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 240
     try:
         while time.monotonic() < deadline and proc.poll() is None:
@@ -209,11 +196,23 @@ def test_cli_killed_mid_sweep_resumes(reference, tmp_path):
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait(timeout=60)
-    done = len(list(parts.glob("c*.parquet")))
-    if done == 10:
-        pytest.skip("the sweep finished before it could be killed")
-    assert 2 <= done < 10 and not (out / "rollouts.parquet").exists()
+    written = sorted(parts.glob("c*.parquet"))
+    assert len(written) >= 2, "the 2-device run wrote no parts"
+    run = json.loads((out / "parts" / "run-0.json").read_text())[0] if (
+        out / "parts" / "run-0.json").is_file() else None
+    assert run is None or run["batch"] == 2  # finished before the kill: its record is there
+    ref = reference.rollouts.drop(columns="success").set_index("rollout")
+    for p in written:  # device count: the 2-device parts hold the 1-device rows
+        part = io_read(p).set_index("rollout")
+        pd.testing.assert_frame_equal(part, ref.loc[part.index], obj=p.name)
     resumed = sweep(cfg, out=out)  # keeps the chunks of 2 its parts were written with
-    assert resumed.manifest["runs"][-1]["units_skipped"] == done
     assert resumed.manifest["execution"]["chunk"] == 2
-    frames_equal(resumed, reference)  # which had chunks of 7
+    if len(written) < 10:  # killed mid-sweep, as intended
+        assert resumed.manifest["runs"][-1]["units_skipped"] == len(written)
+    frames_equal(resumed, reference)
+
+
+def io_read(path):
+    from qbjax.io import read_parquet
+
+    return read_parquet(path)
