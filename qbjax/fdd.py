@@ -75,7 +75,8 @@ class FDDParams:
             [m/s^2, rad/s^2] (drag and inertia errors, the unknown gyroscopic term).
         q_eta: standard deviation of the random walk of each effectiveness per second
             [1/sqrt(s)]: how fast the estimate may follow a change.
-        threshold: estimated loss 1 - eta_i above which rotor i is suspect.
+        threshold: estimated loss relative to the most effective rotor,
+            1 - eta_i / max_j eta_j, above which rotor i is suspect (cleared under half).
         persist: control periods the loss must stay above `threshold` to flag the rotor.
         z_gate: the estimator runs only above this measured altitude [m].
     """
