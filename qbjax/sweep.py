@@ -31,6 +31,13 @@ share on its local devices and writes its own parts into the shared results fold
     # no coordinator at all: independent shards, then any rerun merges
     for i in 0 1 2 3; do qbjax sweep STUDY --shard $i/4 & done; wait; qbjax sweep STUDY
 
+Compilation. Each controller's rollout is compiled once per run (plus once more when
+trajectories are recorded), all programs concurrently; ``--compile-cache DIR`` (or JAX's
+``JAX_COMPILATION_CACHE_DIR``) keeps them on disk so that a rerun, a resumed sweep or
+another study with the same settings loads instead of compiling (on the 2-core CPU, a tiny
+study's compile went from 8.7 s to 2.7 s). ``--host-devices K`` splits a CPU into K JAX
+devices, each flying its share of the chunk.
+
 Results folder layout (``<output>/``)::
 
     config.resolved.yaml     the complete study; `qbjax sweep` on it repeats the sweep

@@ -52,6 +52,9 @@ def _arguments(p) -> None:
     p.add_argument("--host-devices", type=int, default=None, metavar="K",
                    help="split the CPU into K JAX devices (uses K cores in parallel)")
     p.add_argument("--devices", type=int, default=None, help="use the first K local devices")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="keep compiled programs in DIR, so that a rerun skips compiling "
+                   "(as JAX_COMPILATION_CACHE_DIR does)")
     p.add_argument("--shard", type=_shard, default=None, metavar="I/N",
                    help="fly only chunk c with c %% N == I (independent processes)")
     p.add_argument("--distributed", action="store_true",
@@ -96,6 +99,10 @@ def _setup_backend(args) -> None:
 
 def run(args) -> int:
     _setup_backend(args)
+    if args.compile_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
     from qbjax.config import load_study
 
     study = load_study(args.config, rollouts=args.n, output=args.out)
