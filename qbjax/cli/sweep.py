@@ -50,7 +50,7 @@ def _arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--group", default="all", help="summary group to print (default: all)")
     p.add_argument("--host-devices", type=int, default=None, metavar="K",
-                   help="split the CPU into K JAX devices (uses K cores in parallel)")
+                   help="split the CPU into K JAX devices, each flying its share of a chunk")
     p.add_argument("--devices", type=int, default=None, help="use the first K local devices")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="keep compiled programs in DIR, so that a rerun skips compiling "
