@@ -604,10 +604,11 @@ class _Writer:
         self.order.append(("table" if show else "link", name))
 
     def data(self, name: str, df: pd.DataFrame) -> None:
-        """A CSV of data behind a figure (full precision), not shown on the page."""
+        """A CSV of the data behind a figure, not shown on the page (9 significant figures:
+        beyond the float32 trajectories, a third the size of full precision)."""
         d = self.root / "tables"
         d.mkdir(parents=True, exist_ok=True)
-        df.to_csv(d / f"{name}.csv", index=False, float_format="%.17g")
+        df.to_csv(d / f"{name}.csv", index=False, float_format="%.9g")
         self.files.append(f"tables/{name}.csv")
 
     def note(self, name: str, reason: str) -> None:

@@ -161,8 +161,9 @@ def test_figure_data_match_the_rollouts(results, report):
     t0 = tr[(tr["controller"] == "smc")]
     t0 = t0[t0["t"].to_numpy() <= crash.loc[list(zip(t0["controller"], t0["rollout"],
                                                       strict=True))].to_numpy()]
-    med = t0.groupby("t")["err"].median()
-    e = env[env["controller"] == "smc"].set_index("t")["q50"]
+    med = t0.groupby(t0["t"].astype(float).round(6))["err"].median()
+    e = env[env["controller"] == "smc"]
+    e = e.set_index(e["t"].round(6))["q50"]
     np.testing.assert_allclose(e.loc[med.index].to_numpy(), med.to_numpy(), rtol=1e-6)
 
 
