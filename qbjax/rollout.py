@@ -33,7 +33,7 @@ from qbjax.params import Params
 from qbjax.reference import Square, reference, reference_window_stats, window_masks
 from qbjax.scenario import Scenario, effectiveness, gyro_speed, wind_accel
 
-NOISE_RNGS = ("threefry", "philox")
+NOISE_RNGS = ("threefry",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +57,7 @@ class SimConfig:
         smooth: 0 for the true control laws; > 0 replaces sign / saturation by tanh of that
             relative width (only while tuning gains by gradient).
         noise_rng: generator of the sensor noise (see `sensor_noise`): "threefry" gives
-            exactly ``jax.random.normal(fold_in(key, k), (12,))``; "philox" is cheaper.
+            exactly ``jax.random.normal(fold_in(key, k), (12,))``.
         remat: checkpoint reverse-mode differentiation per block of control periods: the
             backward pass then stores one carry per block and recomputes inside a block, so
             ``jax.grad`` of a full flight needs memory ~ sqrt(n_control) steps instead of all.
@@ -211,22 +211,6 @@ def _threefry2x32(k1, k2, x1, x2):
     return x1, x2
 
 
-_PHILOX_M = (np.uint32(0xD2511F53), np.uint32(0xCD9E8D57))
-_PHILOX_W = (np.uint32(0x9E3779B9), np.uint32(0xBB67AE85))
-
-
-def _philox4x32(k0, k1, x0, x1, x2, x3):
-    """The Philox-4x32-10 counter-based generator (Salmon et al. 2011, Random123)."""
-    for r in range(10):
-        if r:
-            k0 = k0 + _PHILOX_W[0]
-            k1 = k1 + _PHILOX_W[1]
-        lo0, hi0 = x0 * _PHILOX_M[0], jax.lax.mulhi(x0, jnp.full_like(x0, _PHILOX_M[0]))
-        lo1, hi1 = x2 * _PHILOX_M[1], jax.lax.mulhi(x2, jnp.full_like(x2, _PHILOX_M[1]))
-        x0, x1, x2, x3 = hi1 ^ x1 ^ k0, lo1, hi0 ^ x3 ^ k1, lo0
-    return x0, x1, x2, x3
-
-
 def _bits_to_normal(bits: jnp.ndarray, dtype) -> jnp.ndarray:
     """Standard normal from uniform 32-bit words, exactly as `jax.random.normal` does it."""
     dtype = jnp.dtype(dtype)
@@ -252,8 +236,7 @@ def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarr
         key: (2, ...) uint32 key data of each rollout (the `Scenario.key`, batch last).
         k: control-period index (int32 scalar).
         rng: "threefry": the values of ``jax.random.normal(jax.random.fold_in(key, k),
-            (12,))``; "philox": Philox-4x32-10 on the counter (k, j, 0, 0), j = 0, 1, 2, the
-            12 words turned into normals the same way.
+            (12,))``.
         dtype: float dtype of the result.
     """
     k0, k1 = key[0], key[1]
@@ -265,11 +248,6 @@ def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarr
         j = jnp.arange(plant.N_RIGID, dtype=jnp.uint32).reshape((-1,) + (1,) * len(shape))
         b1, b2 = _threefry2x32(f1[None], f2[None], jnp.zeros_like(j), j)
         bits = b1 ^ b2
-    elif rng == "philox":
-        words = [
-            _philox4x32(k0, k1, ku, jnp.full(shape, j, jnp.uint32), zero, zero) for j in range(3)
-        ]
-        bits = jnp.stack([w for four in words for w in four])
     else:
         raise ConfigError(f"noise_rng: unknown {rng!r}")
     return _bits_to_normal(bits, dtype)

@@ -1,4 +1,4 @@
-"""Rollout gradients (blow-ups, remat), the blocked time loop and the sensor-noise generators."""
+"""Rollout gradients (blow-ups, remat), the blocked time loop and the sensor-noise hash."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,7 @@ import pytest
 from qbjax.controllers import get_controller
 from qbjax.params import nominal_params
 from qbjax.reference import Square
-from qbjax.rollout import SimConfig, _philox4x32, make_rollout, sensor_noise
+from qbjax.rollout import SimConfig, make_rollout, sensor_noise
 from qbjax.scenario import Noise, make_scenario, stack
 
 SMC = get_controller("smc")
@@ -102,32 +102,3 @@ def test_threefry_noise_is_jax_random_normal():
         theirs = jax.vmap(lambda kd, k=k: jax.random.normal(
             jax.random.fold_in(jax.random.wrap_key_data(kd), k), (12,)))(keys)
         np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs).T)
-
-
-def test_philox_matches_the_random123_known_answers():
-    """Philox-4x32-10 known-answer vectors of the Random123 distribution (kat_vectors)."""
-    cases = [
-        ((0, 0, 0, 0), (0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
-        ((0xFFFFFFFF,) * 4, (0xFFFFFFFF,) * 2, (0x408F276D, 0x41C83B0E, 0xA20BC7C6, 0x6D5451FD)),
-        ((0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344), (0xA4093822, 0x299F31D0),
-         (0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1)),
-    ]
-    u = lambda v: jnp.asarray(np.uint32(v))  # noqa: E731
-    for ctr, key, expect in cases:
-        out = _philox4x32(*map(u, key), *map(u, ctr))
-        assert tuple(int(o) for o in out) == expect
-
-
-def test_philox_noise_is_standard_normal_and_independent():
-    """Moments over 2000 rollouts x 50 periods, and no correlation between channels/steps."""
-    keys = jax.random.key_data(jax.random.split(jax.random.key(0), 2000)).T
-    w = np.stack([np.asarray(sensor_noise(keys, jnp.asarray(k, jnp.int32), "philox",
-                                          jnp.float32)) for k in range(50)])  # (50, 12, B)
-    flat = w.reshape(-1)
-    assert abs(flat.mean()) < 5 * 1.0 / np.sqrt(flat.size)
-    assert flat.std() == pytest.approx(1.0, abs=0.01)
-    assert np.mean(np.abs(flat) > 3.0) == pytest.approx(0.0027, abs=0.0006)
-    chan = np.corrcoef(w.transpose(1, 0, 2).reshape(12, -1))
-    assert np.max(np.abs(chan - np.eye(12))) < 0.02
-    lag = np.corrcoef(w[:-1].reshape(-1), w[1:].reshape(-1))[0, 1]
-    assert abs(lag) < 0.01

@@ -1,0 +1,364 @@
+"""Rollout throughput on the CPU: JAX against the NumPy baseline, measured in one run.
+
+Every figure is drone-steps per second: batch x physics steps / wall time of the compiled
+rollout (compile time reported apart, best of `--reps` runs), float32, the default SimConfig
+(2.5 ms RK4, 2 substeps per 5 ms control period, the 84 s square: 33,600 physics steps per
+flight) with the metrics on. Each measurement runs in a fresh subprocess, so its peak memory
+(`ru_maxrss`, which sees XLA's buffers, unlike tracemalloc) is its own.
+
+Measured in the same run:
+- JAX, SMC, batches 1 / 100 / 1,000 / 10,000, sensor noise on and off, the batch split over
+  `--devices` host devices (``--xla_force_host_platform_device_count``);
+- the NumPy baseline (`studies/numpy_baseline.py`) vectorised over the same batches and as a
+  per-rollout loop, on a shorter flight (`--numpy-duration`; its cost per step is constant,
+  so the rate carries over), at the same precision;
+- every controller in `qbjax.controllers.REGISTRY` at batch 1,000 and 10,000 with noise;
+- with `--variants`, what each optimisation is worth (noise blocks, devices, unrolling,
+  the rollout before the optimisations when `--before` names a checkout of it);
+- reverse mode over a full flight with and without `remat` (time and peak memory).
+
+    python studies/bench.py                  # writes results/bench/bench.md and .jsonl
+    python studies/bench.py --quick          # short flights, a smoke test
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SIGMA = [2e-3, 1e-2, 2e-3, 1e-2, 2e-3, 1e-2, 5e-3, 2e-2, 5e-3, 2e-2, 5e-3, 2e-2]
+
+
+# --- worker (one measurement, in its own process) -----------------------------------------
+
+def _scenarios(B: int, noise: bool, seed: int = 0):
+    import jax
+    import jax.numpy as jnp
+
+    from qbjax.params import nominal_params
+    from qbjax.scenario import Noise, make_scenario
+
+    sig = jnp.asarray(SIGMA if noise else [0.0] * 12, jnp.float32)
+    sc = make_scenario(nominal_params(), noise=Noise(sig, jnp.zeros(12, jnp.float32),
+                                                     jnp.asarray(0, jnp.int32)))
+    batch = jax.tree.map(lambda v: jnp.broadcast_to(v, (B, *jnp.shape(v))), sc)
+    keys = jax.random.key_data(jax.random.split(jax.random.key(seed), B))
+    # Masses spread by +-5 % so that the rollouts differ (as in a sweep).
+    m = batch.params.m * (1.0 + 0.05 * jnp.sin(jnp.arange(B, dtype=jnp.float32)))
+    return batch.replace(key=keys, params=batch.params.replace(m=m))
+
+
+def _rss_mib() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _work_jax(a: dict) -> dict:
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    import qbjax.rollout
+    from qbjax.controllers import get_controller
+    from qbjax.params import nominal_params
+    from qbjax.reference import Square
+    from qbjax.rollout import SimConfig, make_rollout
+
+    for k, v in a.get("module", {}).items():  # implementation knobs of the variants
+        setattr(qbjax.rollout, k, v)
+    fields = {f.name for f in dataclasses.fields(SimConfig)}
+    kw = {k: v for k, v in a.get("sim", {}).items() if k in fields}
+    cfg = SimConfig(square=Square(duration=a["duration"]), noise=a["noise"], **kw)
+    ctrl = get_controller(a["controller"])
+    gains, nominal = ctrl.default_gains(), nominal_params().astype(jnp.float32)
+    scs = _scenarios(a["batch"], a["noise"])
+    f = make_rollout(cfg, a["controller"])
+    t0 = time.perf_counter()
+    compiled = f.lower(gains, nominal, scs).compile()
+    compile_s = time.perf_counter() - t0
+    walls = []
+    for _ in range(a["reps"]):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(gains, nominal, scs))
+        walls.append(time.perf_counter() - t0)
+    steps = a["batch"] * cfg.n_physics
+    return {"compile_s": compile_s, "wall_s": min(walls), "walls": walls, "steps": steps,
+            "rate": steps / min(walls), "devices": len(jax.devices()),
+            "crashed": int(jnp.sum(out["crashed"])),
+            "rmse_mean": float(jnp.mean(out["rmse"]))}
+
+
+def _work_numpy(a: dict) -> dict:
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "studies"))
+    import numpy_baseline as nb
+
+    from qbjax.controllers import get_controller
+    from qbjax.params import nominal_params
+    from qbjax.reference import Square
+    from qbjax.rollout import SimConfig
+
+    cfg = SimConfig(square=Square(duration=a["duration"]), noise=a["noise"])
+    scs = _scenarios(a["batch"], a["noise"])
+    g = get_controller("smc").default_gains()
+    fn = nb.simulate_per_rollout if a["impl"] == "numpy-loop" else nb.simulate
+    t0 = time.perf_counter()
+    out = fn(cfg, g, nominal_params(), scs)
+    wall = time.perf_counter() - t0
+    steps = a["batch"] * cfg.n_physics
+    return {"compile_s": 0.0, "wall_s": wall, "steps": steps, "rate": steps / wall,
+            "crashed": int(np.sum(out["crashed"])), "rmse_mean": float(np.mean(out["rmse"]))}
+
+
+def _work_grad(a: dict) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from qbjax.controllers import get_controller
+    from qbjax.params import nominal_params
+    from qbjax.reference import Square
+    from qbjax.rollout import SimConfig, make_rollout
+
+    cfg = SimConfig(square=Square(duration=a["duration"]), smooth=1.0, remat=a["remat"])
+    ctrl = get_controller("smc")
+    nominal = nominal_params().astype(jnp.float32)
+    scs = _scenarios(a["batch"], True)
+    f = make_rollout(cfg, "smc")
+    vg = jax.jit(jax.value_and_grad(lambda g: jnp.mean(f(g, nominal, scs)["rmse"])))
+    t0 = time.perf_counter()
+    compiled = vg.lower(ctrl.default_gains()).compile()
+    compile_s = time.perf_counter() - t0
+    temp = compiled.memory_analysis().temp_size_in_bytes / 2**20
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(ctrl.default_gains()))
+    wall = time.perf_counter() - t0
+    return {"compile_s": compile_s, "wall_s": wall, "temp_mib": temp,
+            "block": cfg.block_length, "steps": a["batch"] * cfg.n_physics,
+            "rate": a["batch"] * cfg.n_physics / wall}
+
+
+def worker(spec: str) -> int:
+    a = json.loads(spec)
+    if a.get("before"):
+        sys.path.insert(0, a["before"])
+    fn = {"jax": _work_jax, "numpy": _work_numpy, "numpy-loop": _work_numpy,
+          "grad": _work_grad}[a["impl"]]
+    res = fn(a)
+    res["maxrss_mib"] = _rss_mib()
+    import qbjax
+
+    res["qbjax"] = str(Path(qbjax.__file__).parent)
+    print("RESULT " + json.dumps(res), flush=True)
+    return 0
+
+
+# --- driver ----------------------------------------------------------------------------------
+
+def measure(spec: dict, timeout: float) -> dict:
+    """Run one measurement in a fresh process; the spec plus its results."""
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    if spec.get("devices", 1) > 1:
+        flags.append(f"--xla_force_host_platform_device_count={spec['devices']}")
+    flags += spec.get("xla_flags", [])
+    env["XLA_FLAGS"] = " ".join(flags)
+    env["JAX_PLATFORMS"] = "cpu"
+    if spec.get("before"):
+        env["PYTHONPATH"] = spec["before"]
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], env=env,
+                           capture_output=True, text=True, timeout=timeout)
+        lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+        res = json.loads(lines[-1][7:]) if lines else {"error": p.stderr[-2000:]}
+    except subprocess.TimeoutExpired:
+        res = {"error": f"timeout after {timeout:.0f} s"}
+    res["process_s"] = time.perf_counter() - t0
+    return {**spec, **res}
+
+
+def _fmt_rate(r):
+    return "—" if r is None else (f"{r / 1e6:.2f} M" if r >= 1e5 else f"{r / 1e3:.1f} k")
+
+
+def _row(res, *keys):
+    return next((r for r in res if all(r.get(k) == v for k, v in keys) and "rate" in r), None)
+
+
+def report(res: list[dict], args) -> str:
+    """The markdown report of one run."""
+    L = [f"# Rollout benchmark ({time.strftime('%Y-%m-%d %H:%M')})", "",
+         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
+         f"load average at start {args.load_start}. Python {platform.python_version()}.",
+         "", "drone-steps/s = batch x physics steps / wall time (best of the repeats); compile "
+         "time apart; peak = ru_maxrss of the measuring process. float32, SMC, metrics on. "
+         f"JAX flights {args.duration:g} s; NumPy vectorised {args.numpy_duration:g} s, "
+         f"NumPy per-rollout loop {args.loop_rollouts} rollouts x {args.loop_duration:g} s, "
+         "rates extrapolated (cost per step is constant).", ""]
+    dv = args.devices
+    for noise in (True, False):
+        L += [f"## Sensor noise {'on' if noise else 'off'}", "",
+              f"| batch | JAX ({dv} dev) | compile | peak | JAX (1 dev) | NumPy vectorised | "
+              "NumPy loop | JAX / NumPy-vec | JAX / NumPy-loop |", "|" + "---|" * 9]
+        loop = _row(res, ("impl", "numpy-loop"), ("noise", noise))
+        for B in args.batches:
+            j = _row(res, ("impl", "jax"), ("batch", B), ("noise", noise), ("devices", dv),
+                     ("controller", "smc"), ("tag", "main"))
+            j1 = _row(res, ("impl", "jax"), ("batch", B), ("noise", noise), ("devices", 1),
+                      ("controller", "smc"), ("tag", "main"))
+            n = _row(res, ("impl", "numpy"), ("batch", B), ("noise", noise))
+            best = max((r for r in (j, j1) if r), key=lambda r: r["rate"], default=None)
+            rv = f"{best['rate'] / n['rate']:.1f}x" if best and n else "—"
+            rl = f"{best['rate'] / loop['rate']:.0f}x" if best and loop else "—"
+            L.append(f"| {B} | {_fmt_rate(j and j['rate'])} | "
+                     f"{j['compile_s']:.1f} s | {j['maxrss_mib']:.0f} MiB | " if j else
+                     f"| {B} | — | — | — | ")
+            L[-1] += (f"{_fmt_rate(j1 and j1['rate'])} | {_fmt_rate(n and n['rate'])} | "
+                      f"{_fmt_rate(loop and loop['rate'])} | {rv} | {rl} |")
+        L.append("")
+    ctr = [r for r in res if r.get("tag") == "controllers" and "rate" in r]
+    if ctr:
+        L += ["## Controllers (noise on)", "", "| controller | batch | drone-steps/s | vs SMC | "
+              "compile | peak |", "|---|---|---|---|---|---|"]
+        for r in sorted(ctr, key=lambda r: (r["batch"], r["controller"])):
+            s = _row(ctr, ("controller", "smc"), ("batch", r["batch"]))
+            rel = f"{r['rate'] / s['rate']:.2f}" if s else "—"
+            L.append(f"| {r['controller']} | {r['batch']} | {_fmt_rate(r['rate'])} | {rel} | "
+                     f"{r['compile_s']:.1f} s | {r['maxrss_mib']:.0f} MiB |")
+        L.append("")
+    var = [r for r in res if r.get("tag") == "variant" and "rate" in r]
+    if var:
+        L += ["## Variants (SMC, noise on unless named)", "", "| variant | batch | "
+              "drone-steps/s | compile | peak |", "|---|---|---|---|---|"]
+        for r in var:
+            L.append(f"| {r['name']} | {r['batch']} | {_fmt_rate(r['rate'])} | "
+                     f"{r['compile_s']:.1f} s | {r['maxrss_mib']:.0f} MiB |")
+        L.append("")
+    gr = [r for r in res if r.get("impl") == "grad" and "rate" in r]
+    if gr:
+        L += ["## Reverse mode over a full flight (jax.grad of mean RMSE w.r.t. SMC gains)", "",
+              "| remat | batch | block | run | compile | XLA temp | peak RSS |",
+              "|---|---|---|---|---|---|---|"]
+        for r in gr:
+            L.append(f"| {r['remat']} | {r['batch']} | {r['block']} | {r['wall_s']:.1f} s | "
+                     f"{r['compile_s']:.1f} s | {r['temp_mib']:.0f} MiB | "
+                     f"{r['maxrss_mib']:.0f} MiB |")
+        L.append("")
+    err = [r for r in res if "error" in r]
+    if err:
+        L += ["## Failed measurements", ""]
+        L += [f"- {json.dumps({k: v for k, v in r.items() if k != 'error'})}: "
+              f"{r['error'].strip().splitlines()[-1] if r['error'].strip() else '?'}"
+              for r in err]
+    return "\n".join(L) + "\n"
+
+
+def plan(args) -> list[dict]:
+    from qbjax.controllers import REGISTRY
+
+    base = {"duration": args.duration, "reps": args.reps}
+    specs = []
+    for noise in (True, False):
+        for B in args.batches:
+            reps = 1 if B * args.duration > 2e5 else args.reps
+            for dv in sorted({1, args.devices}):
+                specs.append({**base, "impl": "jax", "tag": "main", "controller": "smc",
+                              "batch": B, "noise": noise, "devices": dv, "reps": reps})
+            specs.append({"impl": "numpy", "batch": B, "noise": noise,
+                          "duration": args.numpy_duration})
+        specs.append({"impl": "numpy-loop", "batch": args.loop_rollouts, "noise": noise,
+                      "duration": args.loop_duration})
+    for name in REGISTRY:
+        for B in args.controller_batches:
+            specs.append({**base, "impl": "jax", "tag": "controllers", "controller": name,
+                          "batch": B, "noise": True, "devices": args.devices, "reps": 1})
+    if args.variants:
+        B = 1000
+        v = {**base, "impl": "jax", "tag": "variant", "controller": "smc", "batch": B,
+             "noise": True, "reps": args.reps}
+        specs += [
+            {**v, "name": "threefry noise, 1 device", "devices": 1},
+            {**v, "name": "threefry noise, 2 devices", "devices": 2},
+            {**v, "name": "scan unroll 2", "devices": 1, "module": {"_UNROLL_SCAN": 2}},
+            {**v, "name": "scan unroll 4", "devices": 1, "module": {"_UNROLL_SCAN": 4}},
+            {**v, "name": "substeps as a scan", "devices": 1,
+             "module": {"_UNROLL_SUBSTEPS": 1}},
+            {**v, "batch": 100, "name": "batch 100 on 1 device", "devices": 1},
+            {**v, "batch": 100, "name": "batch 100 split over 2 devices", "devices": 2,
+             "module": {"_MIN_PER_DEVICE": 1}},
+            {**v, "name": "noise per control period (block 1)", "devices": 1,
+             "sim": {"block": 1}},
+            {**v, "name": "blocks of 40", "devices": 1, "sim": {"block": 40}},
+            {**v, "name": "no multi-thread Eigen", "devices": 1,
+             "xla_flags": ["--xla_cpu_multi_thread_eigen=false"]},
+        ]
+        if args.before:
+            specs += [{**v, "name": "before (vmap, libm sin/cos, rolled threefry)",
+                       "devices": 1, "before": args.before},
+                      {**v, "name": "before, noise off", "devices": 1, "noise": False,
+                       "before": args.before}]
+    if args.grad:
+        for remat in (False, True):
+            specs.append({"impl": "grad", "batch": args.grad_batch, "remat": remat,
+                          "duration": args.duration})
+    return specs
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--batches", default="1,100,1000,10000")
+    ap.add_argument("--controller-batches", default="1000,10000")
+    ap.add_argument("--duration", type=float, default=84.0, help="JAX flight [s]")
+    ap.add_argument("--numpy-duration", type=float, default=4.0)
+    ap.add_argument("--loop-duration", type=float, default=2.0)
+    ap.add_argument("--loop-rollouts", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--devices", type=int, default=2)
+    ap.add_argument("--variants", action="store_true", help="also the optimisation variants")
+    ap.add_argument("--before", help="checkout of qbjax before the optimisations (variants)")
+    ap.add_argument("--grad", action="store_true", help="also reverse mode with/without remat")
+    ap.add_argument("--grad-batch", type=int, default=8)
+    ap.add_argument("--quick", action="store_true", help="short flights and few repeats")
+    ap.add_argument("--timeout", type=float, default=1800.0)
+    ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "bench.md"))
+    args = ap.parse_args(argv)
+    if args.worker:
+        return worker(args.worker)
+    if args.quick:
+        args.duration, args.numpy_duration, args.loop_duration, args.reps = 4.0, 1.0, 0.5, 1
+    args.batches = [int(b) for b in args.batches.split(",")]
+    args.controller_batches = [int(b) for b in args.controller_batches.split(",")]
+    args.load_start = " ".join(f"{x:.1f}" for x in os.getloadavg())
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    jsonl = out.with_suffix(".jsonl")
+    res = []
+    specs = plan(args)
+    with jsonl.open("w") as fh:
+        for i, spec in enumerate(specs):
+            r = measure(spec, args.timeout)
+            res.append(r)
+            fh.write(json.dumps(r) + "\n")
+            fh.flush()
+            brief = (f"{_fmt_rate(r['rate'])} drone-steps/s, compile {r['compile_s']:.1f} s, "
+                     f"peak {r['maxrss_mib']:.0f} MiB" if "rate" in r else
+                     f"FAILED {r.get('error', '')[-300:]}")
+            print(f"[{i + 1}/{len(specs)}] {json.dumps(spec)}: {brief}", flush=True)
+            out.write_text(report(res, args))
+    print(report(res, args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
