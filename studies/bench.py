@@ -238,7 +238,8 @@ def report(res: list[dict], args) -> str:
         L.append("")
     var = [r for r in res if r.get("tag") == "variant" and "rate" in r]
     if var:
-        L += ["## Variants (SMC, noise on unless named)", "", "| variant | batch | "
+        L += [f"## Variants (SMC, noise on unless named, {args.variant_duration:g} s flights)",
+              "", "| variant | batch | "
               "drone-steps/s | compile | peak |", "|---|---|---|---|---|"]
         for r in var:
             L.append(f"| {r['name']} | {r['batch']} | {_fmt_rate(r['rate'])} | "
@@ -285,7 +286,7 @@ def plan(args) -> list[dict]:
     if args.variants:
         B = 1000
         v = {**base, "impl": "jax", "tag": "variant", "controller": "smc", "batch": B,
-             "noise": True, "reps": args.reps}
+             "noise": True, "reps": args.reps, "duration": args.variant_duration}
         specs += [
             {**v, "name": "threefry noise, 1 device", "devices": 1},
             {**v, "name": "threefry noise, 2 devices", "devices": 2},
@@ -326,6 +327,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--devices", type=int, default=2)
     ap.add_argument("--variants", action="store_true", help="also the optimisation variants")
+    ap.add_argument("--variant-duration", type=float, default=21.0)
     ap.add_argument("--before", help="checkout of qbjax before the optimisations (variants)")
     ap.add_argument("--grad", action="store_true", help="also reverse mode with/without remat")
     ap.add_argument("--grad-batch", type=int, default=8)
@@ -337,6 +339,7 @@ def main(argv=None) -> int:
         return worker(args.worker)
     if args.quick:
         args.duration, args.numpy_duration, args.loop_duration, args.reps = 4.0, 1.0, 0.5, 1
+        args.variant_duration = 4.0
     args.batches = [int(b) for b in args.batches.split(",")]
     args.controller_batches = [int(b) for b in args.controller_batches.split(",")]
     args.load_start = " ".join(f"{x:.1f}" for x in os.getloadavg())
