@@ -900,7 +900,7 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
         "study": study.name, "source": _shown(s.folder), "controllers": labels,
         "rollouts_per_controller": n_per, "config_text": s.config_text,
         "manifest": s.manifest,
-        "lead": _lead(study, labels, names, n_per),
+        "lead": _lead(study, labels, names, n_per) + _gains_text(s, names),
     }
 
 
@@ -942,6 +942,53 @@ def _lead(study, labels, names, n) -> str:
             f"({study.sim.duration:g} s), {n} sampled scenarios each (seed {study.seed}); "
             f"uncertain parameters: {unc}; sensor noise: "
             f"{'yes' if study.noise.any_noise else 'none'}; fault: {fault}.")
+
+
+def gains_flown(s: SweepData) -> dict[str, str]:
+    """Per controller: "default" when the gains it flew (the results folder's
+    ``gains/<label>.yaml``) equal its ``default_gains()``, else the file they came from."""
+    from qbjax.config import gains_to_data
+    from qbjax.controllers import get_controller
+
+    src = {c.get("label"): str(c.get("gains", "")) for c in s.manifest.get("controllers") or []}
+    out = {}
+    for spec in s.study.controllers:
+        if spec.label not in s.labels:
+            continue
+        path = s.folder / "gains" / f"{spec.label}.yaml"
+        try:
+            flown = _read_text(path, yaml.safe_load) if path.is_file() else None
+            default = gains_to_data(get_controller(spec.name).default_gains())
+        except (ConfigError, ImportError):
+            flown, default = None, None
+        if flown is not None and default is not None and _same_gains(flown, default):
+            out[spec.label] = "default"
+        else:
+            out[spec.label] = src.get(spec.label) or (str(path) if flown else "unknown")
+    return out
+
+
+def _same_gains(a: Mapping, b: Mapping) -> bool:
+    for k, v in b.items():
+        if isinstance(v, Mapping):
+            if not isinstance(a.get(k), Mapping) or not _same_gains(a[k], v):
+                return False
+        elif k not in a or np.shape(a[k]) != np.shape(v) or not np.allclose(
+                np.asarray(a[k], float), np.asarray(v, float), rtol=1e-6, atol=0):
+            return False
+    return True
+
+
+def _gains_text(s: SweepData, names: Mapping[str, str]) -> str:
+    """Which gains each controller flew."""
+    flown = gains_flown(s)
+    default = [names[k] for k, v in flown.items() if v == "default"]
+    other = [f"{names[k]} (not its defaults; recorded source: "
+             f"{v if v.startswith('default') else _shown(Path(v))})"
+             for k, v in flown.items() if v != "default"]
+    parts = ([f"default gains: {', '.join(default)}"] if default else []) + (
+        [f"other gains: {', '.join(other)}"] if other else [])
+    return f" Gains flown: {'; '.join(parts)}." if parts else ""
 
 
 def _dist_text(d) -> str:

@@ -22,6 +22,11 @@ tables and key figures are small enough to commit. A controller named by a confi
 installed in this checkout is left out of its study, with a message. Rerunning with the
 same size resumes the sweeps (finished ones cost nothing); another size starts them over.
 
+Gains: by default each controller flies the tuned gains of ``configs/gains/<name>.yaml``
+when the checkout has them (what ``qbjax sweep`` does), else its hand-chosen defaults;
+``--default-gains`` ignores ``configs/gains`` so that the numbers are those of the defaults
+whatever has been tuned. Every report names the gains each controller flew.
+
 Default size: ``--n`` rollouts per controller for the Monte Carlo studies (``noise``,
 ``fault15``) and twice that for ``envelope`` (it spreads its rollouts over a 2-D grid);
 ``record`` keeps the trajectories of the first min(20, n) rollouts for the envelopes.
@@ -48,13 +53,37 @@ def installed(name: str) -> bool:
     return name in REGISTRY and importlib.util.find_spec(REGISTRY[name]) is not None
 
 
-def prepare(name: str, n: int):
-    """The study of ``configs/<name>.yaml`` at size `n`, with installed controllers only."""
+def default_gains_files(folder: Path) -> dict[str, str]:
+    """Each installed controller's default gains written to ``<folder>/<name>.yaml``.
+
+    A study controller without a gains file of its own falls back to ``configs/gains``, so
+    flying the defaults whatever has been tuned takes a file that holds them.
+    """
+    from qbjax.config import save_gains
+    from qbjax.controllers import REGISTRY, get_controller
+
+    out = {}
+    for name in REGISTRY:
+        if installed(name):
+            path = folder / f"{name}.yaml"
+            save_gains(name, get_controller(name).default_gains(), path,
+                       meta={"source": "default_gains()"})
+            out[name] = str(path)
+    return out
+
+
+def prepare(name: str, n: int, gains: dict[str, str] | None = None):
+    """The study of ``configs/<name>.yaml`` at size `n`, with installed controllers only
+    (each flying the gains file `gains` names for it, if given)."""
     import dataclasses
 
     from qbjax.config import load_study
 
     study = load_study(ROOT / "configs" / f"{name}.yaml", check_registry=False)
+    if gains is not None:
+        study = study.replace(controllers=tuple(
+            dataclasses.replace(c, gains=gains.get(c.name, c.gains)) if c.gains is None else c
+            for c in study.controllers))
     keep = tuple(c for c in study.controllers if installed(c.name))
     dropped = [c.label for c in study.controllers if c not in keep]
     if dropped:
@@ -86,18 +115,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "results" / "reports",
                    help="where the reports go (one folder per study)")
     p.add_argument("--formats", default="png", help="figure formats (png,pdf)")
+    p.add_argument("--default-gains", action="store_true",
+                   help="fly every controller's default gains, ignoring configs/gains")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.n < 1:
         p.error("--n must be >= 1")
 
+    import tempfile
+
     from qbjax.report import build_report
     from qbjax.sweep import sweep
 
+    tmp = tempfile.TemporaryDirectory(prefix="qbjax-")
+    gains = None
+    if args.default_gains:
+        gains = default_gains_files(Path(tmp.name) / "default-gains")
     timings = {}
     for name in args.only:
         t0 = time.perf_counter()
-        study = prepare(name, args.n)
+        study = prepare(name, args.n, gains)
         folder = args.work / name
         print(f"\n== {name}: {study.rollouts} rollouts x "
               f"{', '.join(c.label for c in study.controllers)} -> {folder}", flush=True)

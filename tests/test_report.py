@@ -283,3 +283,18 @@ def test_tuning_folder_gives_history_and_before_after(tmp_path):
     assert v == pytest.approx(100 * want["crash_a"], abs=0.05)
     g = pd.read_csv(tmp_path / "rep" / "tables" / "gains.csv", index_col=[0, 1])
     assert g.loc[("lam", 3), "tuned"] == 3 and "default" in g.columns
+
+
+def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
+    from qbjax.config import save_gains
+    from qbjax.controllers import get_controller
+    from qbjax.report import gains_flown, load_sweep
+
+    res = tmp_path / "res"
+    shutil.copytree(results, res, ignore=shutil.ignore_patterns("parts"))
+    g = get_controller("bsc").default_gains()
+    save_gains("bsc", g, res / "gains" / "bsc.yaml", meta={"source": "anything"})
+    assert gains_flown(load_sweep(res))["bsc"] == "default"
+    save_gains("bsc", type(g)(**{f: 2 * getattr(g, f) for f in g.__dataclass_fields__}),
+               res / "gains" / "bsc.yaml")
+    assert gains_flown(load_sweep(res))["bsc"] != "default"
