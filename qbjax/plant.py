@@ -8,6 +8,7 @@ sensors measure.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -138,7 +139,11 @@ def vector_field(
 
     F = eff * F_lag  # forces actually delivered
     u1 = (F[0] + F[1] + F[2] + F[3]) / p.m
-    (sth, sph, sps), (cth, cph, cps) = sincos(jnp.stack([th, ph, ps]))
+    s, c = sincos(jnp.stack([th, ph, ps]))
+    # XLA counts the sin/cos polynomials as cheap and re-derives them inside the kernel of
+    # each translational row that uses them (three times per RK4 stage); the barrier has
+    # them computed once. Values are unchanged.
+    sth, sph, sps, cth, cph, cps = jax.lax.optimization_barrier(jnp.concatenate([s, c]))
     wind = jnp.broadcast_to(_columns(jnp.asarray(wind, state.dtype), batch), (3, *batch))
 
     xdd = u1 * (cph * sth * cps + sph * sps) - p.dx * xd + wind[0]
