@@ -554,7 +554,7 @@ def tuning_history_figure(histories: Mapping[str, pd.DataFrame]):
             ax.set_yscale("log")
         ax.set_xlabel("training rollouts flown")
         ax.set_ylabel("loss (robust tracking cost)")
-        ax.legend(loc="upper right")
+        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5))
         ax.set_title("Gain tuning history", loc="left")
         fig.tight_layout()
     return fig
