@@ -170,7 +170,7 @@ def measure(spec: dict, timeout: float) -> dict:
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
     if spec.get("devices", 1) > 1:
         flags.append(f"--xla_force_host_platform_device_count={spec['devices']}")
-    flags += spec.get("xla_flags", [])
+    flags += spec.get("xla_flags", []) + spec.get("xla_flags_all", [])
     env["XLA_FLAGS"] = " ".join(flags)
     env["JAX_PLATFORMS"] = "cpu"
     if spec.get("before"):
@@ -199,7 +199,8 @@ def report(res: list[dict], args) -> str:
     """The markdown report of one run."""
     L = [f"# Rollout benchmark ({time.strftime('%Y-%m-%d %H:%M')})", "",
          f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
-         f"load average at start {args.load_start}. Python {platform.python_version()}.",
+         f"load average at start {args.load_start}. Python {platform.python_version()}. "
+         f"XLA flags of every JAX measurement: {' '.join(args.xla_flags) or 'none'}.",
          "", "drone-steps/s = batch x physics steps / wall time (best of the repeats); compile "
          "time apart; peak = ru_maxrss of the measuring process. float32, SMC, metrics on. "
          f"JAX flights {args.duration:g} s; NumPy vectorised {args.numpy_duration:g} s, "
@@ -267,7 +268,7 @@ def report(res: list[dict], args) -> str:
 def plan(args) -> list[dict]:
     from qbjax.controllers import REGISTRY
 
-    base = {"duration": args.duration, "reps": args.reps}
+    base = {"duration": args.duration, "reps": args.reps, "xla_flags_all": args.xla_flags}
     specs = []
     for noise in (True, False):
         for B in args.batches:
@@ -311,7 +312,7 @@ def plan(args) -> list[dict]:
     if args.grad:
         for remat in (False, True):
             specs.append({"impl": "grad", "batch": args.grad_batch, "remat": remat,
-                          "duration": args.duration})
+                          "duration": args.duration, "xla_flags_all": args.xla_flags})
     return specs
 
 
@@ -332,6 +333,9 @@ def main(argv=None) -> int:
     ap.add_argument("--grad", action="store_true", help="also reverse mode with/without remat")
     ap.add_argument("--grad-batch", type=int, default=8)
     ap.add_argument("--quick", action="store_true", help="short flights and few repeats")
+    ap.add_argument("--xla-flags", default="",
+                    help="XLA flags for every JAX measurement, e.g. "
+                         "--xla_cpu_multi_thread_eigen=false")
     ap.add_argument("--timeout", type=float, default=1800.0)
     ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "bench.md"))
     args = ap.parse_args(argv)
@@ -340,6 +344,7 @@ def main(argv=None) -> int:
     if args.quick:
         args.duration, args.numpy_duration, args.loop_duration, args.reps = 4.0, 1.0, 0.5, 1
         args.variant_duration = 4.0
+    args.xla_flags = args.xla_flags.split()
     args.batches = [int(b) for b in args.batches.split(",")]
     args.controller_batches = [int(b) for b in args.controller_batches.split(",")]
     args.load_start = " ".join(f"{x:.1f}" for x in os.getloadavg())
