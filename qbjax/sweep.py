@@ -505,7 +505,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     gains, gains_src = {}, {}
     for spec in study.controllers:
         path = study.gains_path(spec)
-        gains[spec.label] = load_gains(spec.name, path)
+        gains[spec.label] = load_gains(spec.name, path, gains_dir=study.gains_dir)
         gains_src[spec.label] = str(path) if path is not None else "default_gains()"
     hashes = study_hashes(study, gains)
     folder = Path(study.output)
