@@ -187,7 +187,11 @@ def _seed(*parts) -> list[int]:
 
 def _q(x: np.ndarray, q: float) -> float:
     x = x[~np.isnan(x)]
-    return float(np.quantile(x, q)) if x.size else math.nan
+    if not x.size:
+        return math.nan
+    with np.errstate(invalid="ignore"):  # inf (e.g. "never detected") next to inf
+        v = float(np.quantile(x, q))
+    return float(np.quantile(x, q, method="nearest")) if math.isnan(v) else v
 
 
 def _mean(x: np.ndarray) -> float:
