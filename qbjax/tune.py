@@ -350,7 +350,15 @@ class Schedule:
         lr: peak Adam learning rate (in the unconstrained z space).
         warmup: linear warm-up steps to `lr`, then cosine decay to `lr * final_lr`.
         final_lr: fraction of `lr` left at the last step.
-        clip: global-norm clip of the gradient.
+        clip: global-norm clip of the gradient (an absolute guard; see `explode`).
+        explode: a step whose gradient norm exceeds this many times the median of the last
+            `explode_window` accepted steps' norms is skipped and reported, like a
+            non-finite one (0: never). Long flights near the crash envelope give
+            occasional gradients 1e4..1e17 times the usual (the backward pass through a
+            marginally stable, saturated flight grows exponentially); clipped to `clip`
+            they would still be orders above the usual and kick Adam's moments.
+        explode_window: accepted steps the median is taken over (it applies from the third
+            accepted step on).
         smooth: ``((fraction of steps, tanh width), ...)``; from each fraction on, the tuning
             rollouts use that width (a few levels: every width compiles its own gradient).
         val_every: validate (true law, full flight) every this many steps, and at the end.
@@ -362,6 +370,8 @@ class Schedule:
     warmup: int = 5
     final_lr: float = 0.1
     clip: float = 1.0
+    explode: float = 10.0
+    explode_window: int = 10
     smooth: tuple[tuple[float, float], ...] = ((0.0, 1.0), (0.5, 0.0))
     val_every: int = 5
     checkpoint_every: int = 5
@@ -371,6 +381,8 @@ class Schedule:
             raise ConfigError("steps, val_every >= 1 and warmup, checkpoint_every >= 0")
         if not (self.lr > 0 and self.clip > 0 and 0 < self.final_lr <= 1):
             raise ConfigError("lr, clip > 0 and 0 < final_lr <= 1")
+        if not (self.explode == 0 or self.explode > 1) or self.explode_window < 1:
+            raise ConfigError("explode: 0 or > 1; explode_window >= 1")
         fr = [f for f, _ in self.smooth]
         if not self.smooth or fr[0] != 0.0 or fr != sorted(fr) or any(w < 0 for _, w in
                                                                       self.smooth):
@@ -384,6 +396,15 @@ class Schedule:
             if step >= f * self.steps:
                 w = wf
         return float(w)
+
+    def max_norm(self, history: list[dict[str, Any]]) -> float:
+        """Largest gradient norm the next step may take (`explode`), from the history."""
+        if not self.explode:
+            return math.inf
+        norms = [r["grad_norm"] for r in history
+                 if r["step"] >= 0 and r["finite"] and not r.get("exploded", False)]
+        recent = norms[-self.explode_window:]
+        return self.explode * float(np.median(recent)) if len(recent) >= 3 else math.inf
 
     def optimizer(self) -> optax.GradientTransformation:
         decay = max(self.steps - self.warmup, 1)
@@ -404,7 +425,7 @@ class TuneState(NamedTuple):
     best_val: float
     best_step: int
     rollouts: int  # training rollouts flown so far
-    skipped: int  # non-finite steps skipped
+    skipped: int  # steps skipped (non-finite or exploding gradient)
     history: list[dict[str, Any]]
     wall: float  # seconds spent so far
     # The training batches are counter-based (step k flies rollouts k*batch ..), so `step`
@@ -417,29 +438,39 @@ def _tree_where(c, a, b):
 
 @functools.lru_cache(maxsize=32)
 def _train_step(controller: str, space: GainSpace, obj: Objective, sim: SimConfig,
-                sched: Schedule):
-    # Keyed on what the step depends on (not the sampler): one compile per tanh width.
+                opt_key: tuple):
+    # Keyed on what the step depends on (not the sampler, nor the schedule's other
+    # settings): one compile per tanh width.
     loss_fn = make_loss(sim, controller, space, obj)
-    opt = sched.optimizer()
+    opt = Schedule(**dict(opt_key)).optimizer()
 
     @jax.jit
-    def step(z, opt_state, nominal, batch):
+    def step(z, opt_state, nominal, batch, max_norm):
         (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(z, nominal, batch)
         gnorm = optax.tree.norm(g)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
+        ok = finite & (gnorm <= max_norm)
         updates, new_state = opt.update(g, opt_state, z)
         new_z = optax.apply_updates(z, updates)
-        # A non-finite loss or gradient leaves the parameters and the moments untouched.
-        return (_tree_where(finite, new_z, z), _tree_where(finite, new_state, opt_state),
-                loss, gnorm, finite, aux)
+        # A skipped step leaves the parameters and the optimiser moments untouched.
+        return (_tree_where(ok, new_z, z), _tree_where(ok, new_state, opt_state),
+                loss, gnorm, finite, ok, aux)
 
     return step
 
 
+_OPT_FIELDS = ("steps", "lr", "warmup", "final_lr", "clip")
+
+
 def train_step(problem: Problem, sched: Schedule, width: float):
-    """The jitted ``step(z, opt_state, nominal, batch)`` at tanh width `width`."""
+    """The jitted ``step(z, opt_state, nominal, batch, max_norm)`` at tanh width `width`.
+
+    Returns ``(z, opt_state, loss, grad_norm, finite, accepted, aux)``; a step is accepted
+    when its loss and gradient are finite and the gradient norm is at most `max_norm`.
+    """
+    opt_key = tuple((f, getattr(sched, f)) for f in _OPT_FIELDS)
     return _train_step(problem.controller, problem.space, problem.objective,
-                       problem.sim.replace(smooth=width), sched)
+                       problem.sim.replace(smooth=width), opt_key)
 
 
 @functools.lru_cache(maxsize=32)
@@ -458,8 +489,9 @@ def _val_row(step: int, rollouts: int, v: float, vaux: Mapping[str, float]) -> d
     """A history row of a validation alone (the starting point, before any step)."""
     nan = math.nan
     return {"step": step, "rollouts": rollouts, "smooth": nan, "loss": nan, "grad_norm": nan,
-            "finite": True, "skipped": 0, "rmse": nan, "effort": nan, "max_err": nan,
-            "crash": nan, "val_loss": v, "val_rmse": vaux["rmse"], "val_crash": vaux["crash"]}
+            "finite": True, "exploded": False, "max_norm": nan, "skipped": 0, "rmse": nan,
+            "effort": nan, "max_err": nan, "crash": nan, "val_loss": v,
+            "val_rmse": vaux["rmse"], "val_crash": vaux["crash"]}
 
 
 def init_state(problem: Problem, sched: Schedule, z=None) -> TuneState:
@@ -490,8 +522,9 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
     Step k flies the fresh batch ``sampler(k * batch, batch)`` with the tanh width of
     the schedule; every `val_every` steps and at the last step the current gains are
     validated with the true laws, and the best validated gains are kept. A step whose loss or
-    gradient is not finite is skipped (parameters and optimiser moments unchanged) and
-    counted. A run resumed from its checkpoint flies the same batches and writes the same
+    gradient is not finite, or whose gradient norm explodes (`Schedule.explode`), is skipped
+    (parameters and optimiser moments unchanged), flagged in its history row and counted.
+    A run resumed from its checkpoint flies the same batches and writes the same
     history as an uninterrupted one.
 
     Args:
@@ -524,12 +557,15 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
         width = sched.width(k)
         batch = problem.sampler(k * problem.batch, problem.batch)
         step_fn = train_step(problem, sched, width)
-        z, opt_state, loss, gnorm, finite, aux = step_fn(z, opt_state, problem.nominal, batch)
-        finite = bool(finite)
+        max_norm = sched.max_norm(history)
+        z, opt_state, loss, gnorm, finite, ok, aux = step_fn(
+            z, opt_state, problem.nominal, batch, jnp.asarray(max_norm, jnp.float32))
+        finite, ok = bool(finite), bool(ok)
         rollouts += problem.batch
-        skipped += int(not finite)
+        skipped += int(not ok)
         row = {"step": k, "rollouts": rollouts, "smooth": width, "loss": float(loss),
-               "grad_norm": float(gnorm), "finite": finite, "skipped": skipped,
+               "grad_norm": float(gnorm), "finite": finite, "exploded": finite and not ok,
+               "max_norm": max_norm, "skipped": skipped,
                "rmse": float(aux["rmse"]), "effort": float(aux["effort"]),
                "max_err": float(aux["max_err"]), "crash": float(aux["crash"]),
                "val_loss": math.nan, "val_rmse": math.nan, "val_crash": math.nan}

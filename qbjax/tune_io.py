@@ -15,6 +15,8 @@ the tuner's own settings::
       warmup: 5                    # linear warm-up steps, then cosine decay
       final_lr: 0.1                # fraction of lr left at the end
       clip: 1.0                    # global-norm gradient clip
+      explode: 10.0                # skip a step whose gradient norm is over 10 x the median
+      explode_window: 10           #   of the last 10 accepted steps' (0: never)
       smooth: [[0.0, 1.0], [0.5, 0.0]]   # (fraction of steps, tanh width; 0: true law)
       start: default               # default (the hand-chosen gains) or a gains YAML file
       objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05,
@@ -59,6 +61,7 @@ from qbjax.sampling import make_sampler
 
 TUNE_KEYS = (
     "controller", "duration", "steps", "batch", "seed", "lr", "warmup", "final_lr", "clip",
+    "explode", "explode_window",
     "smooth", "start", "objective", "bounds", "validation", "test", "baseline",
     "checkpoint_every", "output", "gains", "remat",
 )
@@ -121,7 +124,8 @@ class TuneConfig:
             "tune": {
                 "controller": self.controller, "duration": self.duration, "steps": s.steps,
                 "batch": self.batch, "seed": self.seed, "lr": s.lr, "warmup": s.warmup,
-                "final_lr": s.final_lr, "clip": s.clip,
+                "final_lr": s.final_lr, "clip": s.clip, "explode": s.explode,
+                "explode_window": s.explode_window,
                 "smooth": [list(p) for p in s.smooth], "start": self.start,
                 "objective": dataclasses.asdict(self.objective),
                 "bounds": {"ratio": self.ratio, "fields": copy.deepcopy(self.fields)},
@@ -286,6 +290,9 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
             final_lr=_num(t.get("final_lr", 0.1), file, "tune.final_lr", lo=0.0, lo_open=True,
                           hi=1.0),
             clip=_num(t.get("clip", 1.0), file, "tune.clip", lo=0.0, lo_open=True),
+            explode=_num(t.get("explode", 10.0), file, "tune.explode", lo=0.0),
+            explode_window=_num(t.get("explode_window", 10), file, "tune.explode_window",
+                                integer=True, lo=1),
             smooth=tuple(smooth), val_every=val_every, checkpoint_every=ck)
     except ConfigError as exc:
         raise _err(file, "tune", str(exc)) from None

@@ -275,17 +275,41 @@ def test_resumed_run_continues_the_same_history(small_problem, tmp_path):
 
 
 def test_non_finite_steps_are_skipped(small_problem):
-    """A batch with a NaN mass gives a NaN loss: the step is skipped and counted."""
+    """A NaN sensor in one scenario gives NaN commands, effort and loss: the step is skipped
+    and counted. (A NaN in the true plant alone ends that flight as a crash instead.)"""
 
     def bad_sampler(start, n):
         b = small_problem.sampler(start, n)
-        m = b.params.m.at[0].set(jnp.nan)
-        return b.replace(params=b.params.replace(m=m))
+        sigma = b.noise.sigma.at[0, 0].set(jnp.nan)
+        return b.replace(noise=dataclasses.replace(b.noise, sigma=sigma))
 
     prob = dataclasses.replace(small_problem, sampler=bad_sampler)
     st = tune.run(prob, SCHED, stop=2)  # the compiled step of the runs above is reused
     assert st.skipped == 2 and not any(r["finite"] for r in st.history[1:])
     np.testing.assert_array_equal(prob.space.flatten(st.z), 0.0)
+
+
+def test_exploding_gradients_are_skipped(small_problem):
+    """The step refuses a gradient over max_norm; the schedule's bound follows the median."""
+    step = tune.train_step(small_problem, SCHED, 1.0)
+    z = small_problem.space.zeros()
+    opt_state = SCHED.optimizer().init(z)
+    batch = small_problem.sampler(0, small_problem.batch)
+    z1, os1, _, gnorm, finite, ok, _ = step(z, opt_state, small_problem.nominal, batch,
+                                           jnp.asarray(0.0, jnp.float32))
+    assert bool(finite) and not bool(ok) and float(gnorm) > 0
+    np.testing.assert_array_equal(small_problem.space.flatten(z1), 0.0)
+    for a, b in zip(jax.tree.leaves(os1), jax.tree.leaves(opt_state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rows = [{"step": -1, "grad_norm": math.nan, "finite": True}]
+    rows += [{"step": i, "grad_norm": g, "finite": True, "exploded": False}
+             for i, g in enumerate([1.0, 3.0])]
+    assert SCHED.max_norm(rows) == math.inf  # fewer than three accepted steps
+    rows += [{"step": 2, "grad_norm": 2.0, "finite": True, "exploded": False},
+             {"step": 3, "grad_norm": 1e9, "finite": True, "exploded": True},
+             {"step": 4, "grad_norm": math.nan, "finite": False, "exploded": False}]
+    assert SCHED.max_norm(rows) == pytest.approx(SCHED.explode * 2.0)
+    assert dataclasses.replace(SCHED, explode=0.0).max_norm(rows) == math.inf
 
 
 def test_cma_es_minimises_a_quadratic():

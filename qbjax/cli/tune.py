@@ -116,7 +116,8 @@ def run(args) -> int:
         installed = tio.write_gains(tc, best, tc.gains, gmeta)
     print(f"{tc.controller}: validated loss {v_start:.5f} -> {state.best_val:.5f} "
           f"(step {state.best_step}); {state.rollouts} training rollouts, "
-          f"{state.skipped} non-finite steps skipped, {time.perf_counter() - t0:.0f} s")
+          f"{state.skipped} steps skipped (non-finite or exploding gradient), "
+          f"{time.perf_counter() - t0:.0f} s")
     print(f"gains: {out / 'gains.yaml'}" + (f", installed as {installed}" if installed else ""))
 
     candidates = {"default": problem.space.default, "tuned": best}
