@@ -3,12 +3,20 @@
 One call of the function `make_rollout` returns flies a whole batch of scenarios:
 
     rollout = make_rollout(SimConfig(), "smc")
-    out = rollout(gains, nominal, scenarios)      # jit + vmap over the scenarios' batch axis
+    out = rollout(gains, nominal, scenarios)      # one jit; batch axis first in and out
 
-Time advances in `lax.scan` over control periods; inside each, the held (zero-order-hold)
-rotor commands drive `substeps` RK4 steps of the plant. The metrics of the thesis' tables
-and the robustness statistics accumulate in the scan carry, so a batch of thousands never
-holds whole trajectories; a decimated trajectory comes back only when `record_every` asks.
+Time advances in `lax.scan` over control periods (grouped in blocks, see `SimConfig.block`);
+inside each, the held (zero-order-hold) rotor commands drive `substeps` RK4 steps of the
+plant. The metrics of the thesis' tables and the robustness statistics accumulate in the
+scan carry, so a batch of thousands never holds whole trajectories; a decimated trajectory
+comes back only when `record_every` asks.
+
+Speed (see `studies/bench.py`): the whole batch advances as arrays with the batch as the
+last, contiguous axis (the plant written on (16, B) states, the controller vmapped with
+batch-last axes), sin/cos are SIMD polynomials (`plant.sincos`), the sensor noise of a block
+is hashed at the block start, and large batches are split across local devices. A
+rollout's results do not depend on the batch it flies in. Gradients stay finite when a
+vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
 
 Physics step: 2.5 ms RK4, control at 200 Hz (2 substeps). `studies/convergence.py` halves the
 step: the SMC square then moves by under 1e-6 m (float64), far below sensor noise.
