@@ -359,6 +359,12 @@ class Schedule:
             they would still be orders above the usual and kick Adam's moments.
         explode_window: accepted steps the median is taken over (it applies from the third
             accepted step on).
+        rollback: when a validated loss exceeds ``(1 + rollback)`` times the best so far,
+            the run returns to the best validated gains (and their optimiser state) and
+            halves its learning rate (0: never). Adam moves every gain by about the
+            learning rate per step whatever its gradient, and a few steps can carry a
+            loop past the stability limit of plants the recent batches did not contain;
+            their crashes and exploding gradients then leave nothing to descend.
         smooth: ``((fraction of steps, tanh width), ...)``; from each fraction on, the tuning
             rollouts use that width (a few levels: every width compiles its own gradient).
         val_every: validate (true law, full flight) every this many steps, and at the end.
@@ -372,6 +378,7 @@ class Schedule:
     clip: float = 1.0
     explode: float = 10.0
     explode_window: int = 10
+    rollback: float = 0.5
     smooth: tuple[tuple[float, float], ...] = ((0.0, 1.0), (0.5, 0.0))
     val_every: int = 5
     checkpoint_every: int = 5
@@ -383,6 +390,8 @@ class Schedule:
             raise ConfigError("lr, clip > 0 and 0 < final_lr <= 1")
         if not (self.explode == 0 or self.explode > 1) or self.explode_window < 1:
             raise ConfigError("explode: 0 or > 1; explode_window >= 1")
+        if self.rollback < 0:
+            raise ConfigError("rollback: must be >= 0")
         fr = [f for f, _ in self.smooth]
         if not self.smooth or fr[0] != 0.0 or fr != sorted(fr) or any(w < 0 for _, w in
                                                                       self.smooth):
@@ -422,10 +431,13 @@ class TuneState(NamedTuple):
     z: Any
     opt_state: Any
     best_z: Any
+    best_opt_state: Any
     best_val: float
     best_step: int
     rollouts: int  # training rollouts flown so far
     skipped: int  # steps skipped (non-finite or exploding gradient)
+    lr_scale: float  # learning-rate factor (halved at every rollback)
+    rollbacks: int
     history: list[dict[str, Any]]
     wall: float  # seconds spent so far
     # The training batches are counter-based (step k flies rollouts k*batch ..), so `step`
@@ -445,13 +457,13 @@ def _train_step(controller: str, space: GainSpace, obj: Objective, sim: SimConfi
     opt = Schedule(**dict(opt_key)).optimizer()
 
     @jax.jit
-    def step(z, opt_state, nominal, batch, max_norm):
+    def step(z, opt_state, nominal, batch, max_norm, lr_scale):
         (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(z, nominal, batch)
         gnorm = optax.tree.norm(g)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         ok = finite & (gnorm <= max_norm)
         updates, new_state = opt.update(g, opt_state, z)
-        new_z = optax.apply_updates(z, updates)
+        new_z = optax.apply_updates(z, jax.tree.map(lambda u: lr_scale * u, updates))
         # A skipped step leaves the parameters and the optimiser moments untouched.
         return (_tree_where(ok, new_z, z), _tree_where(ok, new_state, opt_state),
                 loss, gnorm, finite, ok, aux)
@@ -463,7 +475,8 @@ _OPT_FIELDS = ("steps", "lr", "warmup", "final_lr", "clip")
 
 
 def train_step(problem: Problem, sched: Schedule, width: float):
-    """The jitted ``step(z, opt_state, nominal, batch, max_norm)`` at tanh width `width`.
+    """The jitted ``step(z, opt_state, nominal, batch, max_norm, lr_scale)`` at tanh width
+    `width` (`lr_scale` multiplies the optimiser's updates).
 
     Returns ``(z, opt_state, loss, grad_norm, finite, accepted, aux)``; a step is accepted
     when its loss and gradient are finite and the gradient norm is at most `max_norm`.
@@ -489,7 +502,8 @@ def _val_row(step: int, rollouts: int, v: float, vaux: Mapping[str, float]) -> d
     """A history row of a validation alone (the starting point, before any step)."""
     nan = math.nan
     return {"step": step, "rollouts": rollouts, "smooth": nan, "loss": nan, "grad_norm": nan,
-            "finite": True, "exploded": False, "max_norm": nan, "skipped": 0, "rmse": nan,
+            "finite": True, "exploded": False, "max_norm": nan, "skipped": 0,
+            "lr_scale": 1.0, "rollback": False, "rmse": nan,
             "effort": nan, "max_err": nan, "crash": nan, "val_loss": v,
             "val_rmse": vaux["rmse"], "val_crash": vaux["crash"]}
 
@@ -509,8 +523,9 @@ def init_state(problem: Problem, sched: Schedule, z=None) -> TuneState:
     row["best_val"] = v
     row["wall"] = time.perf_counter() - t0
     return TuneState(step=0, z=jax.device_get(z), opt_state=jax.device_get(opt_state),
-                     best_z=jax.device_get(z), best_val=v, best_step=-1, rollouts=0,
-                     skipped=0, history=[row], wall=row["wall"])
+                     best_z=jax.device_get(z), best_opt_state=jax.device_get(opt_state),
+                     best_val=v, best_step=-1, rollouts=0, skipped=0, lr_scale=1.0,
+                     rollbacks=0, history=[row], wall=row["wall"])
 
 
 def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
@@ -523,7 +538,9 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
     the schedule; every `val_every` steps and at the last step the current gains are
     validated with the true laws, and the best validated gains are kept. A step whose loss or
     gradient is not finite, or whose gradient norm explodes (`Schedule.explode`), is skipped
-    (parameters and optimiser moments unchanged), flagged in its history row and counted.
+    (parameters and optimiser moments unchanged), flagged in its history row and counted. A
+    validation far above the best (`Schedule.rollback`) returns the run to the best gains
+    with half the learning rate.
     A run resumed from its checkpoint flies the same batches and writes the same
     history as an uninterrupted one.
 
@@ -543,15 +560,18 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
     state = init_state(problem, sched) if state is None else state
     stop = sched.steps if stop is None else min(stop, sched.steps)
     z, opt_state = state.z, state.opt_state
-    best_z, best_val, best_step = state.best_z, state.best_val, state.best_step
+    best_z, best_opt, best_val, best_step = (state.best_z, state.best_opt_state,
+                                             state.best_val, state.best_step)
     rollouts, skipped, history = state.rollouts, state.skipped, list(state.history)
+    lr_scale, rollbacks = state.lr_scale, state.rollbacks
     wall0, t_start = state.wall, time.perf_counter()
     k = state.step
 
     def snapshot(next_step):
         return TuneState(next_step, jax.device_get(z), jax.device_get(opt_state),
-                         jax.device_get(best_z), best_val, best_step, rollouts, skipped,
-                         list(history), wall0 + time.perf_counter() - t_start)
+                         jax.device_get(best_z), jax.device_get(best_opt), best_val,
+                         best_step, rollouts, skipped, lr_scale, rollbacks, list(history),
+                         wall0 + time.perf_counter() - t_start)
 
     while k < stop:
         width = sched.width(k)
@@ -559,13 +579,15 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
         step_fn = train_step(problem, sched, width)
         max_norm = sched.max_norm(history)
         z, opt_state, loss, gnorm, finite, ok, aux = step_fn(
-            z, opt_state, problem.nominal, batch, jnp.asarray(max_norm, jnp.float32))
+            z, opt_state, problem.nominal, batch, jnp.asarray(max_norm, jnp.float32),
+            jnp.asarray(lr_scale, jnp.float32))
         finite, ok = bool(finite), bool(ok)
         rollouts += problem.batch
         skipped += int(not ok)
         row = {"step": k, "rollouts": rollouts, "smooth": width, "loss": float(loss),
                "grad_norm": float(gnorm), "finite": finite, "exploded": finite and not ok,
-               "max_norm": max_norm, "skipped": skipped,
+               "max_norm": max_norm, "skipped": skipped, "lr_scale": lr_scale,
+               "rollback": False,
                "rmse": float(aux["rmse"]), "effort": float(aux["effort"]),
                "max_err": float(aux["max_err"]), "crash": float(aux["crash"]),
                "val_loss": math.nan, "val_rmse": math.nan, "val_crash": math.nan}
@@ -574,6 +596,12 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
             row.update(val_loss=v, val_rmse=vaux["rmse"], val_crash=vaux["crash"])
             if v < best_val:
                 best_val, best_z, best_step = v, jax.device_get(z), k
+                best_opt = jax.device_get(opt_state)
+            elif sched.rollback and v > (1.0 + sched.rollback) * best_val:
+                z, opt_state = best_z, best_opt
+                lr_scale *= 0.5
+                rollbacks += 1
+                row["rollback"] = True
         row["best_val"] = best_val
         row["wall"] = wall0 + time.perf_counter() - t_start
         history.append(row)

@@ -17,6 +17,8 @@ the tuner's own settings::
       clip: 1.0                    # global-norm gradient clip
       explode: 10.0                # skip a step whose gradient norm is over 10 x the median
       explode_window: 10           #   of the last 10 accepted steps' (0: never)
+      rollback: 0.5                # a validation 50 % above the best: back to the best
+                                   #   gains, half the learning rate (0: never)
       smooth: [[0.0, 1.0], [0.5, 0.0]]   # (fraction of steps, tanh width; 0: true law)
       start: default               # default (the hand-chosen gains) or a gains YAML file
       objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05,
@@ -61,7 +63,7 @@ from qbjax.sampling import make_sampler
 
 TUNE_KEYS = (
     "controller", "duration", "steps", "batch", "seed", "lr", "warmup", "final_lr", "clip",
-    "explode", "explode_window",
+    "explode", "explode_window", "rollback",
     "smooth", "start", "objective", "bounds", "validation", "test", "baseline",
     "checkpoint_every", "output", "gains", "remat",
 )
@@ -125,7 +127,7 @@ class TuneConfig:
                 "controller": self.controller, "duration": self.duration, "steps": s.steps,
                 "batch": self.batch, "seed": self.seed, "lr": s.lr, "warmup": s.warmup,
                 "final_lr": s.final_lr, "clip": s.clip, "explode": s.explode,
-                "explode_window": s.explode_window,
+                "explode_window": s.explode_window, "rollback": s.rollback,
                 "smooth": [list(p) for p in s.smooth], "start": self.start,
                 "objective": dataclasses.asdict(self.objective),
                 "bounds": {"ratio": self.ratio, "fields": copy.deepcopy(self.fields)},
@@ -293,6 +295,7 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
             explode=_num(t.get("explode", 10.0), file, "tune.explode", lo=0.0),
             explode_window=_num(t.get("explode_window", 10), file, "tune.explode_window",
                                 integer=True, lo=1),
+            rollback=_num(t.get("rollback", 0.5), file, "tune.rollback", lo=0.0),
             smooth=tuple(smooth), val_every=val_every, checkpoint_every=ck)
     except ConfigError as exc:
         raise _err(file, "tune", str(exc)) from None

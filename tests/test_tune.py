@@ -296,7 +296,8 @@ def test_exploding_gradients_are_skipped(small_problem):
     opt_state = SCHED.optimizer().init(z)
     batch = small_problem.sampler(0, small_problem.batch)
     z1, os1, _, gnorm, finite, ok, _ = step(z, opt_state, small_problem.nominal, batch,
-                                           jnp.asarray(0.0, jnp.float32))
+                                           jnp.asarray(0.0, jnp.float32),
+                                           jnp.asarray(1.0, jnp.float32))
     assert bool(finite) and not bool(ok) and float(gnorm) > 0
     np.testing.assert_array_equal(small_problem.space.flatten(z1), 0.0)
     for a, b in zip(jax.tree.leaves(os1), jax.tree.leaves(opt_state), strict=True):
@@ -310,6 +311,27 @@ def test_exploding_gradients_are_skipped(small_problem):
              {"step": 4, "grad_norm": math.nan, "finite": False, "exploded": False}]
     assert SCHED.max_norm(rows) == pytest.approx(SCHED.explode * 2.0)
     assert dataclasses.replace(SCHED, explode=0.0).max_norm(rows) == math.inf
+
+
+def test_bad_validation_rolls_back_to_the_best_gains(small_problem, monkeypatch):
+    """Validated losses 1.0 (start), 0.5 (step 3), 2.0 (step 7): step 7 is over 1.5 x the
+    best, so the run returns to step 3's gains with half the learning rate."""
+    script = iter([1.0, 0.5, 2.0])
+    seen = []
+
+    def fake_validate(problem, z):
+        seen.append(small_problem.space.flatten(z))
+        v = next(script)
+        return v, {"rmse": v, "crash": 0.0}
+
+    monkeypatch.setattr(tune, "validate", fake_validate)
+    st = tune.run(small_problem, SCHED)
+    assert st.rollbacks == 1 and st.lr_scale == 0.5 and st.best_step == 3
+    rows = {r["step"]: r for r in st.history}
+    assert rows[7]["rollback"] and not rows[3]["rollback"]
+    np.testing.assert_array_equal(small_problem.space.flatten(st.z), seen[1])
+    np.testing.assert_array_equal(small_problem.space.flatten(st.best_z), seen[1])
+    assert not np.array_equal(seen[1], seen[2])
 
 
 def test_cma_es_minimises_a_quadratic():

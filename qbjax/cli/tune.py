@@ -93,7 +93,8 @@ def run(args) -> int:
         bar.set_postfix_str(f"loss {_fmt(row['loss'])} |g| {_fmt(row['grad_norm'])} "
                             f"w {_fmt(row['smooth'])} val {_fmt(row['val_loss'])} "
                             f"best {_fmt(row['best_val'])}"
-                            + (f" skipped {row['skipped']}" if row["skipped"] else ""))
+                            + (f" skipped {row['skipped']}" if row["skipped"] else "")
+                            + (f" lr x{row['lr_scale']:g}" if row["lr_scale"] != 1 else ""))
 
     meta = {"run_hash": run_hash, "config": tc.source, "controller": tc.controller}
     try:
@@ -107,6 +108,7 @@ def run(args) -> int:
     gmeta = {
         "tuned_by": "qbjax tune", "config": tc.source, "run_hash": run_hash,
         "steps": sched.steps, "rollouts": state.rollouts, "skipped_steps": state.skipped,
+        "rollbacks": state.rollbacks,
         "best_step": state.best_step, "val_loss_start": v_start, "val_loss": state.best_val,
         "val_rollouts": tc.val_rollouts, "tuning_duration": tc.duration,
     }
@@ -117,6 +119,7 @@ def run(args) -> int:
     print(f"{tc.controller}: validated loss {v_start:.5f} -> {state.best_val:.5f} "
           f"(step {state.best_step}); {state.rollouts} training rollouts, "
           f"{state.skipped} steps skipped (non-finite or exploding gradient), "
+          f"{state.rollbacks} rollbacks, "
           f"{time.perf_counter() - t0:.0f} s")
     print(f"gains: {out / 'gains.yaml'}" + (f", installed as {installed}" if installed else ""))
 
