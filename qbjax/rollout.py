@@ -261,7 +261,7 @@ def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarr
     return _bits_to_normal(bits, dtype)
 
 
-def _finite_or_no_gradient(f, batch_last: bool = False):
+def _finite_or_no_gradient(f, batch_last: bool = False, checked=lambda out: out):
     """`f` whose reverse-mode gradient is zero for every rollout whose outputs of `f` are not
     all finite.
 
@@ -276,11 +276,15 @@ def _finite_or_no_gradient(f, batch_last: bool = False):
         f: the function; with `batch_last` every array argument and output carries the
             batch as its last axis, else `f` sees one rollout (e.g. inside a vmap).
         batch_last: see `f`.
+        checked: the part of the outputs that must be finite. A controller's state may hold
+            infinities by design (e.g. "no detection yet" times), so for the controller only
+            its rotor commands are checked: masking on the state zeroed the gradient of every
+            step before a detection.
     """
 
     def ok_of(out):
         ok = jnp.asarray(True)
-        for v in jax.tree.leaves(out):
+        for v in jax.tree.leaves(checked(out)):
             if jnp.issubdtype(v.dtype, jnp.inexact):
                 fin = jnp.isfinite(v)
                 lead = tuple(range(v.ndim - 1)) if batch_last else None
@@ -340,8 +344,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     def control(gains, nominal, meas, ref, cstate, t):
         return ctrl.control(gains, nominal, meas, ref, cstate, t, dtc, **smooth_kw)
 
-    vcontrol = jax.vmap(_finite_or_no_gradient(control), in_axes=(None, None, -1, None, -1, None),
-                        out_axes=-1)
+    vcontrol = jax.vmap(_finite_or_no_gradient(control, checked=lambda out: out[0]),
+                        in_axes=(None, None, -1, None, -1, None), out_axes=-1)
     cstate0 = jax.vmap(ctrl.init_state, in_axes=(None, None, 0), out_axes=-1)(
         gains, nominal, scenarios)
 
