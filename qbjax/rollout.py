@@ -480,7 +480,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     return out
 
 
-_MIN_PER_DEVICE = 128  # smaller batches stay on one device (splitting them costs more)
+_MIN_PER_DEVICE = 32  # smaller batches stay on one device (splitting them costs more)
 _UNROLL_SUBSTEPS = 4  # physics substeps written out (not scanned) up to this many
 _UNROLL_SCAN = 1  # control periods per iteration of the time loop
 
@@ -523,7 +523,7 @@ def make_rollout(cfg: SimConfig, controller: str):
     """The jitted, vmapped rollout of `controller` under `cfg`.
 
     With several local devices (e.g. the CPU split into cores by
-    ``XLA_FLAGS=--xla_force_host_platform_device_count=2``), a batch of at least 128 rollouts
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=2``), a batch of at least 32 rollouts
     per device is split evenly across them (`jax.shard_map`; padded with copies of its last
     scenario when it does not divide).
     Rollouts are independent and their results do not depend on the batch they fly in, so
