@@ -1,0 +1,74 @@
+study:
+  name: noise
+  seed: 4
+  rollouts: 200
+  controllers:
+  - {name: flc, label: flc}
+  - {name: smc, label: smc}
+  - {name: bsc, label: bsc}
+  sim: {duration: 84.0, physics_rate: 400.0, control_rate: 200.0, altitude: 0.4, drag: true,
+    dtype: float32, integrator: rk4, tilt_crash: 60.0, touchdown_crash: 1.0, flyaway: 3.0,
+    recovery_tol: 0.05}
+  params: {}
+  uncertainty:
+    dx: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dy: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dz: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dtheta: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dphi: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dpsi: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+  noise:
+    delay: 0.0
+    x: {sigma: 0.002, bias: 0.0}
+    xd: {sigma: 0.01, bias: 0.0}
+    y: {sigma: 0.002, bias: 0.0}
+    yd: {sigma: 0.01, bias: 0.0}
+    z: {sigma: 0.002, bias: 0.0}
+    zd: {sigma: 0.01, bias: 0.0}
+    theta: {sigma: 0.005, bias: 0.0}
+    thetad: {sigma: 0.02, bias: 0.0}
+    phi: {sigma: 0.005, bias: 0.0}
+    phid: {sigma: 0.02, bias: 0.0}
+    psi: {sigma: 0.005, bias: 0.0}
+    psid: {sigma: 0.02, bias: 0.0}
+  disturbance:
+    gyro_mean: {dist: uniform, low: -50.0, high: 50.0}
+    gyro_amp: {dist: uniform, low: 0.0, high: 50.0}
+    gyro_freq: {dist: uniform, low: 0.1, high: 1.0}
+    gyro_phase: {dist: uniform, low: 0.0, high: 6.283185307179586}
+  initial: {}
+  fault: null
+  success: {crash_free: true, max_err: 0.5, rmse: null, pf_rmse: null, pf_max_err: null,
+    recovery_time: null}
+  groups: []
+  stats: {confidence: 0.95, bootstrap: 2000, baseline: smc}
+  record: {rollouts: 20, every: 0.1}
+  execution: {chunk: 1000}
+  output: results/noise
+  gains_dir: /work/main/configs/gains
+tune:
+  controller: smc
+  duration: 84.0
+  steps: 60
+  batch: 16
+  seed: 104
+  lr: 0.08
+  warmup: 5
+  final_lr: 0.1
+  clip: 1.0
+  smooth:
+  - [0.0, 1.0]
+  - [0.5, 0.0]
+  start: default
+  objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
+    crash_weight: 1.0, aggregate: mean, alpha: 0.2}
+  bounds:
+    ratio: 10.0
+    fields: {}
+  validation: {rollouts: 32, every: 5, seed: 204}
+  test: {rollouts: 200}
+  baseline: {method: cmaes, batch: 6, popsize: 0, sigma0: 0.5, seed: 304, every: 2,
+    rollouts: 960}
+  checkpoint_every: 5
+  output: /work/main/results/tuning/smc
+  gains: configs/gains/smc.yaml
