@@ -6,8 +6,8 @@
 # as designed (qbjax.tune.NOT_TUNED). Each step flies a fresh batch of 16 of the study's
 # scenarios over the full 84 s square; the first half of the steps replaces the boundary
 # layers by their tanh surrogate, the second half differentiates the true law. Validation
-# (every 5 steps) and the held-out test (the study's own 200 rollouts, never seen by the
-# tuner) fly the true laws.
+# (64 scenarios every 5 steps: rare crash modes need a larger set) and the held-out test
+# (the study's own 200 rollouts, never seen by the tuner) fly the true laws.
 study: fault15.yaml
 tune:
   controller: aftc
@@ -20,7 +20,7 @@ tune:
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
               crash_weight: 1.0, aggregate: mean}
   bounds: {ratio: 10, fields: {fdd: {fixed: true}, k_max: {fixed: true}}}
-  validation: {rollouts: 32, every: 5, seed: 2013}
+  validation: {rollouts: 64, every: 5, seed: 2013}   # rare crash modes: a larger set
   test: {rollouts: 200}
   baseline: {method: cmaes, batch: 6, sigma0: 0.5, seed: 2014, every: 2}
   output: results/tuning/aftc

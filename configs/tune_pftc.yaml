@@ -3,8 +3,9 @@
 # under parameter uncertainty, sensor noise and a random gyroscopic disturbance. Each step
 # flies a fresh batch of 16 of the study's scenarios over the full 84 s square; the first
 # half of the steps replaces clip(s, -delta, delta) by its tanh surrogate, the second half
-# differentiates the true law. Validation (every 5 steps) and the held-out test (the study's
-# own 200 rollouts, never seen by the tuner) fly the true laws.
+# differentiates the true law. Validation (64 scenarios every 5 steps: rare crash modes need
+# a larger set) and the held-out test (the study's own 200 rollouts, never seen by the
+# tuner) fly the true laws.
 study: fault15.yaml
 tune:
   controller: pftc
@@ -17,7 +18,7 @@ tune:
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
               crash_weight: 1.0, aggregate: mean}
   bounds: {ratio: 10}
-  validation: {rollouts: 32, every: 5, seed: 2013}
+  validation: {rollouts: 64, every: 5, seed: 2013}   # rare crash modes: a larger set
   test: {rollouts: 200}
   baseline: {method: cmaes, batch: 6, sigma0: 0.5, seed: 2014, every: 2}
   output: results/tuning/pftc
