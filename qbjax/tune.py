@@ -352,13 +352,15 @@ class Schedule:
         final_lr: fraction of `lr` left at the last step.
         clip: global-norm clip of the gradient (an absolute guard; see `explode`).
         explode: a step whose gradient norm exceeds this many times the median of the last
-            `explode_window` accepted steps' norms is skipped and reported, like a
-            non-finite one (0: never). Long flights near the crash envelope give
-            occasional gradients 1e4..1e17 times the usual (the backward pass through a
-            marginally stable, saturated flight grows exponentially); clipped to `clip`
-            they would still be orders above the usual and kick Adam's moments.
-        explode_window: accepted steps the median is taken over (it applies from the third
-            accepted step on).
+            `explode_window` finite norms is skipped and reported, like a non-finite one
+            (0: never). Long flights near the crash envelope give occasional gradients
+            1e2..1e17 times the usual (the backward pass through a marginally stable,
+            saturated flight grows exponentially); clipped to `clip` they would still be
+            orders above the usual and kick Adam's moments. The median counts skipped
+            norms too, so that a lasting change of the gradient's scale (a steeper region)
+            is accepted after half a window rather than skipped for ever.
+        explode_window: finite norms the median is taken over (it applies from the third
+            on).
         rollback: when a validated loss exceeds ``(1 + rollback)`` times the best so far,
             the run returns to the best validated gains (and their optimiser state) and
             halves its learning rate (0: never). Adam moves every gain by about the
@@ -376,7 +378,7 @@ class Schedule:
     warmup: int = 5
     final_lr: float = 0.1
     clip: float = 1.0
-    explode: float = 10.0
+    explode: float = 100.0
     explode_window: int = 10
     rollback: float = 0.5
     smooth: tuple[tuple[float, float], ...] = ((0.0, 1.0), (0.5, 0.0))
@@ -410,8 +412,7 @@ class Schedule:
         """Largest gradient norm the next step may take (`explode`), from the history."""
         if not self.explode:
             return math.inf
-        norms = [r["grad_norm"] for r in history
-                 if r["step"] >= 0 and r["finite"] and not r.get("exploded", False)]
+        norms = [r["grad_norm"] for r in history if r["step"] >= 0 and r["finite"]]
         recent = norms[-self.explode_window:]
         return self.explode * float(np.median(recent)) if len(recent) >= 3 else math.inf
 

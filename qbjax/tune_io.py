@@ -15,8 +15,8 @@ the tuner's own settings::
       warmup: 5                    # linear warm-up steps, then cosine decay
       final_lr: 0.1                # fraction of lr left at the end
       clip: 1.0                    # global-norm gradient clip
-      explode: 10.0                # skip a step whose gradient norm is over 10 x the median
-      explode_window: 10           #   of the last 10 accepted steps' (0: never)
+      explode: 100.0               # skip a step whose gradient norm is over 100 x the
+      explode_window: 10           #   median of the last 10 finite ones (0: never)
       rollback: 0.5                # a validation 50 % above the best: back to the best
                                    #   gains, half the learning rate (0: never)
       smooth: [[0.0, 1.0], [0.5, 0.0]]   # (fraction of steps, tanh width; 0: true law)
@@ -292,7 +292,7 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
             final_lr=_num(t.get("final_lr", 0.1), file, "tune.final_lr", lo=0.0, lo_open=True,
                           hi=1.0),
             clip=_num(t.get("clip", 1.0), file, "tune.clip", lo=0.0, lo_open=True),
-            explode=_num(t.get("explode", 10.0), file, "tune.explode", lo=0.0),
+            explode=_num(t.get("explode", 100.0), file, "tune.explode", lo=0.0),
             explode_window=_num(t.get("explode_window", 10), file, "tune.explode_window",
                                 integer=True, lo=1),
             rollback=_num(t.get("rollback", 0.5), file, "tune.rollback", lo=0.0),

@@ -181,6 +181,21 @@ def test_gradient_matches_central_differences(name):
         print(f"{name}: central difference {fd:.10e}, grad {ad:.10e}, "
               f"relative error {abs(fd - ad) / abs(ad):.2e}")
         assert abs(fd - ad) <= 1e-4 * abs(ad), (fd, ad)
+        # Per gains field, the entry of largest gradient, coordinate-wise: a field whose
+        # gradient were cut (e.g. by a guard) would show as a zero against a non-zero
+        # difference. Bound: 1e-3 of the entry plus 1e-6 of the gradient's norm.
+        x0 = space.flatten(z)
+        offsets = np.cumsum([0] + [int(np.sum(f)) for f in jax.tree.leaves(space.free)])
+        for lo, hi in zip(offsets[:-1], offsets[1:], strict=True):
+            if hi == lo:
+                continue
+            i = lo + int(np.argmax(np.abs(gv[lo:hi])))
+            e = np.zeros_like(x0)
+            e[i] = h
+            fd_i = (float(vg(space.unflatten(x0 + e, f64))[0])
+                    - float(vg(space.unflatten(x0 - e, f64))[0])) / (2 * h)
+            assert abs(fd_i - gv[i]) <= 1e-3 * abs(fd_i) + 1e-6 * np.linalg.norm(gv), (
+                i, fd_i, gv[i])
 
 
 def test_gradient_finite_on_a_crashing_scenario():
@@ -309,7 +324,9 @@ def test_exploding_gradients_are_skipped(small_problem):
     rows += [{"step": 2, "grad_norm": 2.0, "finite": True, "exploded": False},
              {"step": 3, "grad_norm": 1e9, "finite": True, "exploded": True},
              {"step": 4, "grad_norm": math.nan, "finite": False, "exploded": False}]
-    assert SCHED.max_norm(rows) == pytest.approx(SCHED.explode * 2.0)
+    # Median of the finite norms 1, 3, 2, 1e9 (a skipped one counts: a lasting change of
+    # scale is accepted after half a window): 2.5.
+    assert SCHED.max_norm(rows) == pytest.approx(SCHED.explode * 2.5)
     assert dataclasses.replace(SCHED, explode=0.0).max_norm(rows) == math.inf
 
 
