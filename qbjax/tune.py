@@ -10,8 +10,12 @@ The tuner minimises a robust tracking cost over batches of sampled scenarios:
 `rmse`, `effort`, `max_err` and `flight_time` are the rollout's own metrics, so the cost is a
 function of the accumulators of one `lax.scan` and `jax.grad` reaches the gains through the
 whole flight. The crash term is piecewise constant in the gains (it carries no gradient, but it
-makes the reported loss honest); the envelope term is the smooth surrogate that keeps the
-gradient away from crashes.
+makes the reported loss honest); the envelope term is the smooth surrogate that pushes the
+gradient away from fly-aways. Attitude divergence (a tilt crash) can come with a small
+position error and so without warning in the gradient, and the backward pass through a
+flight near it explodes; hence the safeguards of `run`: a step with a non-finite or an
+exploding gradient is skipped, and a validation far above the best returns the run to the
+best gains with half the learning rate (`Schedule`).
 
 Gains are parametrised in an unconstrained space `z` (`GainSpace`): every tuned entry is
 ``g = lo * (hi / lo) ** sigmoid(z + z0)``, positive and inside ``[lo, hi]`` for every `z`,
