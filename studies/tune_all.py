@@ -186,6 +186,7 @@ def tracking_figure(name: str, scenario: int = 0) -> None:
     a2.set_xlabel("t [s]")
     a2.set_ylabel("|position error| [mm]")
     a2.set_yscale("log")
+    a2.set_ylim(bottom=0.05)  # the flight starts on the reference: |e| = 0 at t = 0
     a2.legend(fontsize=7)
     onset = float(sc.fault.onset)
     if math.isfinite(onset):
