@@ -148,6 +148,9 @@ NOT_TUNED: dict[str, tuple[str, ...]] = {
     # persistence count): their gradient is zero almost everywhere, so they stay as designed.
     "aftc": ("fdd", "k_max"),
     "aftc_oracle": ("fdd", "k_max"),
+    # The weight of the desired angles' derivatives chooses the law (1: as derived, 0: left
+    # out), it is not a loop gain: a tuned 0.3 or 4 would mean no law of the design.
+    "flc_att": ("att_ff",),
 }
 """Gain fields held fixed by default, per controller (`make_space` ``fields`` overrides)."""
 

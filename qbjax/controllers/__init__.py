@@ -14,6 +14,7 @@ from qbjax.errors import ConfigError
 REGISTRY: dict[str, str] = {
     "smc": "qbjax.controllers.smc",
     "flc": "qbjax.controllers.flc",
+    "flc_att": "qbjax.controllers.flc_att",
     "bsc": "qbjax.controllers.bsc",
     "pftc": "qbjax.controllers.pftc",
     "aftc": "qbjax.controllers.aftc",
