@@ -177,8 +177,36 @@ def known_accel(nominal: Params, meas: jnp.ndarray) -> jnp.ndarray:
     return grav + coup - drag * v
 
 
+def _cholesky_solve4(S, rhs):
+    """x with S x = rhs for a 4x4 SPD S given as nested lists of per-vehicle scalars."""
+    L = [[None] * 4 for _ in range(4)]
+    for j in range(4):
+        d = S[j][j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, jnp.finfo(jnp.result_type(d)).tiny))
+        for i in range(j + 1, 4):
+            L[i][j] = (S[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+
+    def solve(b):
+        z = []
+        for i in range(4):
+            z.append((b[i] - sum(L[i][k] * z[k] for k in range(i))) / L[i][i])
+        x = [None] * 4
+        for i in reversed(range(4)):
+            x[i] = (z[i] - sum(L[k][i] * x[k] for k in range(i + 1, 4))) / L[i][i]
+        return x
+
+    return [solve(b) for b in rhs]
+
+
 def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, dt) -> FDDState:
     """One control period: predict with the last command, correct with the new measurement.
+
+    The filter is written out entry by entry (the covariance as 36 distinct scalars, the
+    4x4 innovation covariance solved by an unrolled Cholesky factorisation) rather than
+    with ``@`` and `jnp.linalg.solve`. Under the rollout's vmap those become per-vehicle
+    8x8 matrix products, batch transposes and one LAPACK LU call per vehicle, which on the
+    CPU cost several times the arithmetic; the scalar form is plain elementwise work that
+    XLA fuses across the batch (3-4x faster at 1,000 vehicles, same result to rounding).
 
     Args:
         prm: estimator tuning.
@@ -194,7 +222,7 @@ def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, 
     dtype = st.xhat.dtype
     p = nominal
     dt = jnp.asarray(dt, dtype)
-    y = meas[jnp.array(VEL_IDX)]
+    y = [meas[i] for i in VEL_IDX]
 
     # Rotor lag over the period for the held command (closed form, eq. 3-7).
     wdt = p.omega_act * dt
@@ -202,32 +230,52 @@ def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, 
     F_bar = st.F_prev + (st.F_lag - st.F_prev) * (1.0 - decay) / wdt
     F_lag = st.F_prev + (st.F_lag - st.F_prev) * decay
 
-    # Time update: model terms at the middle of the period.
+    # Time update, model terms at the middle of the period: v+ = v + dt b + G eta with
+    # G = dt H, so A = [[I, G], [0, I]] and P+ = A P A' + Q.
     mid = 0.5 * (st.meas_prev + meas)
-    H = input_matrix(p, mid) * F_bar[None, :]
+    M = input_matrix(p, mid)
     b = known_accel(p, mid)
-    v, eta = st.xhat[:N_V], st.xhat[N_V:]
-    x_pred = jnp.concatenate([v + dt * (b + H @ eta), eta])
-    eye4 = jnp.eye(4, dtype=dtype)
-    A = jnp.block([[eye4, dt * H], [jnp.zeros((4, 4), dtype), eye4]])
-    Q = jnp.diag(jnp.concatenate([(prm.q_acc * dt) ** 2 * jnp.ones(4, dtype),
-                                  prm.q_eta**2 * dt * jnp.ones(4, dtype)]))
-    P_pred = A @ st.P @ A.T + Q
+    G = [[dt * M[i, j] * F_bar[j] for j in range(4)] for i in range(4)]
+    x = [st.xhat[i] for i in range(N_X)]
+    P = [[st.P[i, j] for j in range(N_X)] for i in range(N_X)]
+    eta = x[N_V:]
+    x_pred = [x[i] + dt * b[i] + sum(G[i][k] * eta[k] for k in range(4))
+              for i in range(N_V)] + eta
+    AP = [[P[i][j] + sum(G[i][k] * P[N_V + k][j] for k in range(4)) for j in range(N_X)]
+          for i in range(N_V)] + P[N_V:]
+    q = [(prm.q_acc[i] * dt) ** 2 for i in range(N_V)] + [prm.q_eta**2 * dt] * 4
+    P_pred = [[None] * N_X for _ in range(N_X)]
+    for i in range(N_X):
+        for j in range(i, N_X):  # symmetric: the upper triangle, mirrored
+            v = AP[i][j]
+            if j < N_V:
+                v = v + sum(AP[i][N_V + k] * G[j][k] for k in range(4))
+            if i == j:
+                v = v + q[i]
+            P_pred[i][j] = P_pred[j][i] = v
 
-    # Measurement update with the measured velocities.
+    # Measurement update with the measured velocities (C = [I, 0]): S = P C' + R,
+    # K = P C' S^-1, x+ = x + K (y - v), P+ = P - K C P.
+    r = [prm.sigma_v[i] ** 2 for i in range(N_V)]
+    S = [[P_pred[i][j] + (r[i] if i == j else 0.0) for j in range(N_V)] for i in range(N_V)]
+    K = _cholesky_solve4(S, [row[:N_V] for row in P_pred])  # row i of K: S^-1 P[i, :4]'
+    innov = [y[i] - x_pred[i] for i in range(N_V)]
+    x_new = [x_pred[i] + sum(K[i][c] * innov[c] for c in range(N_V)) for i in range(N_X)]
+    P_new = [[None] * N_X for _ in range(N_X)]
+    for i in range(N_X):
+        for j in range(i, N_X):
+            P_new[i][j] = P_new[j][i] = P_pred[i][j] - sum(K[i][c] * P_pred[j][c]
+                                                            for c in range(N_V))
+    x_new = jnp.stack(x_new).astype(dtype)
+    P_new = jnp.stack([jnp.stack(row) for row in P_new]).astype(dtype)
     R = jnp.diag(prm.sigma_v**2).astype(dtype)
-    S = P_pred[:N_V, :N_V] + R
-    PCt = P_pred[:, :N_V]
-    K = jnp.linalg.solve(S, PCt.T).T  # P C' S^-1 (S symmetric)
-    x_new = x_pred + K @ (y - x_pred[:N_V])
-    P_new = P_pred - K @ PCt.T
-    P_new = 0.5 * (P_new + P_new.T)
+    y = jnp.stack(y)
 
     # On the ground (or before the first measurement) the free-flight model does not hold:
     # keep eta, restart the velocity estimate from the measurement.
     live = st.started & (meas[4] > prm.z_gate) & (st.meas_prev[4] > prm.z_gate)
     P_hold = st.P.at[:N_V, :].set(0.0).at[:, :N_V].set(0.0).at[:N_V, :N_V].set(R)
-    x_hold = jnp.concatenate([y, eta])
+    x_hold = jnp.concatenate([y, st.xhat[N_V:]])
     xhat = jnp.where(live, x_new, x_hold)
     P = jnp.where(live, P_new, P_hold)
 

@@ -46,6 +46,48 @@ def test_rotor_lag_copy_is_exact_for_a_held_command():
     np.testing.assert_allclose(np.trapezoid(traj, tau, axis=1) / dt, F_bar, rtol=1e-8)
 
 
+def test_update_is_the_textbook_kalman_step():
+    """The entry-by-entry filter equals A P A' + Q, K = P C' S^-1 written with NumPy matrices."""
+    rng = np.random.default_rng(3)
+    prm = fdd.default_params()
+    Lc = rng.normal(size=(8, 8)) * 0.02
+    P0 = Lc @ Lc.T + np.diag(np.full(8, 1e-4))
+    meas_prev = rng.normal(size=12) * 0.05
+    meas = meas_prev + rng.normal(size=12) * 0.01
+    meas_prev[4], meas[4] = 1.0, 1.01  # airborne: the filter runs
+    dt = 0.005
+    with jax.enable_x64(True):
+        p64 = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), P)
+        prm64 = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64)
+                             if jnp.issubdtype(v.dtype, jnp.floating) else v, prm)
+        st = fdd.init(prm64, p64, jnp.float64)._replace(
+            xhat=jnp.asarray(np.r_[rng.normal(size=4) * 0.1, 1.0 - 0.1 * rng.random(4)]),
+            P=jnp.asarray(P0), F_lag=jnp.asarray(3.0 + rng.random(4)),
+            F_prev=jnp.asarray(3.0 + rng.random(4)), meas_prev=jnp.asarray(meas_prev),
+            started=jnp.asarray(True))
+        out = fdd.update(prm64, p64, st, jnp.asarray(meas), 0.3, dt)
+        x_got, P_got = np.asarray(out.xhat), np.asarray(out.P)
+        mid = 0.5 * (meas_prev + meas)
+        M = np.asarray(fdd.input_matrix(p64, jnp.asarray(mid)))
+        b = np.asarray(fdd.known_accel(p64, jnp.asarray(mid)))
+    w = float(P.omega_act) * dt
+    Fl, Fp = np.asarray(st.F_lag), np.asarray(st.F_prev)
+    F_bar = Fp + (Fl - Fp) * (1.0 - np.exp(-w)) / w
+    H = M * F_bar[None, :]
+    x = np.asarray(st.xhat)
+    A = np.block([[np.eye(4), dt * H], [np.zeros((4, 4)), np.eye(4)]])
+    Q = np.diag(np.r_[(np.asarray(prm.q_acc, np.float64) * dt) ** 2,
+                      np.full(4, float(prm.q_eta) ** 2 * dt)])
+    x_pred = np.r_[x[:4] + dt * (b + H @ x[4:]), x[4:]]
+    P_pred = A @ P0 @ A.T + Q
+    C = np.hstack([np.eye(4), np.zeros((4, 4))])
+    S = C @ P_pred @ C.T + np.diag(np.asarray(prm.sigma_v, np.float64) ** 2)
+    K = P_pred @ C.T @ np.linalg.inv(S)
+    y = meas[list(fdd.VEL_IDX)]
+    np.testing.assert_allclose(x_got, x_pred + K @ (y - C @ x_pred), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(P_got, (np.eye(8) - K @ C) @ P_pred, rtol=0, atol=1e-12)
+
+
 def test_input_matrix_is_gamma_up_to_row_scales():
     M = np.asarray(fdd.input_matrix(P, jnp.zeros(12)))
     expect = np.array([
