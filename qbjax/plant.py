@@ -19,8 +19,10 @@ X, XD, Y, YD, Z, ZD, TH, THD, PH, PHD, PS, PSD = range(12)
 F_SLICE = slice(12, 16)
 N_RIGID = 12
 N_STATE = 16
-POS = jnp.array([X, Y, Z])
-VEL = jnp.array([XD, YD, ZD])
+# NumPy, not jnp: building a jnp array at import would start the JAX backend, which must
+# wait for `jax.distributed.initialize()` and the CPU device count.
+POS = np.array([X, Y, Z])
+VEL = np.array([XD, YD, ZD])
 
 
 def mixer(p: Params, F: jnp.ndarray) -> jnp.ndarray:
