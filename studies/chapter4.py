@@ -1,9 +1,11 @@
 """The thesis' Chapter 4 comparison in simulation: FLC, SMC and BSC on the same square.
 
-Each controller flies the Chapter 4 square (altitude 0.4 m) from the ground, with its
-default gains and the nominal model *without drag* (the thesis designs and first simulates
-without drag; its robustness runs keep "the same controller" and add drag, the gyroscopic
-term and sensor noise to the plant):
+Beside the thesis' three, FLC-att (`qbjax.controllers.flc_att`, the attitude-loop variant
+of the feedback linearization, eq. 4-9..4-11) flies the same cases; it stands next to FLC
+in every table. Each controller flies the Chapter 4 square (altitude 0.4 m) from the
+ground, with its default gains and the nominal model *without drag* (the thesis designs
+and first simulates without drag; its robustness runs keep "the same controller" and add
+drag, the gyroscopic term and sensor noise to the plant):
 
     nominal          no drag, no gyroscopic term, no noise (thesis Figs. 4-1..4-10 etc.)
     drag             plant drag 0.05 1/s on every axis (`Params` defaults)
@@ -63,10 +65,19 @@ from qbjax.scenario import (  # noqa: E402
 )
 from qbjax.tables import to_markdown, window_table  # noqa: E402
 
-CONTROLLERS = ("flc", "smc", "bsc")  # the thesis' order of Tables 4-1..4-3
+CONTROLLERS = ("flc", "flc_att", "smc", "bsc")  # the thesis' order, the FLC variant by FLC
+LABELS = {"flc_att": "FLC-att"}  # table and legend names (others: upper case)
+COLORS = {"flc": "C0", "smc": "C1", "bsc": "C2", "flc_att": "C3"}  # thesis' three as before
+PAIRS = (("smc", "bsc"), ("bsc", "flc"), ("smc", "flc"),
+         ("flc_att", "flc"), ("smc", "flc_att"), ("bsc", "flc_att"))
 GYRO_AMP = 100.0  # rad/s, amplitude of Omega(t) (module docstring)
 GYRO_FREQ = 0.5  # Hz
 RECORD_EVERY = 10  # control periods (50 ms) between recorded samples
+
+
+def label(c: str) -> str:
+    """A controller's name in tables and legends."""
+    return LABELS.get(c, c.upper())
 
 
 def gyro(phase: float):
@@ -161,7 +172,7 @@ def paired(outs, names, case):
     """Per-seed RMSE differences between controllers (same noise): mean and 95 % interval."""
     idx = np.where(np.asarray(names) == case)[0]
     rows = []
-    for a, b in (("smc", "bsc"), ("bsc", "flc"), ("smc", "flc")):
+    for a, b in PAIRS:
         d = outs[a]["rmse"][idx] - outs[b]["rmse"][idx]
         m, h = t_interval(d)
         rows.append({"case": case, "difference": f"{a} - {b}", "mean": m, "ci95": h,
@@ -172,7 +183,7 @@ def paired(outs, names, case):
 def window_tables(cfg, outs, names, case):
     idx = np.where(np.asarray(names) == case)[0]
     ref_mean, _ = reference_rows(cfg)
-    rows = {c.upper(): (np.nanmean(outs[c]["win_mean"][idx], axis=0),
+    rows = {label(c): (np.nanmean(outs[c]["win_mean"][idx], axis=0),
                         np.nanmean(outs[c]["win_var"][idx], axis=0)) for c in CONTROLLERS}
     return {ax: window_table(ref_mean, rows, ax) for ax in "xyz"}
 
@@ -188,10 +199,10 @@ def figures(outs, names, case, out_dir: Path) -> list[Path]:
             for j, (ax, lab) in enumerate(zip(axs, "xyz", strict=True)):
                 if kind == "tracking":  # on top of the flights, which hide it otherwise
                     ax.plot(t, ref[:, j], zorder=5, **REF_STYLE)
-                for k, c in enumerate(CONTROLLERS):
+                for c in CONTROLLERS:
                     pos = outs[c]["record"]["state"][i][:, 2 * j]
                     y = pos if kind == "tracking" else 1e3 * (ref[:, j] - pos)
-                    ax.plot(t, y, color=f"C{k}", label=c.upper(), linewidth=1.0)
+                    ax.plot(t, y, color=COLORS[c], label=label(c), linewidth=1.0)
                 ax.set_ylabel(f"{lab} [m]" if kind == "tracking" else f"e_{lab} [mm]")
             axs[0].legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=4)
             axs[-1].set_xlabel("time [s]")
