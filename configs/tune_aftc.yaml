@@ -3,19 +3,22 @@
 # study: 15 % loss of rotor 4 at 20 s under parameter uncertainty, sensor noise and a random
 # gyroscopic disturbance. Tuned: the nominal SMC's gains (flown until the fault is flagged)
 # and the reconfigured SMC's; the detector's thresholds act through discrete events and stay
-# as designed (qbjax.tune.NOT_TUNED). Each step flies a fresh batch of 16 of the study's
+# as designed (qbjax.tune.NOT_TUNED). Each step flies a fresh batch of 4 of the study's
 # scenarios over the full 84 s square; the first half of the steps replaces the boundary
 # layers by their tanh surrogate, the second half differentiates the true law. Validation
 # (64 scenarios every 5 steps: rare crash modes need a larger set) and the held-out test
 # (the study's own 200 rollouts, never seen by the tuner) fly the true laws.
+# Four flights a step, not more: for the same number of flights, four times the steps
+# (FLC, 240 flights: validated loss 0.0082 -> 0.0029 with batches of 4; batches of 16 needed
+# 480 flights to reach 0.0035).
 study: fault15.yaml
 tune:
   controller: aftc
-  steps: 60
-  batch: 16
+  steps: 120
+  batch: 4
   seed: 2012
-  lr: 0.08
-  warmup: 5
+  lr: 0.1
+  warmup: 2
   smooth: [[0.0, 1.0], [0.5, 0.0]]   # tanh(s / delta) first, then the true sat(s / delta)
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
               crash_weight: 1.0, aggregate: mean}
