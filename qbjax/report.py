@@ -80,8 +80,8 @@ ROLLOUT_COLUMNS = ("controller", "rollout", "crashed", "crash_time", "rmse", "ma
 TUNING_HISTORY = ("history.parquet", "history.csv")
 FIGURE_FORMATS = ("png", "pdf")
 
-NAMES = {"flc": "FLC", "smc": "SMC", "bsc": "BSC", "pftc": "PFTC", "aftc": "AFTC",
-         "aftc_oracle": "AFTC (oracle)"}
+NAMES = {"flc": "FLC", "flc_att": "FLC (attitude loop)", "smc": "SMC", "bsc": "BSC",
+         "pftc": "PFTC", "aftc": "AFTC", "aftc_oracle": "AFTC (oracle)"}
 """Display names of the registered controllers (others print their label upper-cased)."""
 
 FACTOR_NAMES = {

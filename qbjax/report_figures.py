@@ -50,7 +50,8 @@ WIDTH = 6.5
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#D55E00", "#56B4E9", "#000000",
              "#F0E442")
 CONTROLLER_COLORS = {"smc": "#0072B2", "flc": "#E69F00", "bsc": "#009E73",
-                     "pftc": "#CC79A7", "aftc": "#D55E00", "aftc_oracle": "#56B4E9"}
+                     "pftc": "#CC79A7", "aftc": "#D55E00", "aftc_oracle": "#56B4E9",
+                     "flc_att": "#000000"}
 FAULT_COLOR = "#C0392B"
 SUCCESS_CMAP = LinearSegmentedColormap.from_list(
     "success", ["#B2182B", "#F4A582", "#F7F7F7", "#92C5DE", "#2166AC"])

@@ -16,7 +16,7 @@ from qbjax.reference import Square
 from qbjax.rollout import SimConfig
 from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
 
-TUNED = ("smc", "flc", "bsc", "pftc", "aftc", "aftc_oracle")
+TUNED = ("smc", "flc", "flc_att", "bsc", "pftc", "aftc", "aftc_oracle")
 FAULT_TOLERANT = ("pftc", "aftc", "aftc_oracle")
 
 
