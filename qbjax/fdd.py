@@ -177,8 +177,28 @@ def known_accel(nominal: Params, meas: jnp.ndarray) -> jnp.ndarray:
     return grav + coup - drag * v
 
 
+def _kalman_matrix(x, P, G, b, y, q, r):
+    """One predict-correct step of the filter, with matrices (module docstring).
+
+    ``v+ = v + b + G eta``, ``A = [[I, G], [0, I]]``, ``P+ = A P A' + diag(q)``; then with
+    the measured velocities (``C = [I, 0]``) ``S = C P C' + diag(r)``, ``K = P C' S^-1``,
+    ``x = x + K (y - v)``, ``P = P - K C P``.
+    """
+    n = x.shape[0] - N_V
+    A = jnp.block([[jnp.eye(N_V, dtype=x.dtype), G],
+                   [jnp.zeros((n, N_V), x.dtype), jnp.eye(n, dtype=x.dtype)]])
+    x_pred = jnp.concatenate([x[:N_V] + b + G @ x[N_V:], x[N_V:]])
+    P_pred = A @ P @ A.T + jnp.diag(q)
+    S = P_pred[:N_V, :N_V] + jnp.diag(r)
+    PCt = P_pred[:, :N_V]
+    K = jnp.linalg.solve(S, PCt.T).T  # P C' S^-1 (S symmetric)
+    x_new = x_pred + K @ (y - x_pred[:N_V])
+    P_new = P_pred - K @ PCt.T
+    return x_new, 0.5 * (P_new + P_new.T)
+
+
 def _cholesky_solve4(S, rhs):
-    """x with S x = rhs for a 4x4 SPD S given as nested lists of per-vehicle scalars."""
+    """x with S x = b for each b in `rhs`; S 4x4 SPD, all as nested lists of scalars."""
     L = [[None] * 4 for _ in range(4)]
     for j in range(4):
         d = S[j][j] - sum(L[j][k] * L[j][k] for k in range(j))
@@ -198,15 +218,63 @@ def _cholesky_solve4(S, rhs):
     return [solve(b) for b in rhs]
 
 
+@jax.custom_vjp
+def _kalman_step(x, P, G, b, y, q, r):
+    """`_kalman_matrix` written out entry by entry: the same numbers to rounding.
+
+    Under the rollout's vmap the matrix form's 8x8 products and `jnp.linalg.solve` become
+    batch transposes, batched dots and one LAPACK LU call per vehicle, which on the CPU
+    cost several times the arithmetic. Here the covariance is 36 distinct scalars and the
+    4x4 innovation covariance is solved by an unrolled Cholesky factorisation: elementwise
+    work that XLA fuses across the batch (3-4x faster at 1,000 vehicles). The reverse pass
+    of that unrolled code is the slower one (about 3x at 4 vehicles), so the gradient is
+    that of the matrix form (`jax.custom_vjp`: the backward pass re-runs `_kalman_matrix`
+    from the saved inputs). Forward-mode derivatives are not defined.
+    """
+    n = x.shape[0]
+    X = [x[i] for i in range(n)]
+    Pm = [[P[i, j] for j in range(n)] for i in range(n)]
+    Gm = [[G[i, j] for j in range(n - N_V)] for i in range(N_V)]
+    eta = X[N_V:]
+    x_pred = [X[i] + b[i] + sum(Gm[i][k] * eta[k] for k in range(n - N_V))
+              for i in range(N_V)] + eta
+    AP = [[Pm[i][j] + sum(Gm[i][k] * Pm[N_V + k][j] for k in range(n - N_V))
+           for j in range(n)] for i in range(N_V)] + Pm[N_V:]
+    P_pred = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i, n):  # symmetric: the upper triangle, mirrored
+            v = AP[i][j]
+            if j < N_V:
+                v = v + sum(AP[i][N_V + k] * Gm[j][k] for k in range(n - N_V))
+            if i == j:
+                v = v + q[i]
+            P_pred[i][j] = P_pred[j][i] = v
+    S = [[P_pred[i][j] + (r[i] if i == j else 0.0) for j in range(N_V)] for i in range(N_V)]
+    K = _cholesky_solve4(S, [row[:N_V] for row in P_pred])  # row i of K: S^-1 P[i, :4]'
+    innov = [y[i] - x_pred[i] for i in range(N_V)]
+    x_new = [x_pred[i] + sum(K[i][c] * innov[c] for c in range(N_V)) for i in range(n)]
+    P_new = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i, n):
+            P_new[i][j] = P_new[j][i] = P_pred[i][j] - sum(K[i][c] * P_pred[j][c]
+                                                            for c in range(N_V))
+    return (jnp.stack(x_new).astype(x.dtype),
+            jnp.stack([jnp.stack(row) for row in P_new]).astype(P.dtype))
+
+
+def _kalman_step_fwd(*args):
+    return _kalman_step(*args), args
+
+
+def _kalman_step_bwd(args, cotangents):
+    return jax.vjp(_kalman_matrix, *args)[1](cotangents)
+
+
+_kalman_step.defvjp(_kalman_step_fwd, _kalman_step_bwd)
+
+
 def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, dt) -> FDDState:
     """One control period: predict with the last command, correct with the new measurement.
-
-    The filter is written out entry by entry (the covariance as 36 distinct scalars, the
-    4x4 innovation covariance solved by an unrolled Cholesky factorisation) rather than
-    with ``@`` and `jnp.linalg.solve`. Under the rollout's vmap those become per-vehicle
-    8x8 matrix products, batch transposes and one LAPACK LU call per vehicle, which on the
-    CPU cost several times the arithmetic; the scalar form is plain elementwise work that
-    XLA fuses across the batch (3-4x faster at 1,000 vehicles, same result to rounding).
 
     Args:
         prm: estimator tuning.
@@ -222,7 +290,7 @@ def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, 
     dtype = st.xhat.dtype
     p = nominal
     dt = jnp.asarray(dt, dtype)
-    y = [meas[i] for i in VEL_IDX]
+    y = jnp.stack([meas[i] for i in VEL_IDX])
 
     # Rotor lag over the period for the held command (closed form, eq. 3-7).
     wdt = p.omega_act * dt
@@ -230,46 +298,15 @@ def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, 
     F_bar = st.F_prev + (st.F_lag - st.F_prev) * (1.0 - decay) / wdt
     F_lag = st.F_prev + (st.F_lag - st.F_prev) * decay
 
-    # Time update, model terms at the middle of the period: v+ = v + dt b + G eta with
-    # G = dt H, so A = [[I, G], [0, I]] and P+ = A P A' + Q.
+    # Model terms at the middle of the period; G = dt H (H = M diag(F_bar), module docstring).
     mid = 0.5 * (st.meas_prev + meas)
-    M = input_matrix(p, mid)
-    b = known_accel(p, mid)
-    G = [[dt * M[i, j] * F_bar[j] for j in range(4)] for i in range(4)]
-    x = [st.xhat[i] for i in range(N_X)]
-    P = [[st.P[i, j] for j in range(N_X)] for i in range(N_X)]
-    eta = x[N_V:]
-    x_pred = [x[i] + dt * b[i] + sum(G[i][k] * eta[k] for k in range(4))
-              for i in range(N_V)] + eta
-    AP = [[P[i][j] + sum(G[i][k] * P[N_V + k][j] for k in range(4)) for j in range(N_X)]
-          for i in range(N_V)] + P[N_V:]
-    q = [(prm.q_acc[i] * dt) ** 2 for i in range(N_V)] + [prm.q_eta**2 * dt] * 4
-    P_pred = [[None] * N_X for _ in range(N_X)]
-    for i in range(N_X):
-        for j in range(i, N_X):  # symmetric: the upper triangle, mirrored
-            v = AP[i][j]
-            if j < N_V:
-                v = v + sum(AP[i][N_V + k] * G[j][k] for k in range(4))
-            if i == j:
-                v = v + q[i]
-            P_pred[i][j] = P_pred[j][i] = v
-
-    # Measurement update with the measured velocities (C = [I, 0]): S = P C' + R,
-    # K = P C' S^-1, x+ = x + K (y - v), P+ = P - K C P.
-    r = [prm.sigma_v[i] ** 2 for i in range(N_V)]
-    S = [[P_pred[i][j] + (r[i] if i == j else 0.0) for j in range(N_V)] for i in range(N_V)]
-    K = _cholesky_solve4(S, [row[:N_V] for row in P_pred])  # row i of K: S^-1 P[i, :4]'
-    innov = [y[i] - x_pred[i] for i in range(N_V)]
-    x_new = [x_pred[i] + sum(K[i][c] * innov[c] for c in range(N_V)) for i in range(N_X)]
-    P_new = [[None] * N_X for _ in range(N_X)]
-    for i in range(N_X):
-        for j in range(i, N_X):
-            P_new[i][j] = P_new[j][i] = P_pred[i][j] - sum(K[i][c] * P_pred[j][c]
-                                                            for c in range(N_V))
-    x_new = jnp.stack(x_new).astype(dtype)
-    P_new = jnp.stack([jnp.stack(row) for row in P_new]).astype(dtype)
-    R = jnp.diag(prm.sigma_v**2).astype(dtype)
-    y = jnp.stack(y)
+    G = dt * input_matrix(p, mid) * F_bar[None, :]
+    b = dt * known_accel(p, mid)
+    q = jnp.concatenate([(prm.q_acc * dt) ** 2 * jnp.ones(N_V, dtype),
+                         prm.q_eta**2 * dt * jnp.ones(N_V, dtype)]).astype(dtype)
+    r = (prm.sigma_v**2).astype(dtype)
+    x_new, P_new = _kalman_step(st.xhat, st.P, G, b, y, q, r)
+    R = jnp.diag(r)
 
     # On the ground (or before the first measurement) the free-flight model does not hold:
     # keep eta, restart the velocity estimate from the measurement.

@@ -19,10 +19,11 @@ X, XD, Y, YD, Z, ZD, TH, THD, PH, PHD, PS, PSD = range(12)
 F_SLICE = slice(12, 16)
 N_RIGID = 12
 N_STATE = 16
-# NumPy, not jnp: building a jnp array at import would start the JAX backend, which must
-# wait for `jax.distributed.initialize()` and the CPU device count.
-POS = np.array([X, Y, Z])
-VEL = np.array([XD, YD, ZD])
+# Strided slices (rows x, y, z and their rates), not index arrays: indexing with them is a
+# static slice, and no JAX array is built at import (that would start the JAX backend,
+# which must wait for `jax.distributed.initialize()` and the CPU device count).
+POS = slice(X, Z + 1, 2)
+VEL = slice(XD, ZD + 1, 2)
 
 
 def mixer(p: Params, F: jnp.ndarray) -> jnp.ndarray:
