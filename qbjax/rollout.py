@@ -35,6 +35,7 @@ import numpy as np
 
 from qbjax import plant
 from qbjax.controllers import get_controller
+from qbjax.controllers.base import Controller
 from qbjax.errors import ConfigError
 from qbjax.integrators import INTEGRATORS
 from qbjax.params import Params
@@ -518,6 +519,14 @@ def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
     }
 
 
+def _padded_rollout(cfg: SimConfig, ctrl: Controller, gains, nominal, scenarios):
+    """`_batched_rollout`, with a batch of one flown as two (`make_rollout`)."""
+    if scenarios.init.shape[0] != 1:
+        return _batched_rollout(cfg, ctrl, gains, nominal, scenarios)
+    twice = jax.tree.map(lambda v: jnp.concatenate([v, v]), scenarios)
+    return jax.tree.map(lambda v: v[:1], _batched_rollout(cfg, ctrl, gains, nominal, twice))
+
+
 @functools.lru_cache(maxsize=64)
 def make_rollout(cfg: SimConfig, controller: str):
     """The jitted, vmapped rollout of `controller` under `cfg`.
@@ -527,14 +536,17 @@ def make_rollout(cfg: SimConfig, controller: str):
     per device is split evenly across them (`jax.shard_map`; padded with copies of its last
     scenario when it does not divide).
     Rollouts are independent and their results do not depend on the batch they fly in, so
-    this changes the speed only.
+    this changes the speed only. A single rollout flies in a batch of two (itself twice):
+    XLA compiles a batch of one differently (its size-1 axis folded away), which moves the
+    results by float rounding (1e-7..1e-6 relative), enough to shift a fault detection by
+    a control period. From two rollouts on, every batch size gives bit-identical results.
 
     Returns:
         ``rollout(gains, nominal, scenarios) -> dict`` of per-rollout arrays with the batch
         axis first; `gains` and `nominal` are shared by the whole batch (and differentiable).
     """
     ctrl = get_controller(controller)
-    batched = functools.partial(_batched_rollout, cfg, ctrl)
+    batched = functools.partial(_padded_rollout, cfg, ctrl)
     devices = jax.local_devices()
     if len(devices) == 1:
         return jax.jit(batched)

@@ -152,10 +152,11 @@ def test_mixed_batch_equals_one_by_one():
     batch = run(gains, P, stack(scs))
     for i, sc in enumerate(scs):
         one = run(gains, P, _batch1(sc))
+        # Bit for bit: a discrete event (a detection) may not move with the batch.
         for key in ("rmse", "max_err", "effort", "flight_time", "pf_rmse"):
-            np.testing.assert_allclose(np.asarray(batch[key][i]), np.asarray(one[key][0]),
-                                       rtol=1e-4, atol=1e-6, err_msg=f"{key}, scenario {i}")
+            np.testing.assert_array_equal(np.asarray(batch[key][i]), np.asarray(one[key][0]),
+                                          err_msg=f"{key}, scenario {i}")
         for key in ("fdd_rotor", "fdd_time", "switch_time"):
-            np.testing.assert_allclose(np.asarray(batch["ctrl"][key][i]),
-                                       np.asarray(one["ctrl"][key][0]), atol=1e-3)
+            np.testing.assert_array_equal(np.asarray(batch["ctrl"][key][i]),
+                                          np.asarray(one["ctrl"][key][0]))
     np.testing.assert_array_equal(np.asarray(batch["ctrl"]["fdd_rotor"]), [1, 2, 3, 4, 0])

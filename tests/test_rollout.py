@@ -61,15 +61,21 @@ def _mixed_batch(duration=10.0):
 
 
 def test_batch_equals_the_same_rollouts_one_by_one():
+    """Bit for bit: one by one, in the batch, and in a larger batch in reverse order."""
     cfg, scs = _mixed_batch()
     g = SMC.default_gains()
     p = nominal_params()
-    batch = make_rollout(cfg, "smc")(g, p, stack(scs))
+    run = make_rollout(cfg, "smc")
+    batch = run(g, p, stack(scs))
+    bigger = run(g, p, stack(scs[::-1] + scs + scs))
+    n = len(scs)
     for i, sc in enumerate(scs):
         one = rollout_one(cfg, "smc", g, p, sc)
         for k in ("rmse", "max_err", "effort", "win_mean", "win_var", "pf_rmse"):
-            np.testing.assert_allclose(np.asarray(batch[k][i]), np.asarray(one[k]), rtol=1e-5,
-                                       atol=1e-7, err_msg=k)
+            np.testing.assert_array_equal(np.asarray(batch[k][i]), np.asarray(one[k]),
+                                          err_msg=k)
+            np.testing.assert_array_equal(np.asarray(bigger[k][n - 1 - i]),
+                                          np.asarray(one[k]), err_msg=k)
     # The scenarios really differ.
     assert len({round(float(r), 6) for r in batch["rmse"]}) == 3
 
