@@ -104,6 +104,25 @@ def sincos(a: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     return s, c
 
 
+def computed_once(*arrays):
+    """The arrays (one dtype), unchanged, but computed once, into one buffer.
+
+    XLA's CPU fusion copies cheap producers into every kernel that reads them, so a value
+    of many readers (a controller's desired attitude, the plant's held inputs) is
+    re-derived in each, and a dynamic-slice of a time block's arrays inside those kernels
+    also keeps their loops from vectorising. An `optimization_barrier` alone does not stop
+    this (it is expanded before fusion); a concatenate behind one becomes a kernel of its
+    own, read by the others.
+    """
+    flat = [jnp.reshape(a, (-1,)) for a in arrays]
+    joined = jax.lax.optimization_barrier(jnp.concatenate(flat))
+    out, i = [], 0
+    for a, f in zip(arrays, flat, strict=True):
+        out.append(jnp.reshape(joined[i: i + f.shape[0]], jnp.shape(a)))
+        i += f.shape[0]
+    return tuple(out)
+
+
 def vector_field(
     state: jnp.ndarray,
     F_cmd: jnp.ndarray,

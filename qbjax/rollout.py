@@ -374,7 +374,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         return x, hard
 
     def control_step(carry: Carry, kw):
-        k, w = kw
+        k, w, (eff, Omega, wind) = kw
         x, cstate, acc, buf = carry
         t = k.astype(dtype) * dtc
         alive = ~acc.crashed
@@ -394,10 +394,9 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         ref = reference(t, cfg.square)
         F_cmd, cstate_new = vcontrol(gains, nominal, meas, ref, cstate, t)
         F_sat = plant.saturate(p, F_cmd)
-        eff = effectiveness(sc.fault, t)
 
         # Metrics of the state at t, before it is advanced.
-        pos = x[plant.POS]  # (3, B)
+        pos = x[plant.X: plant.Z + 1: 2]  # (3, B) x, y, z: a strided slice, not a gather
         e = ref.pos[:, None] - pos
         e2 = jnp.sum(e * e, axis=0)
         pos_e2 = e2 > 0.0  # sqrt'(0) is infinite: keep it out of the gradient (e = 0 at t = 0)
@@ -426,7 +425,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         )
 
         # Advance the plant over one control period with the command held.
-        x_new, hard = physics(x, F_sat, p, eff, gyro_speed(sc.dist, t), wind_accel(sc.dist, t))
+        held = plant.computed_once(F_sat, eff, Omega, wind)
+        x_new, hard = physics(x, held[0], p, *held[1:])
         tilt = jnp.maximum(jnp.abs(x_new[plant.TH]), jnp.abs(x_new[plant.PH])) > cfg.tilt_crash
         away = en > cfg.flyaway
         bad = ~jnp.all(jnp.isfinite(x_new), axis=0)
@@ -464,7 +464,13 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             W = jax.vmap(lambda k: sensor_noise(sc.key, k, cfg.noise_rng, dtype))(kb)
         else:
             W = jnp.zeros((L, 0), dtype)
-        carry, samples = jax.lax.scan(control_step, carry, (kb, W), unroll=min(_UNROLL_SCAN, L))
+        # The plant's inputs that depend on t alone (fault profile, gyroscopic speed, wind)
+        # are also computed for the whole block: inside the step XLA re-derived them in the
+        # kernel of every RK4 stage that reads them (24 libm sin per vehicle and period).
+        held = jax.vmap(lambda t: (effectiveness(sc.fault, t), gyro_speed(sc.dist, t),
+                                   wind_accel(sc.dist, t)))(kb.astype(dtype) * dtc)
+        carry, samples = jax.lax.scan(control_step, carry, (kb, W, held),
+                                      unroll=min(_UNROLL_SCAN, L))
         return carry, (jax.tree.map(lambda s: s[0], samples) if cfg.record_every else None)
 
     if cfg.remat:

@@ -86,23 +86,27 @@ def smc_inputs(gains: SMCGains, nominal: Params, meas, ref, int_e, dt, smooth=Fa
     """The SMC law: (u1, u2, u3, u4) and the updated error integral.
 
     Shared by SMC, PFTC and AFTC, which differ in gains, switching law and allocation.
+    Written channel by channel on scalars: vmapped over a batch, each quantity is then one
+    vector of the batch, where (3,) channel vectors became gathers, transposes and
+    concatenates between XLA's kernels. The arithmetic of each channel is unchanged.
     """
     p = nominal
-    pos = meas[jnp.array([0, 2, 4])]
-    vel = meas[jnp.array([1, 3, 5])]
-    th, ph, ps = meas[6], meas[8], meas[10]
-    rates = meas[jnp.array([7, 9, 11])]
-
-    e_p = ref.pos - pos
-    de_p = ref.vel - vel
     lam, kp, ks, delta = gains.lam, gains.kp, gains.ks, gains.delta
-    drag_p = jnp.stack([p.dx, p.dy, p.dz])
+    th, ph, ps = meas[6], meas[8], meas[10]
+    rates = (meas[7], meas[9], meas[11])
+    drag_p = (p.dx, p.dy, p.dz)
 
-    # Position loop (eq. 4-16, 4-21, 4-24 for z).
-    int_p = int_e[:3] + e_p * dt
-    s_p = de_p + lam[:3] * e_p + kp[:3] * int_p
-    sw_p = switch(s_p, delta[:3], smooth)
-    a_p = ref.acc + drag_p * vel + lam[:3] * de_p + 2.0 * kp[:3] * e_p  # desired accelerations
+    # Position loop (eq. 4-16, 4-21, 4-24 for z), channels x, y, z.
+    int_p, sw_p, a_p = [], [], []
+    for i in range(3):
+        vel = meas[2 * i + 1]
+        e = ref.pos[i] - meas[2 * i]
+        de = ref.vel[i] - vel
+        int_p.append(int_e[i] + e * dt)
+        s_i = de + lam[i] * e + kp[i] * int_p[i]
+        sw_p.append(switch(s_i, delta[i], smooth))
+        # desired acceleration
+        a_p.append(ref.acc[i] + drag_p[i] * vel + lam[i] * de + 2.0 * kp[i] * e)
     tilt = jnp.maximum(jnp.cos(ph) * jnp.cos(th), 0.5)
     u1 = (a_p[2] + p.g) / tilt + ks[2] * sw_p[2]
     u1 = jnp.maximum(u1, 0.0)
@@ -112,19 +116,22 @@ def smc_inputs(gains: SMCGains, nominal: Params, meas, ref, int_e, dt, smooth=Fa
     th_d, ph_d = desired_attitude(ux, uy, ps, TILT_CMD_MAX)
 
     # Attitude loop (eq. 4-24): cancel the inertia coupling and the drag, divide by l or c.
-    att = jnp.stack([th, ph, ps])
-    e_a = jnp.stack([th_d, ph_d, ref.psi]) - att
-    de_a = -rates
-    int_a = int_e[3:] + e_a * dt
-    s_a = de_a + lam[3:] * e_a + kp[3:] * int_a
-    sw_a = switch(s_a, delta[3:], smooth)
-    drag_a = jnp.stack([p.dtheta, p.dphi, p.dpsi])
-    acc_a = -gyro_coupling(p, meas) + drag_a * rates + lam[3:] * de_a + 2.0 * kp[3:] * e_a
-    b_a = jnp.stack([p.l, p.l, p.c])
-    u234 = acc_a / b_a + ks[3:] * sw_a
+    coup = gyro_coupling(p, meas)
+    drag_a = (p.dtheta, p.dphi, p.dpsi)
+    b_a = (p.l, p.l, p.c)
+    int_a, u234 = [], []
+    for i, (target, angle) in enumerate(((th_d, th), (ph_d, ph), (ref.psi, ps))):
+        c = 3 + i
+        e = target - angle
+        de = -rates[i]
+        int_a.append(int_e[c] + e * dt)
+        s_i = de + lam[c] * e + kp[c] * int_a[i]
+        sw = switch(s_i, delta[c], smooth)
+        acc = -coup[i] + drag_a[i] * rates[i] + lam[c] * de + 2.0 * kp[c] * e
+        u234.append(acc / b_a[i] + ks[c] * sw)
 
-    U = jnp.concatenate([u1[None], u234])
-    return U, jnp.concatenate([int_p, int_a])
+    U = jnp.stack([u1, *u234])
+    return U, jnp.stack(int_p + int_a)
 
 
 def control(gains: SMCGains, nominal: Params, meas, ref, state: SMCState, t, dt, smooth=False):
