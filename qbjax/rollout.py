@@ -534,13 +534,14 @@ def _padded_rollout(cfg: SimConfig, ctrl: Controller, gains, nominal, scenarios)
 
 
 @functools.lru_cache(maxsize=64)
-def make_rollout(cfg: SimConfig, controller: str):
+def make_rollout(cfg: SimConfig, controller: str, split: bool = True):
     """The jitted, vmapped rollout of `controller` under `cfg`.
 
-    With several local devices (e.g. the CPU split into cores by
+    With `split` and several local devices (e.g. the CPU split into cores by
     ``XLA_FLAGS=--xla_force_host_platform_device_count=2``), a batch of at least 32 rollouts
     per device is split evenly across them (`jax.shard_map`; padded with copies of its last
-    scenario when it does not divide).
+    scenario when it does not divide); ``split=False`` keeps the whole batch on the default
+    device (for callers that place batches on devices themselves, e.g. `qbjax.sweep`).
     Rollouts are independent and their results do not depend on the batch they fly in, so
     this changes the speed only. A single rollout flies in a batch of two (itself twice):
     XLA compiles a batch of one differently (its size-1 axis folded away), which moves the
@@ -554,12 +555,12 @@ def make_rollout(cfg: SimConfig, controller: str):
     ctrl = get_controller(controller)
     batched = functools.partial(_padded_rollout, cfg, ctrl)
     devices = jax.local_devices()
-    if len(devices) == 1:
+    if len(devices) == 1 or not split:
         return jax.jit(batched)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     spec = jax.sharding.PartitionSpec
-    split = jax.shard_map(batched, mesh=mesh, in_specs=(spec(), spec(), spec("batch")),
-                          out_specs=spec("batch"), check_vma=False)
+    over_devices = jax.shard_map(batched, mesh=mesh, in_specs=(spec(), spec(), spec("batch")),
+                                 out_specs=spec("batch"), check_vma=False)
 
     def sharded(gains, nominal, scenarios):
         B = scenarios.init.shape[0]
@@ -569,7 +570,7 @@ def make_rollout(cfg: SimConfig, controller: str):
         if pad:
             scenarios = jax.tree.map(
                 lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]), scenarios)
-        out = split(gains, nominal, scenarios)
+        out = over_devices(gains, nominal, scenarios)
         return jax.tree.map(lambda v: v[:B], out) if pad else out
 
     return jax.jit(sharded)

@@ -349,7 +349,7 @@ class _Runner:
         from jax.sharding import PartitionSpec as P
 
         self.cfg, self.name, self.mesh = cfg, name, mesh
-        self.fn = make_rollout(cfg, name)
+        self.fn = make_rollout(cfg, name, split=False)  # this runner splits the batch itself
         self.devices = list(mesh.devices.flat)
         self.batch = NamedSharding(mesh, P("batch"))
         self.gains = [jax.device_put(gains, d) for d in self.devices]

@@ -216,3 +216,21 @@ def io_read(path):
     from qbjax.io import read_parquet
 
     return read_parquet(path)
+
+
+def test_two_devices_with_large_chunks_equal_one_device(tmp_path):
+    """Chunks of 128 on 2 forced CPU devices (64 per device, where a plain `make_rollout`
+    would split its batch over the devices again) fly the same rows as one device."""
+    study = {**STUDY, "rollouts": 128, "execution": {"chunk": 128}}
+    cfg = tmp_path / "wide.yaml"
+    cfg.write_text(yaml.safe_dump(study))
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
+    two = tmp_path / "two"
+    proc = subprocess.run([sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg),
+                           "--out", str(two), "--no-progress"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    one = sweep(study, out=tmp_path / "one")
+    assert json.loads((two / "manifest.json").read_text())["devices"]["local"] == 2
+    pd.testing.assert_frame_equal(SweepResult.load(two).rollouts, one.rollouts)
