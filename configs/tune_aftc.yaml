@@ -22,7 +22,25 @@ tune:
   smooth: [[0.0, 1.0], [0.5, 0.0]]   # tanh(s / delta) first, then the true sat(s / delta)
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
               crash_weight: 1.0, aggregate: mean}
-  bounds: {ratio: 10, fields: {fdd: {fixed: true}, k_max: {fixed: true}}}
+  # Pitch and roll loops may slow down but not speed up: tuned without that limit, their
+  # lam, kp, ks grew 8 % (delta shrank 7 %) and 1.5 % of held-out flights crashed by tilt,
+  # every one with the study's slowest rotors (omega 12.1-12.3 of 15 rad/s), which the
+  # training batches rarely fly and whose crash carries no gradient.
+  bounds:
+    ratio: 10
+    fields:
+      fdd: {fixed: true}
+      k_max: {fixed: true}
+      nominal.lam: {lo: [0.2, 0.2, 0.4, 0.8, 0.8, 0.4], hi: [20, 20, 40, 8.008, 8.008, 40]}
+      nominal.kp: {lo: [0.05, 0.05, 0.2, 0.8, 0.8, 0.2], hi: [5, 5, 20, 8.008, 8.008, 20]}
+      nominal.ks: {lo: [0.003, 0.003, 0.2, 2, 2, 2], hi: [0.3, 0.3, 20, 20.02, 20.02, 200]}
+      nominal.delta: {lo: [0.01, 0.01, 0.05, 0.4995, 0.4995, 0.02], hi: [1, 1, 5, 5, 5, 2]}
+      reconf.lam: {lo: [0.2, 0.2, 0.4, 0.8, 0.8, 0.4], hi: [20, 20, 40, 8.008, 8.008, 40]}
+      reconf.kp: {lo: [0.1, 0.1, 0.4, 2, 2, 0.2], hi: [10, 10, 40, 20.02, 20.02, 20]}
+      reconf.ks: {lo: [0.0101937, 0.0101937, 0.110363, 5.23118, 5.23118, 3.92339],
+                  hi: [1.01937, 1.01937, 11.0363, 52.3641, 52.3641, 392.339]}
+      reconf.delta: {lo: [0.0333333, 0.0333333, 0.0275906, 1.04519, 1.04519, 0.0392339],
+                     hi: [3.33333, 3.33333, 2.75906, 10.4624, 10.4624, 3.92339]}
   validation: {rollouts: 64, every: 5, seed: 2013}   # rare crash modes: a larger set
   test: {rollouts: 200}
   baseline: {method: cmaes, batch: 6, sigma0: 0.5, seed: 2014, every: 2}

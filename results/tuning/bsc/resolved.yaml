@@ -49,13 +49,16 @@ study:
 tune:
   controller: bsc
   duration: 84.0
-  steps: 60
-  batch: 16
+  steps: 120
+  batch: 4
   seed: 104
-  lr: 0.08
-  warmup: 5
+  lr: 0.1
+  warmup: 2
   final_lr: 0.1
   clip: 1.0
+  explode: 100.0
+  explode_window: 10
+  rollback: 0.5
   smooth:
   - [0.0, 0.0]
   start: default
@@ -67,7 +70,8 @@ tune:
   validation: {rollouts: 32, every: 5, seed: 204}
   test: {rollouts: 200}
   baseline: {method: cmaes, batch: 6, popsize: 0, sigma0: 0.5, seed: 304, every: 2,
-    rollouts: 960}
+    rollouts: 480}
   checkpoint_every: 5
+  remat: false
   output: /work/main/results/tuning/bsc
   gains: configs/gains/bsc.yaml

@@ -67,14 +67,14 @@ study:
 tune:
   controller: pftc
   duration: 84.0
-  steps: 60
-  batch: 16
+  steps: 120
+  batch: 4
   seed: 2012
-  lr: 0.08
-  warmup: 5
+  lr: 0.1
+  warmup: 2
   final_lr: 0.1
   clip: 1.0
-  explode: 10.0
+  explode: 100.0
   explode_window: 10
   rollback: 0.5
   smooth:
@@ -85,11 +85,23 @@ tune:
     crash_weight: 1.0, aggregate: mean, alpha: 0.2}
   bounds:
     ratio: 10.0
-    fields: {}
-  validation: {rollouts: 32, every: 5, seed: 2013}
+    fields:
+      lam:
+        lo: [0.2, 0.2, 0.4, 0.8, 0.8, 0.4]
+        hi: [20, 20, 40, 8.008, 8.008, 40]
+      kp:
+        lo: [0.1, 0.1, 0.4, 2, 2, 0.2]
+        hi: [10, 10, 40, 20.02, 20.02, 20]
+      kps:
+        lo: [0.030581, 0.030581, 0.4, 5, 5, 10]
+        hi: [3.0581, 3.0581, 40, 50.05, 50.05, 1000]
+      delta:
+        lo: [0.0333333, 0.0333333, 0.0275906, 1.04519, 1.04519, 0.0392339]
+        hi: [3.33333, 3.33333, 2.75906, 10.4624, 10.4624, 3.92339]
+  validation: {rollouts: 64, every: 5, seed: 2013}
   test: {rollouts: 200}
   baseline: {method: cmaes, batch: 6, popsize: 0, sigma0: 0.5, seed: 2014, every: 2,
-    rollouts: 960}
+    rollouts: 480}
   checkpoint_every: 5
   remat: false
   output: /work/main/results/tuning/pftc
