@@ -19,7 +19,9 @@ rollout's results do not depend on the batch it flies in. Gradients stay finite 
 vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
 
 Physics step: 2.5 ms RK4, control at 200 Hz (2 substeps). `studies/convergence.py` halves the
-step: the SMC square then moves by under 1e-6 m (float64), far below sensor noise.
+step: the airborne SMC square then moves by under 3e-7 m (float64), far below sensor noise;
+touchdown is resolved to first order only (the ground contact is not located within a step),
+so the whole flight, landing included, moves by up to 2e-4 m.
 """
 
 from __future__ import annotations
