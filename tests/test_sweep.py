@@ -234,3 +234,19 @@ def test_two_devices_with_large_chunks_equal_one_device(tmp_path):
     one = sweep(study, out=tmp_path / "one")
     assert json.loads((two / "manifest.json").read_text())["devices"]["local"] == 2
     pd.testing.assert_frame_equal(SweepResult.load(two).rollouts, one.rollouts)
+
+
+def test_cli_uses_one_cpu_device_per_core_by_default(tmp_path):
+    """`qbjax sweep` with no device flags splits the CPU into one device per core (<= 8)."""
+    study = {**STUDY, "rollouts": 4, "execution": {"chunk": 4}}
+    cfg = tmp_path / "cores.yaml"
+    cfg.write_text(yaml.safe_dump(study))
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg),
+                           "--out", str(out), "--no-progress"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    local = json.loads((out / "manifest.json").read_text())["devices"]["local"]
+    assert local == max(1, min(os.cpu_count() or 1, 8))

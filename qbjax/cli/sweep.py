@@ -50,7 +50,9 @@ def _arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--group", default="all", help="summary group to print (default: all)")
     p.add_argument("--host-devices", type=int, default=None, metavar="K",
-                   help="split the CPU into K JAX devices, each flying its share of a chunk")
+                   help="split the CPU into K JAX devices, each flying its share of a chunk "
+                        "(default: one per core, up to 8, unless XLA_FLAGS sets a count or "
+                        "JAX has already started)")
     p.add_argument("--devices", type=int, default=None, help="use the first K local devices")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="keep compiled programs in DIR, so that a rerun skips compiling "
@@ -66,6 +68,24 @@ def _arguments(p) -> None:
     p.set_defaults(func=run)
 
 
+def _default_host_devices() -> None:
+    """One CPU device per core (up to 8): a sweep on a laptop then flies on every core.
+
+    Only where it is still possible and nobody chose otherwise: not once the JAX backend has
+    started (e.g. `qbjax.sweep` called from a program that used JAX), and not when XLA_FLAGS
+    sets a host device count. Results do not depend on the device count.
+    """
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return
+    import jax
+
+    jax.config.update("jax_num_cpu_devices", max(1, min(os.cpu_count() or 1, 8)))
+
+
 def _setup_backend(args) -> None:
     """CPU device count and jax.distributed, which must precede JAX's backend start.
 
@@ -74,6 +94,7 @@ def _setup_backend(args) -> None:
     of JAX before this point.
     """
     if args.host_devices is None and not args.distributed:
+        _default_host_devices()
         return
     if args.host_devices is not None and args.host_devices < 1:
         raise ConfigError(f"--host-devices: must be >= 1, got {args.host_devices}")
