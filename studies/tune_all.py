@@ -6,7 +6,9 @@
 
 Each controller runs `qbjax tune configs/tune_<name>.yaml --baseline --test` (the same code
 path a user runs), into ``results/tuning/<name>/``, and installs its gains in
-``configs/gains/<name>.yaml``. The report (``results/tuning/``):
+``configs/gains/<name>.yaml`` if, on the held-out test, they crash no more often than the
+hand-chosen gains (else any installed gains file is removed: sweeps fly the defaults).
+The report (``results/tuning/``):
 
 - ``summary.csv`` / ``summary.md``: per controller, held-out mean RMSE and crash rate with
   the hand-chosen, the gradient-tuned and the baseline's gains (95 % intervals; paired
@@ -43,11 +45,34 @@ OUT = ROOT / "results" / "tuning"
 def run_one(name: str) -> float:
     t0 = time.perf_counter()
     cfg = ROOT / "configs" / f"tune_{name}.yaml"
-    rc = cli(["tune", str(cfg), "--baseline", "--test", "--force", "--out",
+    rc = cli(["tune", str(cfg), "--baseline", "--test", "--force", "--no-install", "--out",
               str(OUT / name)])
     if rc:
         raise SystemExit(f"qbjax tune {cfg} failed with {rc}")
+    install(name, tio.load_tune_config(cfg).gains)
     return time.perf_counter() - t0
+
+
+def install(name: str, target: Path) -> bool:
+    """Install the tuned gains where sweeps load them, unless they crash more often.
+
+    The gate reads the held-out test (`heldout_summary.csv`): tuned gains that crash in
+    more held-out flights than the hand-chosen ones are left in the tuning folder only,
+    and any gains installed before are removed, so that sweeps fly the hand-chosen ones.
+    """
+    s = pd.read_csv(OUT / name / "heldout_summary.csv").set_index("b").loc["tuned"]
+    n = int(s["n"])
+    safer = round(float(s["crash_b"]) * n) <= round(float(s["crash_a"]) * n)
+    target = Path(target)
+    if safer:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text((OUT / name / "gains.yaml").read_text())
+        print(f"{name}: tuned gains installed as {target}")
+    else:
+        target.unlink(missing_ok=True)
+        print(f"{name}: tuned gains NOT installed (held-out crash rate "
+              f"{float(s['crash_b']):.3f} against {float(s['crash_a']):.3f} hand-chosen)")
+    return safer
 
 
 def _interval(x, lo, hi, digits=4, scale=1.0):
