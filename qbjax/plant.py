@@ -82,9 +82,10 @@ def sincos(a: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     XLA on the CPU calls the C library's scalar sinf/cosf, one element at a time (about
     2.5 ns each; the plant needs six per RK4 stage), while the same reduction and
     polynomials written as array arithmetic run as SIMD code at a fraction of that. In
-    float32 the result is within 1.5 ulp of the exact value for |a| < 8192 rad (the
-    accuracy of the C library's, 0.5 ulp, is not needed below the float32 rounding of the
-    state itself); beyond, the three-part reduction loses digits. Other dtypes use
+    float32 the result is within 1.5 ulp of the exact value for |a| <= 10 rad, the range
+    of the angles the plant and the controllers pass (the C library's 0.5 ulp is not needed
+    below the float32 rounding of the state itself). Beyond, the reduction's absolute error
+    grows with |a|: about 14 ulp near 50-100 rad, 1e3 ulp near 8,000 rad. Other dtypes use
     `jnp.sin` and `jnp.cos`.
     """
     a = jnp.asarray(a)
@@ -164,7 +165,8 @@ def vector_field(
     s, c = sincos(jnp.stack([th, ph, ps]))
     # XLA counts the sin/cos polynomials as cheap and re-derives them inside the kernel of
     # each translational row that uses them (three times per RK4 stage); the barrier has
-    # them computed once. Values are unchanged.
+    # them computed once. Values are unchanged. (`computed_once` does the same through a
+    # flattened buffer; here that measured 5-7 % slower at batch 1,000.)
     sth, sph, sps, cth, cph, cps = jax.lax.optimization_barrier(jnp.concatenate([s, c]))
     wind = jnp.broadcast_to(_columns(jnp.asarray(wind, state.dtype), batch), (3, *batch))
 

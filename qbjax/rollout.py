@@ -398,7 +398,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         F_sat = plant.saturate(p, F_cmd)
 
         # Metrics of the state at t, before it is advanced.
-        pos = x[plant.X: plant.Z + 1: 2]  # (3, B) x, y, z: a strided slice, not a gather
+        pos = x[plant.POS]  # (3, B) x, y, z (a strided slice)
         e = ref.pos[:, None] - pos
         e2 = jnp.sum(e * e, axis=0)
         pos_e2 = e2 > 0.0  # sqrt'(0) is infinite: keep it out of the gradient (e = 0 at t = 0)
