@@ -65,7 +65,9 @@ def arcsin(x: jnp.ndarray) -> jnp.ndarray:
     As with `qbjax.plant.sincos`: XLA on the CPU lowers asin to the C library's scalar
     atan2, one element at a time, and the position loop of SMC and BSC needs two per step.
     The Cephes reduction (|x| > 0.5 through asin(x) = pi/2 - 2 asin(sqrt((1 - |x|) / 2)))
-    and polynomial stay within 2 ulp of the exact value. Other dtypes use `jnp.arcsin`.
+    and polynomial stay within 2.5 ulp of the exact value on [-1, 1] (the worst just above
+    |x| = 0.5), and within 0.7 ulp for |x| <= sin(0.5), the tilt demands of
+    `desired_attitude`. Other dtypes use `jnp.arcsin`.
     """
     x = jnp.asarray(x)
     if x.dtype != jnp.float32:
