@@ -168,6 +168,8 @@ class Acc(NamedTuple):
     err_sq: jnp.ndarray  # sum |e|^2
     err_sq_xyz: jnp.ndarray  # (3,) sum e_i^2
     err_max: jnp.ndarray  # max |e|
+    tilt_max: jnp.ndarray  # max of max(|theta|, |phi|)
+    rate_sq: jnp.ndarray  # sum of theta'^2 + phi'^2
     effort: jnp.ndarray  # sum of sum_i F_i^2 (saturated commands)
     sat: jnp.ndarray  # control periods with some rotor at a thrust limit
     pf_n: jnp.ndarray  # samples after the fault onset
@@ -195,7 +197,8 @@ def _init_acc(dtype) -> Acc:
     return Acc(
         win_n=jnp.zeros(6, dtype), win_sum=jnp.zeros((6, 3), dtype),
         win_sq=jnp.zeros((6, 3), dtype), n=z, err_sq=z, err_sq_xyz=jnp.zeros(3, dtype),
-        err_max=z, effort=z, sat=z, pf_n=z, pf_err_sq=z, pf_z_sq=z, pf_err_max=z,
+        err_max=z, tilt_max=z, rate_sq=z, effort=z, sat=z, pf_n=z, pf_err_sq=z, pf_z_sq=z,
+        pf_err_max=z,
         last_above=jnp.asarray(-jnp.inf, dtype), crashed=jnp.asarray(False),
         crash_time=jnp.asarray(jnp.inf, dtype), crash_cause=jnp.asarray(0, jnp.int32),
     )
@@ -403,6 +406,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         e2 = jnp.sum(e * e, axis=0)
         pos_e2 = e2 > 0.0  # sqrt'(0) is infinite: keep it out of the gradient (e = 0 at t = 0)
         en = jnp.where(pos_e2, jnp.sqrt(jnp.where(pos_e2, e2, 1.0)), 0.0)
+        tilt_now = jnp.maximum(jnp.abs(x[plant.TH]), jnp.abs(x[plant.PH]))
         a = alive.astype(dtype)
         wm = window_masks(t, cfg.square.duration).astype(dtype)[:, None] * a  # (6, B)
         d = pos[None] - shift[:, :, None]  # (6, 3, B)
@@ -417,6 +421,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             err_sq=acc.err_sq + a * e2,
             err_sq_xyz=acc.err_sq_xyz + a * e * e,
             err_max=jnp.where(alive, jnp.maximum(acc.err_max, en), acc.err_max),
+            tilt_max=jnp.where(alive, jnp.maximum(acc.tilt_max, tilt_now), acc.tilt_max),
+            rate_sq=acc.rate_sq + a * (x[plant.THD] ** 2 + x[plant.PHD] ** 2),
             effort=acc.effort + a * jnp.sum(F_sat * F_sat, axis=0),
             sat=acc.sat + a * at_limit.astype(dtype),
             pf_n=acc.pf_n + af,
@@ -494,6 +500,12 @@ _UNROLL_SUBSTEPS = 4  # physics substeps written out (not scanned) up to this ma
 _UNROLL_SCAN = 1  # control periods per iteration of the time loop
 
 
+def _sqrt0(v):
+    """sqrt with a zero gradient at 0 (a flight without any motion), not an infinite one."""
+    pos = v > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, v, 1.0)), 0.0)
+
+
 def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
     """Per-rollout metrics from the accumulators (inside jit; pure arithmetic)."""
     dtc = cfg.dt_control
@@ -513,6 +525,8 @@ def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
         "rmse": jnp.sqrt(acc.err_sq / n),
         "rmse_xyz": jnp.sqrt(acc.err_sq_xyz / n),
         "max_err": acc.err_max,
+        "max_tilt": acc.tilt_max,  # largest |pitch| or |roll| flown [rad]
+        "rate_rms": _sqrt0(acc.rate_sq / n),  # RMS pitch and roll rate [rad/s]
         "effort": acc.effort / n,  # mean sum_i F_i^2 [N^2]
         "sat_time": acc.sat * dtc,
         "flight_time": acc.n * dtc,

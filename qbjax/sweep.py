@@ -59,7 +59,8 @@ same scenario for every controller); the sampled scenario: ``p_<param>`` (true p
 ``init_<ch>``, ``fault_rotor`` (0: none), ``fault_k``, ``fault_onset`` [s] (inf: none),
 ``fault_shape``, ``fault_ramp``, ``fault_period``, ``fault_duty``; the rollout's metrics
 (`qbjax.rollout`): ``win_mean_<window>_<axis>``, ``win_var_<window>_<axis>`` (windows
-5_15 .. 60_75 and overall), ``rmse``, ``rmse_x/y/z``, ``max_err``, ``effort``,
+5_15 .. 60_75 and overall), ``rmse``, ``rmse_x/y/z``, ``max_err``, ``max_tilt`` (largest
+|pitch| or |roll| [rad]), ``rate_rms`` (RMS pitch and roll rate [rad/s]), ``effort``,
 ``sat_time``, ``flight_time``, ``crashed``, ``crash_time``, ``crash_cause`` (none, tilt,
 touchdown, flyaway, nonfinite), ``has_fault``, ``pf_rmse``, ``pf_z_rmse``, ``pf_max_err``,
 ``recovery_time``; ``ctrl_<name>`` for every controller diagnostic (vectors get _1.. or
@@ -254,8 +255,8 @@ def _columns(name: str, arr: np.ndarray) -> dict[str, np.ndarray]:
 
 
 METRIC_ORDER = ("crashed", "crash_time", "crash_cause", "flight_time", "rmse", "rmse_xyz",
-                "max_err", "has_fault", "pf_rmse", "pf_z_rmse", "pf_max_err", "recovery_time",
-                "effort", "sat_time", "win_mean", "win_var")
+                "max_err", "max_tilt", "rate_rms", "has_fault", "pf_rmse", "pf_z_rmse",
+                "pf_max_err", "recovery_time", "effort", "sat_time", "win_mean", "win_var")
 """Rollouts columns of the metrics, in this order (others follow, then ``ctrl_*``)."""
 
 

@@ -197,6 +197,7 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
     z = lambda *s: np.zeros((*s, B), dt_)  # noqa: E731
     win_n, win_sum, win_sq = z(6), z(6, 3), z(6, 3)
     n, err_sq, err_sq_xyz, err_max, effort, sat = z(), z(), z(3), z(), z(), z()
+    tilt_max, rate_sq = z(), z()
     pf_n, pf_err_sq, pf_z_sq, pf_err_max = z(), z(), z(), z()
     last_above = np.full(B, -np.inf, dt_)
     crashed = np.zeros(B, bool)
@@ -230,6 +231,9 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
         err_sq += a * e2
         err_sq_xyz += a * e * e
         err_max = np.where(alive, np.maximum(err_max, en), err_max)
+        tilt_max = np.where(alive, np.maximum(tilt_max, np.maximum(np.abs(x[TH]), np.abs(x[PH]))),
+                            tilt_max)
+        rate_sq += a * (x[THD] ** 2 + x[PHD] ** 2)
         effort += a * np.sum(F_sat * F_sat, axis=0)
         sat += a * np.any((F_cmd <= 0.0) | (F_cmd >= p.F_max), axis=0).astype(dt_)
         pf_n += af
@@ -273,6 +277,7 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
     out = {
         "win_mean": m + shift[:, :, None], "win_var": np.maximum(win_sq / wn - m * m, 0.0),
         "rmse": np.sqrt(err_sq / nn), "rmse_xyz": np.sqrt(err_sq_xyz / nn), "max_err": err_max,
+        "max_tilt": tilt_max, "rate_rms": np.sqrt(rate_sq / nn),
         "effort": effort / nn, "sat_time": sat * dtc, "flight_time": n * dtc,
         "crashed": crashed, "crash_time": crash_time, "crash_cause": crash_cause,
         "has_fault": has_fault,

@@ -18,8 +18,9 @@ import numpy_baseline as nb  # noqa: E402
 
 SMC = get_controller("smc")
 CFG = SimConfig(square=Square(duration=4.0), noise=False)
-KEYS = ("rmse", "rmse_xyz", "max_err", "effort", "sat_time", "flight_time", "win_mean",
-        "win_var", "pf_rmse", "pf_z_rmse", "pf_max_err", "recovery_time")
+KEYS = ("rmse", "rmse_xyz", "max_err", "max_tilt", "rate_rms", "effort", "sat_time",
+        "flight_time", "win_mean", "win_var", "pf_rmse", "pf_z_rmse", "pf_max_err",
+        "recovery_time")
 
 
 def _healthy_batch():

@@ -115,6 +115,12 @@ def test_metrics_accumulated_in_the_scan_match_the_recorded_trajectory():
     np.testing.assert_allclose(out["win_var"][0], pos[w].var(0), rtol=1e-3, atol=1e-9)
     effort = np.mean(np.sum(rec["F_cmd"].astype(np.float64) ** 2, axis=1))
     assert float(out["effort"]) == pytest.approx(effort, rel=1e-5)
+    st = rec["state"].astype(np.float64)
+    tilt = np.maximum(np.abs(st[:, plant.TH]), np.abs(st[:, plant.PH]))
+    assert float(out["max_tilt"]) == pytest.approx(tilt.max(), rel=1e-6)
+    rate = np.sqrt(np.mean(st[:, plant.THD] ** 2 + st[:, plant.PHD] ** 2))
+    assert float(out["rate_rms"]) == pytest.approx(rate, rel=1e-5)
+    assert tilt.max() > 0.01 and rate > 0.01  # the square's legs tilt the vehicle
     # Recovery: the last instant after onset where the error exceeded the tolerance.
     above = np.nonzero(after & (e > cfg.recovery_tol))[0]
     expect = 0.0 if len(above) == 0 else rec["t"][above[-1]] + cfg.dt_control - 12.0
@@ -129,8 +135,10 @@ def test_a_lost_rotor_is_a_crash_with_finite_metrics():
     assert bool(out["crashed"])
     assert 10.0 < float(out["crash_time"]) < 20.0
     assert int(out["crash_cause"]) in (1, 2, 3)
-    for k in ("rmse", "max_err", "effort", "pf_rmse", "flight_time"):
+    for k in ("rmse", "max_err", "max_tilt", "rate_rms", "effort", "pf_rmse", "flight_time"):
         assert np.all(np.isfinite(np.asarray(out[k]))), k
+    # The largest tilt is that of the state before the crash, short of the crash limit.
+    assert float(out["max_tilt"]) < cfg.tilt_crash
     # Windows flown before the crash have statistics; the ones never reached say so.
     for k in ("win_mean", "win_var"):
         assert np.all(np.isfinite(np.asarray(out[k])[[0, 5]])), k
