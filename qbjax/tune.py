@@ -5,14 +5,20 @@ The tuner minimises a robust tracking cost over batches of sampled scenarios:
     per rollout   c = rmse + w_effort * (effort / effort_hover - 1)
                       + w_env * s * softplus((max_err - envelope) / s)
                       + w_crash * (1 - flight_time / duration)
+                      + w_rate * rate_rms
     over a batch  L = mean(c)            or   CVaR_alpha(c) = mean of the worst ceil(alpha n)
 
-`rmse`, `effort`, `max_err` and `flight_time` are the rollout's own metrics, so the cost is a
+`rmse`, `effort`, `max_err`, `flight_time` and `rate_rms` (the RMS pitch and roll rate) are the
+rollout's own metrics, so the cost is a
 function of the accumulators of one `lax.scan` and `jax.grad` reaches the gains through the
 whole flight. The crash term is piecewise constant in the gains (it carries no gradient, but it
 makes the reported loss honest); the envelope term is the smooth surrogate that pushes the
 gradient away from fly-aways. Attitude divergence (a tilt crash) can come with a small
-position error and so without warning in the gradient, and the backward pass through a
+position error and so without warning in the gradient; the rate term is its smooth precursor:
+an attitude loop close to losing stability on a slow-rotor plant rings in a growing pitch or
+roll oscillation (for seconds to tens of seconds before the crash, measured in
+`results/tuning/README.md`), which raises `rate_rms` long before the tilt limit and while the
+flight still has a gradient. The backward pass through a
 flight near it explodes; hence the safeguards of `run`: a step with a non-finite or an
 exploding gradient is skipped, and a validation far above the best returns the run to the
 best gains with half the learning rate (`Schedule`).
@@ -249,6 +255,7 @@ class Objective:
         envelope_scale: softness s of that penalty [m].
         envelope_weight: its weight (dimensionless: metres of penalty per metre beyond).
         crash_weight: cost of a crash at t = 0, scaled by the fraction of flight lost [m].
+        rate_weight: weight of the RMS pitch and roll rate [m per rad/s] (0: left out).
         aggregate: "mean" or "cvar".
         alpha: the worst fraction averaged by "cvar".
     """
@@ -258,6 +265,7 @@ class Objective:
     envelope_scale: float = 0.05
     envelope_weight: float = 1.0
     crash_weight: float = 1.0
+    rate_weight: float = 0.0
     aggregate: str = "mean"
     alpha: float = 0.2
 
@@ -267,7 +275,7 @@ class Objective:
                               f"got {self.aggregate!r}")
         if not 0.0 < self.alpha <= 1.0:
             raise ConfigError(f"objective.alpha: must be in (0, 1], got {self.alpha}")
-        for f in ("effort_weight", "envelope_weight", "crash_weight"):
+        for f in ("effort_weight", "envelope_weight", "crash_weight", "rate_weight"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"objective.{f}: must be >= 0, got {getattr(self, f)}")
         if not (self.envelope > 0 and self.envelope_scale > 0):
@@ -281,8 +289,11 @@ def rollout_cost(out: Mapping[str, jax.Array], nominal: Params, duration: float,
     s = obj.envelope_scale
     env = s * jax.nn.softplus((out["max_err"] - obj.envelope) / s)
     lost = 1.0 - out["flight_time"] / duration
-    return (out["rmse"] + obj.effort_weight * (out["effort"] / hover - 1.0)
+    cost = (out["rmse"] + obj.effort_weight * (out["effort"] / hover - 1.0)
             + obj.envelope_weight * env + obj.crash_weight * lost)
+    if obj.rate_weight:  # without it the cost is the one tuned before the term existed
+        cost = cost + obj.rate_weight * out["rate_rms"]
+    return cost
 
 
 def aggregate(costs: jax.Array, obj: Objective) -> jax.Array:
@@ -296,8 +307,8 @@ def aggregate(costs: jax.Array, obj: Objective) -> jax.Array:
 def make_loss(cfg: SimConfig, controller: str, space: GainSpace, obj: Objective):
     """``loss(z, nominal, scenarios) -> (L, aux)`` under `cfg` (differentiable in z).
 
-    `aux` holds the per-rollout costs and the batch means of rmse, effort, max_err and the
-    crash rate (for the history).
+    `aux` holds the per-rollout costs and the batch means of rmse, effort, max_err, max_tilt,
+    rate_rms and the crash rate (for the history).
     """
     rollout = make_rollout(cfg, controller)
     duration = cfg.square.duration
@@ -310,6 +321,8 @@ def make_loss(cfg: SimConfig, controller: str, space: GainSpace, obj: Objective)
             "rmse": jnp.mean(out["rmse"]),
             "effort": jnp.mean(out["effort"]),
             "max_err": jnp.mean(out["max_err"]),
+            "max_tilt": jnp.mean(out["max_tilt"]),
+            "rate_rms": jnp.mean(out["rate_rms"]),
             "crash": jnp.mean(out["crashed"].astype(costs.dtype)),
         }
         return aggregate(costs, obj), aux
@@ -512,7 +525,8 @@ def _val_row(step: int, rollouts: int, v: float, vaux: Mapping[str, float]) -> d
     return {"step": step, "rollouts": rollouts, "smooth": nan, "loss": nan, "grad_norm": nan,
             "finite": True, "exploded": False, "max_norm": nan, "skipped": 0,
             "lr_scale": 1.0, "rollback": False, "rmse": nan,
-            "effort": nan, "max_err": nan, "crash": nan, "val_loss": v,
+            "effort": nan, "max_err": nan, "max_tilt": nan, "rate_rms": nan, "crash": nan,
+            "val_loss": v,
             "val_rmse": vaux["rmse"], "val_crash": vaux["crash"]}
 
 
@@ -597,7 +611,8 @@ def run(problem: Problem, sched: Schedule, state: TuneState | None = None,
                "max_norm": max_norm, "skipped": skipped, "lr_scale": lr_scale,
                "rollback": False,
                "rmse": float(aux["rmse"]), "effort": float(aux["effort"]),
-               "max_err": float(aux["max_err"]), "crash": float(aux["crash"]),
+               "max_err": float(aux["max_err"]), "max_tilt": float(aux["max_tilt"]),
+               "rate_rms": float(aux["rate_rms"]), "crash": float(aux["crash"]),
                "val_loss": math.nan, "val_rmse": math.nan, "val_crash": math.nan}
         if (k + 1) % sched.val_every == 0 or k + 1 == sched.steps:
             v, vaux = validate(problem, z)

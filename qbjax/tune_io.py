@@ -11,6 +11,9 @@ the tuner's own settings::
       steps: 60                    # gradient steps
       batch: 16                    # training scenarios per step (fresh every step)
       seed: 5                      # training stream: the study's sampler with this seed
+      uncertainty:                 # training and validation only: these factors drawn
+        omega_act: {dist: uniform, pct: 25}   # wider than the study's (a stability margin);
+                                   # same format as a study's; the test flies the study's
       lr: 0.08                     # peak Adam step in the unconstrained gain space
       warmup: 5                    # linear warm-up steps, then cosine decay
       final_lr: 0.1                # fraction of lr left at the end
@@ -55,7 +58,15 @@ import pandas as pd
 import yaml
 
 from qbjax import tune
-from qbjax.config import Study, load_gains, load_study, parse_study, save_gains
+from qbjax.config import (
+    Study,
+    _Ctx,
+    _parse_uncertainty,
+    load_gains,
+    load_study,
+    parse_study,
+    save_gains,
+)
 from qbjax.controllers import get_controller
 from qbjax.errors import ConfigError
 from qbjax.rollout import SimConfig
@@ -65,7 +76,7 @@ TUNE_KEYS = (
     "controller", "duration", "steps", "batch", "seed", "lr", "warmup", "final_lr", "clip",
     "explode", "explode_window", "rollback",
     "smooth", "start", "objective", "bounds", "validation", "test", "baseline",
-    "checkpoint_every", "output", "gains", "remat",
+    "checkpoint_every", "output", "gains", "remat", "uncertainty",
 )
 OBJECTIVE_KEYS = tuple(f.name for f in dataclasses.fields(tune.Objective))
 VALIDATION_KEYS = ("rollouts", "every", "seed")
@@ -79,6 +90,9 @@ class TuneConfig:
     Attributes:
         controller: registry name of the tuned controller.
         study: the study whose scenarios train, validate and test.
+        train_uncertainty: factors of the study's uncertainty drawn otherwise for the
+            training and validation streams (e.g. wider, for a stability margin); the
+            held-out test always flies the study's own.
         duration: tuning flight [s].
         batch: training scenarios per step.
         seed: seed of the training stream.
@@ -113,7 +127,16 @@ class TuneConfig:
     output: str
     gains: str
     remat: bool = False
+    train_uncertainty: dict[str, Any] = dataclasses.field(default_factory=dict)
     source: str | None = None
+
+    @property
+    def train_study(self) -> Study:
+        """The study the training and validation streams draw from."""
+        if not self.train_uncertainty:
+            return self.study
+        return self.study.replace(uncertainty={**self.study.uncertainty,
+                                               **self.train_uncertainty})
 
     def resolved(self) -> dict[str, Any]:
         """Plain data of every setting (saved beside the results; hashed for resume)."""
@@ -138,6 +161,7 @@ class TuneConfig:
                              "sigma0": b.sigma0, "seed": b.seed, "every": b.val_every,
                              "rollouts": b.rollouts},
                 "checkpoint_every": s.checkpoint_every, "remat": self.remat,
+                "uncertainty": {k: v.to_yaml() for k, v in self.train_uncertainty.items()},
                 "output": self.output,
                 "gains": _rel(self.gains),
             },
@@ -353,11 +377,13 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
         raise _err(file, "tune.remat", f"expected true or false, got {remat!r}")
     if remat and "remat" not in {f.name for f in dataclasses.fields(SimConfig)}:
         raise _err(file, "tune.remat", "this qbjax's rollout has no remat option")
-    tc = TuneConfig(controller=controller, remat=remat, study=study, duration=duration, batch=batch,
-                    seed=seed, schedule=sched, objective=objective, ratio=ratio,
+    train_unc = _parse_uncertainty(t.get("uncertainty"), _Ctx(file, "tune.uncertainty"),
+                                   study.nominal())
+    tc = TuneConfig(controller=controller, remat=remat, study=study, duration=duration,
+                    batch=batch, seed=seed, schedule=sched, objective=objective, ratio=ratio,
                     fields=fields, start=start, val_rollouts=val_n, val_seed=val_seed,
                     test_rollouts=test_n, baseline=baseline, output=out, gains=gains,
-                    source=file)
+                    train_uncertainty=train_unc, source=file)
     tune.make_space(controller, ratio=ratio, fields=fields)  # bounds checked now
     return tc
 
@@ -402,8 +428,8 @@ def build_problem(tc: TuneConfig) -> tune.Problem:
     return tune.Problem(
         controller=tc.controller, space=space, objective=tc.objective, sim=sim,
         eval_sim=full, nominal=tc.study.nominal().astype(jnp.dtype(sim.dtype)),
-        sampler=stream(tc.study, tc.seed),
-        validation=stream(tc.study, tc.val_seed)(0, tc.val_rollouts), batch=tc.batch)
+        sampler=stream(tc.train_study, tc.seed),
+        validation=stream(tc.train_study, tc.val_seed)(0, tc.val_rollouts), batch=tc.batch)
 
 
 def heldout_scenarios(tc: TuneConfig, n: int | None = None):
@@ -461,6 +487,7 @@ def heldout_table(tc: TuneConfig, problem: tune.Problem, candidates: Mapping[str
         df = pd.DataFrame({
             "controller": tc.controller, "gains": label, "scenario": np.arange(n),
             "rmse": res["rmse"].astype(np.float64), "max_err": res["max_err"].astype(float),
+            "max_tilt": res["max_tilt"].astype(float), "rate_rms": res["rate_rms"].astype(float),
             "effort": res["effort"].astype(float), "crashed": res["crashed"].astype(bool),
             "crash_time": res["crash_time"].astype(float),
             "flight_time": res["flight_time"].astype(float),

@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -137,6 +138,14 @@ def test_rollout_cost_terms():
     assert c[0] == pytest.approx(0.01, abs=1e-7)
     # Second: 0.05 effort, 2 * 1.0 beyond the envelope, half the flight lost * 3.
     assert c[1] == pytest.approx(0.01 + 0.05 + 2.0 + 1.5, rel=1e-5)
+    # The attitude-rate term adds weight * rate_rms, and nothing when its weight is 0.
+    out["rate_rms"] = jnp.array([0.1, 0.4])
+    obj_r = dataclasses.replace(obj, rate_weight=0.25)
+    c_r = np.asarray(tune.rollout_cost(out, nom, 10.0, obj_r))
+    np.testing.assert_allclose(c_r - c, [0.025, 0.1], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(tune.rollout_cost(out, nom, 10.0, obj)), c)
+    with pytest.raises(ConfigError, match="rate_weight"):
+        tune.Objective(rate_weight=-1.0)
 
 
 # --- Gradients ---------------------------------------------------------------------------
@@ -152,7 +161,8 @@ def test_gradient_matches_central_differences(name):
     directional derivative is far from zero. With h = 1e-5 in z the
     central difference has a truncation error of order h^2 |L'''| ~ 1e-10 of the loss; the
     bound 1e-4 (relative) leaves room for the few clip / max kinks of the laws that a step
-    of h may cross.
+    of h may cross. The attitude-rate term is weighted to be of the size of the RMSE, so
+    that its gradient is checked too.
     """
     _require(name)
     with jax.enable_x64(True):
@@ -162,7 +172,7 @@ def test_gradient_matches_central_differences(name):
         cfg = SimConfig(square=Square(duration=6.0), dtype="float64", smooth=1.0)
         nom = nominal_params().astype(f64)
         space = tune.make_space(name)
-        loss = tune.make_loss(cfg, name, space, tune.Objective())
+        loss = tune.make_loss(cfg, name, space, tune.Objective(rate_weight=1.0))
         rng = np.random.default_rng(11)
         z = space.unflatten(0.3 * rng.standard_normal(space.n_free()), f64)
         # XLA's backend optimisations off: halves the compile time, same arithmetic.
@@ -205,7 +215,7 @@ def test_gradient_finite_on_a_crashing_scenario():
                  make_scenario(nom, noise=default_noise(), seed=2)])
     cfg = SimConfig(square=Square(duration=8.0), smooth=1.0)
     space = tune.make_space("smc")
-    loss = tune.make_loss(cfg, "smc", space, tune.Objective())
+    loss = tune.make_loss(cfg, "smc", space, tune.Objective(rate_weight=1.0))
     z = space.zeros()
     vg = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(z, nom, scs).compile(
         {"xla_backend_optimization_level": 0})
@@ -403,12 +413,43 @@ def _tiny_config(tmp_path, **tune_over):
     ({"duration": 1.0001}, "whole number of control periods"),
     ({"controller": "pid"}, "tune.controller"),
     ({"smooth": [[0.5, 1.0]]}, "smooth"),
+    ({"uncertainty": {"m": {"dist": "uniform", "pct": 150}}}, "tune.uncertainty.m.pct"),
+    ({"uncertainty": {"mass": 1.0}}, "tune.uncertainty.mass: unknown key"),
 ])
 def test_bad_tune_configs_are_rejected(tmp_path, change, match):
     from qbjax.tune_io import load_tune_config
 
     with pytest.raises(ConfigError, match=match):
         load_tune_config(_tiny_config(tmp_path, **change))
+
+
+def test_training_uncertainty_widens_training_and_validation_only(tmp_path):
+    """`tune.uncertainty` redraws the named factors for the training and validation
+    streams; the other factors and the held-out test keep the study's distributions."""
+    from qbjax.tune_io import build_problem, heldout_scenarios, load_tune_config
+
+    nom = nominal_params()
+    plain = load_tune_config(_tiny_config(tmp_path))
+    wide = load_tune_config(_tiny_config(tmp_path, uncertainty={
+        "m": {"dist": "uniform", "pct": 40}}))
+    assert wide.study.uncertainty == plain.study.uncertainty
+    lo, hi = wide.train_study.uncertainty["m"].support()
+    assert (lo, hi) == pytest.approx((0.6 * nom.m, 1.4 * nom.m))
+    pw, pp = build_problem(wide), build_problem(plain)
+    m_train = np.concatenate([np.asarray(pw.sampler(i * 50, 50).params.m) for i in range(4)])
+    m_val = np.asarray(pw.validation.params.m)
+    # 200 uniform draws on +-40 %: some beyond the study's +-10 % on either side.
+    assert m_train.min() >= lo - 1e-6 and m_train.max() <= hi + 1e-6
+    assert m_train.min() < 0.85 * nom.m and m_train.max() > 1.15 * nom.m
+    assert np.all((m_val >= lo - 1e-6) & (m_val <= hi + 1e-6))
+    # Untouched factors: the same draws as without the override.
+    np.testing.assert_array_equal(np.asarray(pw.sampler(0, 8).noise.sigma),
+                                  np.asarray(pp.sampler(0, 8).noise.sigma))
+    m_test = np.asarray(heldout_scenarios(wide, 50).params.m)
+    np.testing.assert_array_equal(m_test, np.asarray(heldout_scenarios(plain, 50).params.m))
+    assert np.all((m_test >= 0.9 * nom.m - 1e-6) & (m_test <= 1.1 * nom.m + 1e-6))
+    # A different training set is a different run: resuming across the change is refused.
+    assert wide.run_hash() != plain.run_hash()
 
 
 def test_cli_tune_end_to_end(tmp_path, capsys):
@@ -442,3 +483,29 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     pd.testing.assert_frame_equal(pd.read_parquet(out / "history.parquet"), hist)
     # A resume under a changed config is refused.
     assert main(["tune", str(_tiny_config(tmp_path, lr=0.5)), "--quiet", "--resume"]) == 2
+
+
+@pytest.mark.parametrize("path", sorted(
+    (Path(__file__).resolve().parent.parent / "configs").glob("tune_*.yaml")), ids=str)
+def test_shipped_tuning_configs_load_and_their_installed_gains_respect_the_bounds(path):
+    """Every shipped tuning file validates; a training uncertainty only widens the study's
+    own ranges; gains installed from it lie inside its bounds (float32 rounding apart)."""
+    from qbjax.config import load_gains
+    from qbjax.tune_io import load_tune_config, start_gains
+
+    tc = load_tune_config(path)
+    for name, dist in tc.train_uncertainty.items():
+        lo, hi = dist.support()
+        slo, shi = tc.study.uncertainty[name].support()
+        assert lo <= slo and hi >= shi, name
+    if not Path(tc.gains).is_file():
+        return
+    space = tune.make_space(tc.controller, default=start_gains(tc), ratio=tc.ratio,
+                            fields=tc.fields)
+    g = load_gains(tc.controller, tc.gains)
+    for v, lo, hi, free in zip(jax.tree.leaves(g), jax.tree.leaves(space.lo),
+                               jax.tree.leaves(space.hi), jax.tree.leaves(space.free),
+                               strict=True):
+        v = np.asarray(v, np.float64)
+        tol = 1e-6 * np.abs(v)
+        assert np.all(~free | ((v >= lo - tol) & (v <= hi + tol)))
