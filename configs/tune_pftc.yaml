@@ -15,11 +15,18 @@ tune:
   steps: 120
   batch: 4
   seed: 2012
+  # A stability margin: training and validation draw the actuator bandwidth within +-25 %
+  # of nominal (the study: +-20 %), so that the tuner flies plants beyond the slowest the
+  # test flies. Tuned on the study's own +-20 %, the gains sat on the slow rotors' stability
+  # edge and crashed by tilt in 1-2 % of the study's flights (results/tuning/README.md).
+  uncertainty: {omega_act: {dist: uniform, pct: 25}}
   lr: 0.1
   warmup: 2
   smooth: [[0.0, 1.0], [0.5, 0.0]]   # tanh(s / delta) first, then the true sat(s / delta)
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
-              crash_weight: 1.0, aggregate: mean}
+              crash_weight: 1.0, aggregate: mean,
+              rate_weight: 0.02}   # the ringing of an attitude loop near its edge: 0.02 m
+                                   # per rad/s of RMS pitch and roll rate
   # Pitch and roll loops may slow down but not speed up: tuned without that limit, their
   # lam, kp, kps grew 1.2-1.5x and 1-1.5 % of held-out flights crashed by tilt, every one
   # with the study's slowest rotors (omega 12.1-12.3 of 15 rad/s), which the training
@@ -33,7 +40,7 @@ tune:
       delta: {lo: [0.0333333, 0.0333333, 0.0275906, 1.04519, 1.04519, 0.0392339],
               hi: [3.33333, 3.33333, 2.75906, 10.4624, 10.4624, 3.92339]}
   validation: {rollouts: 64, every: 5, seed: 2013}   # rare crash modes: a larger set
-  test: {rollouts: 200}
+  test: {rollouts: 1000}   # rare crashes: the study's first 1000 flights, not 200
   baseline: {method: cmaes, batch: 6, sigma0: 0.5, seed: 2014, every: 2}
   output: results/tuning/pftc
   gains: gains/pftc.yaml

@@ -82,7 +82,7 @@ tune:
   - [0.5, 0.0]
   start: default
   objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
-    crash_weight: 1.0, aggregate: mean, alpha: 0.2}
+    crash_weight: 1.0, rate_weight: 0.02, aggregate: mean, alpha: 0.2}
   bounds:
     ratio: 10.0
     fields:
@@ -113,10 +113,12 @@ tune:
         lo: [0.0333333, 0.0333333, 0.0275906, 1.04519, 1.04519, 0.0392339]
         hi: [3.33333, 3.33333, 2.75906, 10.4624, 10.4624, 3.92339]
   validation: {rollouts: 64, every: 5, seed: 2013}
-  test: {rollouts: 200}
+  test: {rollouts: 1000}
   baseline: {method: cmaes, batch: 6, popsize: 0, sigma0: 0.5, seed: 2014, every: 2,
     rollouts: 480}
   checkpoint_every: 5
   remat: false
+  uncertainty:
+    omega_act: {dist: uniform, low: 11.25, high: 18.75}
   output: /work/main/results/tuning/aftc
   gains: configs/gains/aftc.yaml
