@@ -125,10 +125,10 @@ def summary(names) -> pd.DataFrame:
 
 def markdown(df: pd.DataFrame) -> str:
     lines = [
-        "| controller | held-out RMSE, hand-chosen [mm] | tuned [mm] | paired diff [mm] | "
-        "crash rate hand-chosen | tuned | baseline RMSE [mm] | validated loss "
+        "| controller | held-out flights | held-out RMSE, hand-chosen [mm] | tuned [mm] | "
+        "paired diff [mm] | crashes hand-chosen | tuned | baseline RMSE [mm] | validated loss "
         "hand / tuned / baseline | rollouts to baseline's final loss |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _, r in df.iterrows():
         def iv(key, digits, scale=1.0, r=r):
@@ -138,9 +138,16 @@ def markdown(df: pd.DataFrame) -> str:
         reach = ("never" if math.isnan(r["rollouts_to_baseline_final"]) else
                  f"{int(r['rollouts_to_baseline_final'])} of {int(r['rollouts_baseline'])} "
                  f"({frac:.0%})")
+        n = int(r["n_test"])
+
+        def crashes(key, r=r, n=n):
+            return (f"{round(r[key] * n)} ({100 * r[key]:.1f} % [{100 * r[key + '_lo']:.1f}, "
+                    f"{100 * r[key + '_hi']:.1f}])")
+
         lines.append(
-            f"| {r['controller']} | {iv('rmse_default', 2, 1e3)} | {iv('rmse_tuned', 2, 1e3)} "
-            f"| {iv('d_rmse', 2, 1e3)} | {iv('crash_default', 3)} | {iv('crash_tuned', 3)} "
+            f"| {r['controller']} | {n} | {iv('rmse_default', 2, 1e3)} "
+            f"| {iv('rmse_tuned', 2, 1e3)} "
+            f"| {iv('d_rmse', 2, 1e3)} | {crashes('crash_default')} | {crashes('crash_tuned')} "
             f"| {iv('rmse_baseline', 2, 1e3)} "
             f"| {r['val_default'] * 1e3:.3f} / {r['val_tuned'] * 1e3:.3f} / "
             f"{r['val_baseline'] * 1e3:.3f} "
