@@ -8,20 +8,18 @@ The tuner minimises a robust tracking cost over batches of sampled scenarios:
                       + w_rate * rate_rms
     over a batch  L = mean(c)            or   CVaR_alpha(c) = mean of the worst ceil(alpha n)
 
-`rmse`, `effort`, `max_err`, `flight_time` and `rate_rms` (the RMS pitch and roll rate) are the
-rollout's own metrics, so the cost is a
-function of the accumulators of one `lax.scan` and `jax.grad` reaches the gains through the
-whole flight. The crash term is piecewise constant in the gains (it carries no gradient, but it
-makes the reported loss honest); the envelope term is the smooth surrogate that pushes the
-gradient away from fly-aways. Attitude divergence (a tilt crash) can come with a small
-position error and so without warning in the gradient; the rate term is its smooth precursor:
-an attitude loop close to losing stability on a slow-rotor plant rings in a growing pitch or
-roll oscillation (for seconds to tens of seconds before the crash, measured in
-`results/tuning/README.md`), which raises `rate_rms` long before the tilt limit and while the
-flight still has a gradient. The backward pass through a
-flight near it explodes; hence the safeguards of `run`: a step with a non-finite or an
-exploding gradient is skipped, and a validation far above the best returns the run to the
-best gains with half the learning rate (`Schedule`).
+`rmse`, `effort`, `max_err`, `flight_time` and `rate_rms` (the RMS pitch and roll rate) are
+the rollout's own metrics, so the cost is a function of the accumulators of one `lax.scan` and
+`jax.grad` reaches the gains through the whole flight. The crash term is piecewise constant in
+the gains (it carries no gradient, but it makes the reported loss honest); the envelope term is
+the smooth surrogate that pushes the gradient away from fly-aways. Attitude divergence (a tilt
+crash) can come with a small position error and so without warning in the gradient; the rate
+term is its smooth precursor: an attitude loop close to losing stability on a slow-rotor plant
+rings in a pitch or roll oscillation for seconds to tens of seconds before the crash
+(`results/tuning/README.md`), which raises `rate_rms` while the flight still flies and has a
+gradient. The backward pass through a flight near a crash explodes; hence the safeguards of
+`run`: a step with a non-finite or an exploding gradient is skipped, and a validation far
+above the best returns the run to the best gains with half the learning rate (`Schedule`).
 
 Gains are parametrised in an unconstrained space `z` (`GainSpace`): every tuned entry is
 ``g = lo * (hi / lo) ** sigmoid(z + z0)``, positive and inside ``[lo, hi]`` for every `z`,

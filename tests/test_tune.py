@@ -495,6 +495,8 @@ def test_shipped_tuning_configs_load_and_their_installed_gains_respect_the_bound
 
     tc = load_tune_config(path)
     for name, dist in tc.train_uncertainty.items():
+        if name not in tc.study.uncertainty:
+            continue  # a factor the study holds fixed: any training spread is a margin
         lo, hi = dist.support()
         slo, shi = tc.study.uncertainty[name].support()
         assert lo <= slo and hi >= shi, name
