@@ -20,7 +20,8 @@ tune:
   # A stability margin: training and validation draw the actuator bandwidth within +-25 %
   # of nominal (the study: +-20 %), so that the tuner flies plants beyond the slowest the
   # test flies. Tuned on the study's own +-20 %, the gains sat on the slow rotors' stability
-  # edge and crashed by tilt in 1-2 % of the study's flights (results/tuning/README.md).
+  # edge and crashed by tilt in 0.9 % (PFTC) and 1.9 % (AFTC) of the study's first 1000
+  # flights (results/tuning/README.md).
   uncertainty: {omega_act: {dist: uniform, pct: 25}}
   lr: 0.1
   warmup: 2

@@ -328,6 +328,12 @@ def _batch_first(tree):
     return jax.tree.map(lambda v: jnp.moveaxis(v, -1, 0), tree)
 
 
+def _sqrt0(v):
+    """sqrt with a zero gradient at 0 (e.g. no error or no motion), not an infinite one."""
+    pos = v > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, v, 1.0)), 0.0)
+
+
 def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Scenario):
     """Fly a batch of scenarios (batch axis first on every leaf) under one scan.
 
@@ -404,8 +410,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         pos = x[plant.POS]  # (3, B) x, y, z (a strided slice)
         e = ref.pos[:, None] - pos
         e2 = jnp.sum(e * e, axis=0)
-        pos_e2 = e2 > 0.0  # sqrt'(0) is infinite: keep it out of the gradient (e = 0 at t = 0)
-        en = jnp.where(pos_e2, jnp.sqrt(jnp.where(pos_e2, e2, 1.0)), 0.0)
+        en = _sqrt0(e2)  # |e|; e = 0 at t = 0, where sqrt' would be infinite
         tilt_now = jnp.maximum(jnp.abs(x[plant.TH]), jnp.abs(x[plant.PH]))
         a = alive.astype(dtype)
         wm = window_masks(t, cfg.square.duration).astype(dtype)[:, None] * a  # (6, B)
@@ -498,12 +503,6 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
 _MIN_PER_DEVICE = 32  # smaller batches stay on one device (splitting them costs more)
 _UNROLL_SUBSTEPS = 4  # physics substeps written out (not scanned) up to this many
 _UNROLL_SCAN = 1  # control periods per iteration of the time loop
-
-
-def _sqrt0(v):
-    """sqrt with a zero gradient at 0 (a flight without any motion), not an infinite one."""
-    pos = v > 0.0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, v, 1.0)), 0.0)
 
 
 def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:

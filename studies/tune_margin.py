@@ -31,6 +31,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from qbjax import tune  # noqa: E402
 from qbjax import tune_io as tio  # noqa: E402
 from qbjax.config import Dist, load_gains  # noqa: E402
 from qbjax.io import write_csv  # noqa: E402
@@ -61,7 +62,6 @@ def evaluate(name: str, n: int, extra: dict[str, Path], chunk: int = 250,
     """Rows of the table for controller `name`; `extra`: label -> gains file."""
     tc = tio.load_tune_config(ROOT / "configs" / f"tune_{name}.yaml")
     problem = tio.build_problem(tc)
-    roll = make_rollout(problem.eval_sim, name)
     cands = {"hand-chosen": problem.space.default,
              "tuned": load_gains(name, OUT / name / "gains.yaml")}
     cands.update({k: load_gains(name, v) for k, v in extra.items()})
@@ -69,8 +69,7 @@ def evaluate(name: str, n: int, extra: dict[str, Path], chunk: int = 250,
     for set_label, sc in scenario_sets(tc, n):
         om = np.asarray(sc.params.omega_act)
         for label, g in cands.items():
-            parts = [jax.device_get(roll(g, problem.nominal,
-                                         jax.tree.map(lambda v, s=s: v[s:s + chunk], sc)))
+            parts = [tune.evaluate(problem, g, jax.tree.map(lambda v, s=s: v[s:s + chunk], sc))
                      for s in range(0, n, chunk)]
             out = {k: np.concatenate([p[k] for p in parts])
                    for k in ("crashed", "rmse", "max_tilt", "rate_rms")}
