@@ -73,12 +73,17 @@ error|), u1..u4 (nominal mixer of the commands), F1..F4 (delivered forces).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import json
 import math
 import os
 import shutil
+import signal
+import socket
 import sys
+import threading
 import time
 import types
 from collections.abc import Mapping
@@ -451,7 +456,7 @@ def _check_folder(folder: Path, scenario_hash: str, force: bool) -> dict | None:
             )
         return None
     if folder.exists() and any(folder.iterdir()) and not force:
-        known = set(OUTPUT_FILES) | {"parts", "gains"}
+        known = set(OUTPUT_FILES) | {"parts", "gains", io.LOCK_FILE, io.LOCK_DIR}
         foreign = sorted(p.name for p in folder.iterdir() if p.name not in known)
         if foreign or (folder / "manifest.json").exists():
             raise ConfigError(
@@ -493,6 +498,13 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
 
     Returns:
         The `SweepResult`, or None when this process's shard is done but others are not.
+
+    Raises:
+        ConfigError: a bad study or argument, or a folder holding another study.
+        qbjax.io.FolderBusy: another process writes the folder (a ConfigError).
+        SweepInterrupted: SIGINT or SIGTERM arrived; every finished part is kept.
+        SweepOutputError: the folder cannot be written (full disk, permissions).
+        SweepPartError: a part of another process was found damaged while merging.
     """
     t_start = time.perf_counter()
     study = _as_study(config, n, out, check_registry)
@@ -502,7 +514,6 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         study = study.replace(execution=dataclasses.replace(study.execution, chunk=int(chunk)))
     if study.sim.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    labels = [c.label for c in study.controllers]
     gains, gains_src = {}, {}
     for spec in study.controllers:
         path = study.gains_path(spec)
@@ -511,26 +522,43 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     hashes = study_hashes(study, gains)
     folder = Path(study.output)
     pi, pc, distributed = _process(shard)
+    if force and pc > 1:
+        raise ConfigError("--force: not with --shard or jax.distributed (the processes share "
+                          "the folder, and one must not clear it under the others); remove "
+                          "the folder first, or choose another --out")
     all_devs = jax.local_devices()
     if devices is not None and not 1 <= devices <= len(all_devs):
         raise ConfigError(f"--devices: 1..{len(all_devs)} local devices, got {devices}")
     devs = all_devs[:devices] if devices else all_devs
-    state = _check_folder(folder, hashes["scenario"], force)
+    _check_folder(folder, hashes["scenario"], force)  # refuse a foreign folder untouched
     cfg = sim_config(study)  # may still refuse the settings
     rcfg = None
     if study.record.rollouts:
         rcfg = sim_config(study, record_every=int(round(study.record.every
                                                         / study.sim.dt_control)))
-
     # Nothing is written before this point: a bad config leaves the disk untouched.
-    if state is None and force and folder.exists() and pi == 0:
+    role = "all" if pc == 1 else f"{'process' if distributed else 'shard'}-{pi}-of-{pc}"
+    with _Signals() as signals, _output_errors(folder), \
+            io.FolderLock(folder, role, shared=pc > 1):
+        return _sweep_locked(study, folder, gains, gains_src, hashes, force, progress,
+                             (pi, pc, distributed, role), devs, cfg, rcfg, stop_after,
+                             signals, t_start)
+
+
+def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc, devs,
+                  cfg, rcfg, stop_after, signals, t_start) -> SweepResult | None:
+    """The sweep, with the folder locked for this process's role (see `sweep`)."""
+    pi, pc, distributed, role = proc
+    labels = [c.label for c in study.controllers]
+    state = _check_folder(folder, hashes["scenario"], force)  # again, now under the lock
+    if state is None and force and folder.exists():
         _clear(folder)
     chunk_rows = int(state["chunk"]) if state else min(study.execution.chunk, study.rollouts)
     n_chunks = -(-study.rollouts // chunk_rows)
     parts = folder / "parts"
     parts.mkdir(parents=True, exist_ok=True)
-    if pc == 1:  # half-written files of a killed run (others may be writing theirs)
-        for stale in parts.glob("**/.*.tmp*"):
+    if pc == 1:  # half-written files of a killed run (the lock: nobody else writes now)
+        for stale in folder.glob("**/.*.tmp*"):
             stale.unlink(missing_ok=True)
     if state is None:
         io.write_json({"format": FORMAT, "scenario_hash": hashes["scenario"],
@@ -542,14 +570,33 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
                    meta={"label": spec.label, "source": gains_src[spec.label]})
     io.write_yaml(study_to_dict(study, gains_paths={c: f"gains/{c}.yaml" for c in labels}),
                   folder / "config.resolved.yaml")
+    meta = _PartMeta(study, hashes["scenario"], chunk_rows)
 
-    # The work of this process: (chunk, controller) parts, then recorded trajectories.
-    units = [(c, lab) for c in range(n_chunks) if c % pc == pi for lab in labels
-             if not (parts / lab / f"c{c:06d}.parquet").is_file()]
+    # The work of this process: (chunk, controller) parts, then recorded trajectories. A
+    # part already there is checked (checksum, format, version) and flown again if bad.
+    reflown: list[str] = []
+
+    def todo(path: Path, expect: dict) -> bool:
+        if not path.is_file():
+            return True
+        try:
+            io.read_part(path, expect)
+            return False
+        except io.PartError as exc:
+            rel = path.relative_to(folder)
+            print(f"qbjax sweep: {folder}: {rel}: {exc}; not merged, flying it again",
+                  file=sys.stderr)
+            path.unlink(missing_ok=True)
+            reflown.append(str(rel))
+            return True
+
+    mine = [c for c in range(n_chunks) if c % pc == pi]
+    units = [(c, lab) for c in mine for lab in labels
+             if todo(parts / lab / f"c{c:06d}.parquet", meta.chunk(lab, c))]
     rec_n = study.record.rollouts
     traces_todo = [lab for lab in labels if rec_n and pi == 0
-                   and not (parts / lab / _traces_name(study)).is_file()]
-    skipped = sum(1 for c in range(n_chunks) if c % pc == pi) * len(labels) - len(units)
+                   and todo(parts / lab / _traces_name(study), meta.traces(lab))]
+    skipped = len(mine) * len(labels) - len(units)
 
     from jax.sharding import Mesh
 
@@ -559,11 +606,12 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     nominal = study.nominal().astype(study.sim.dtype)
     by_name = {c.label: c.name for c in study.controllers}
     runners: dict[str, _Runner] = {}
-    run_rec = {"process": pi, "processes": pc, "started": datetime.now(UTC).isoformat(),
+    run_rec = {"process": pi, "processes": pc, "role": role, "pid": os.getpid(),
+               "host": socket.gethostname(), "started": datetime.now(UTC).isoformat(),
                "devices": [str(d) for d in devs], "chunk": chunk_rows, "batch": batch,
-               "units_run": 0, "units_skipped": skipped, "rollouts_flown": 0,
-               "fly_s": 0.0, "compile_s": 0.0, "traces_s": 0.0, "traces_run": 0,
-               "unit_s": []}
+               "units_run": 0, "units_skipped": skipped, "reflown": reflown, "chunks": [],
+               "rollouts_flown": 0, "fly_s": 0.0, "compile_s": 0.0, "traces_s": 0.0,
+               "traces_run": 0, "unit_s": []}
 
     from tqdm.auto import tqdm
 
@@ -605,57 +653,192 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         run_rec["compile_s"] += time.perf_counter() - t0
         current = None
         for c, lab in units:
-            t0 = time.perf_counter()
-            if current is None or current[0] != c:
-                lo = c * chunk_rows
-                rows = min(chunk_rows, study.rollouts - lo)
-                idx = np.arange(lo, lo + batch, dtype=np.int32)
-                scen, extra = sampler(idx)
-                factors = factor_table(scen, extra, study.sim.dt_control, rows)
-                current = (c, scen, factors, rows, idx[:rows])
-            _, scen, factors, rows, ridx = current
-            out = runners[lab](scen)
-            df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
-                               "rollout": ridx.astype(np.int64), **factors,
-                               **metric_table(out, rows)})
-            io.write_parquet(df, parts / lab / f"c{c:06d}.parquet")
-            run_rec["fly_s"] += time.perf_counter() - t0
-            run_rec["unit_s"].append(round(time.perf_counter() - t0, 4))
-            run_rec["units_run"] += 1
-            run_rec["rollouts_flown"] += rows
-            written += 1
-            bar.update(1)
-            if run_rec["fly_s"] > 0:
-                bar.set_postfix_str(f"{run_rec['rollouts_flown'] / run_rec['fly_s']:.0f} "
-                                    "rollouts/s")
+            # A signal here waits for this part to be written (or abandons it, if a
+            # second one comes): the sweep stops between parts.
+            with signals.deferred():
+                t0 = time.perf_counter()
+                if current is None or current[0] != c:
+                    lo = c * chunk_rows
+                    rows = min(chunk_rows, study.rollouts - lo)
+                    idx = np.arange(lo, lo + batch, dtype=np.int32)
+                    scen, extra = sampler(idx)
+                    factors = factor_table(scen, extra, study.sim.dt_control, rows)
+                    current = (c, scen, factors, rows, idx[:rows])
+                _, scen, factors, rows, ridx = current
+                out = runners[lab](scen)
+                df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
+                                   "rollout": ridx.astype(np.int64), **factors,
+                                   **metric_table(out, rows)})
+                io.write_part(df, parts / lab / f"c{c:06d}.parquet", meta.chunk(lab, c))
+                run_rec["fly_s"] += time.perf_counter() - t0
+                run_rec["unit_s"].append(round(time.perf_counter() - t0, 4))
+                run_rec["units_run"] += 1
+                run_rec["rollouts_flown"] += rows
+                if not run_rec["chunks"] or run_rec["chunks"][-1] != c:
+                    run_rec["chunks"].append(c)
+                written += 1
+                bar.update(1)
+                if run_rec["fly_s"] > 0:
+                    bar.set_postfix_str(f"{run_rec['rollouts_flown'] / run_rec['fly_s']:.0f}"
+                                        " rollouts/s")
             if stop_after is not None and written >= stop_after:
                 raise KeyboardInterrupt(f"stopped after {written} parts (stop_after)")
         for lab in traces_todo:
-            t0 = time.perf_counter()
-            out = rec_runners[lab](rec_scen)
-            io.write_parquet(trace_table(lab, out["record"], rec_idx[:rec_n], out["crash_time"]),
-                             parts / lab / _traces_name(study))
-            run_rec["traces_s"] += time.perf_counter() - t0
-            run_rec["traces_run"] += 1
-            bar.update(1)
+            with signals.deferred():
+                t0 = time.perf_counter()
+                out = rec_runners[lab](rec_scen)
+                io.write_part(trace_table(lab, out["record"], rec_idx[:rec_n],
+                                          out["crash_time"]),
+                              parts / lab / _traces_name(study), meta.traces(lab))
+                run_rec["traces_s"] += time.perf_counter() - t0
+                run_rec["traces_run"] += 1
+                written += 1
+                bar.update(1)
+    except KeyboardInterrupt as exc:
+        run_rec["stopped"] = getattr(exc, "name", "KeyboardInterrupt")
+        if isinstance(exc, SweepInterrupted):
+            exc.written = written
+            exc.remaining = len(units) + len(traces_todo) - written
+        raise
     finally:
         bar.close()
         run_rec["wall_s"] = time.perf_counter() - t_start
         run_rec["peak_rss_mib"] = io.peak_rss_mib()
-        if run_rec["units_run"] or run_rec["traces_run"]:
-            _append_run(parts / f"run-{pi}.json", run_rec)
+        if run_rec["units_run"] or run_rec["traces_run"] or reflown:
+            try:
+                _append_run(parts / f"run-{role}.json", run_rec)
+            except OSError as exc:  # e.g. the full disk that stopped the sweep
+                print(f"qbjax sweep: {folder}: the record of this run is lost ({exc})",
+                      file=sys.stderr)
 
+    merge = (study, folder, labels, chunk_rows, n_chunks, hashes, gains_src, meta)
     if distributed:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices("qbjax-sweep-parts")
+        result = None
         if pi == 0:
-            result = _merge(study, folder, labels, chunk_rows, n_chunks, hashes, gains_src)
+            with signals.deferred(), io.FolderLock(folder, "merge"):
+                result = _merge(*merge)
         multihost_utils.sync_global_devices("qbjax-sweep-merged")
         return result if pi == 0 else SweepResult.load(folder)
     if not _complete(parts, labels, n_chunks, _traces_name(study) if rec_n else None):
         return None
-    return _merge(study, folder, labels, chunk_rows, n_chunks, hashes, gains_src)
+    # Shards finishing together both merge, one after the other (the same tables).
+    with signals.deferred(), io.FolderLock(folder, "merge"):
+        return _merge(*merge)
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a sweep between two parts; every finished part is kept.
+
+    Attributes:
+        signum: the signal; ``exit_code`` is the shell's ``128 + signum`` (130, 143).
+        written: parts this run wrote; ``remaining``: parts of this process still to fly.
+    """
+
+    def __init__(self, signum: int):
+        self.signum = int(signum)
+        self.name = signal.Signals(signum).name
+        self.exit_code = 128 + self.signum
+        self.written = 0
+        self.remaining: int | None = None
+        super().__init__(f"stopped by {self.name}; rerun the same sweep to resume")
+
+
+class _Signals:
+    """SIGINT and SIGTERM (a SLURM job's time limit) as `SweepInterrupted`.
+
+    Inside `deferred` a first signal is held until the block (one part: fly, write) ends,
+    so that a sweep stops between parts; a second one, or one outside, raises at once. A
+    part is written atomically either way, so nothing half-done is left.
+    """
+
+    def __init__(self):
+        self.pending: int | None = None
+        self.defer = False
+        self.old: dict[int, Any] = {}
+
+    def __enter__(self) -> _Signals:
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self.old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self.old.items():
+            signal.signal(s, handler)
+
+    def _handle(self, signum, frame) -> None:
+        if self.defer and self.pending is None:
+            self.pending = signum
+            return
+        raise SweepInterrupted(signum)
+
+    @contextlib.contextmanager
+    def deferred(self):
+        self.defer = True
+        try:
+            yield
+        finally:
+            self.defer = False
+        if self.pending is not None:
+            raise SweepInterrupted(self.pending)
+
+
+class SweepOutputError(RuntimeError):
+    """The results folder could not be written (a full disk, no permission).
+
+    Attributes:
+        errno: the failed call's error number (or None).
+    """
+
+    def __init__(self, message: str, errno_: int | None = None):
+        super().__init__(message)
+        self.errno = errno_
+
+
+class SweepPartError(RuntimeError):
+    """A part found damaged at the merge (it is removed: a rerun flies it again)."""
+
+
+_ADVICE = {
+    errno.ENOSPC: "free some space (or move the folder) and rerun the same command",
+    errno.EDQUOT: "free some of the quota (or move the folder) and rerun the same command",
+    errno.EACCES: "make the folder writable (or choose another --out) and rerun",
+    errno.EPERM: "make the folder writable (or choose another --out) and rerun",
+    errno.EROFS: "the filesystem is read-only: choose another --out",
+}
+
+
+@contextlib.contextmanager
+def _output_errors(folder: Path):
+    """An OSError while the sweep writes its folder, as a `SweepOutputError` naming it."""
+    try:
+        yield
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename else ""
+        advice = _ADVICE.get(exc.errno, "fix the cause and rerun the same command")
+        raise SweepOutputError(
+            f"{folder}: cannot write the results folder: {exc.strerror or exc}{where}. "
+            "Every part finished so far is kept whole and nothing half-written is left: "
+            f"{advice} to fly only the parts still missing.", exc.errno) from exc
+
+
+class _PartMeta:
+    """What a part's metadata must say for it to belong to this sweep (`io.read_part`)."""
+
+    def __init__(self, study: Study, scenario_hash: str, chunk_rows: int):
+        self.study, self.chunk_rows = study, chunk_rows
+        self.base = {"qbjax": io.package_versions()["qbjax"], "scenario_hash": scenario_hash}
+
+    def chunk(self, label: str, c: int) -> dict:
+        lo = c * self.chunk_rows
+        return {**self.base, "controller": label, "chunk": c, "first": lo,
+                "rows": min(self.chunk_rows, self.study.rollouts - lo)}
+
+    def traces(self, label: str) -> dict:
+        return {**self.base, "controller": label, "traces": _traces_name(self.study)}
 
 
 def _append_run(path: Path, rec: dict) -> None:
@@ -690,14 +873,30 @@ def _complete(parts: Path, labels, n_chunks: int, traces: str | None) -> bool:
     return True
 
 
+def _read_part(folder: Path, path: Path, expect: dict) -> pd.DataFrame:
+    try:
+        return io.read_part(path, expect)
+    except io.PartError as exc:
+        path.unlink(missing_ok=True)
+        raise SweepPartError(
+            f"{folder}: {path.relative_to(folder)}: {exc}; not merged, and removed: rerun "
+            "the sweep (or the shard that flew it) to fly it again") from None
+
+
 def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
-           hashes: dict, gains_src: dict) -> SweepResult:
-    """Assemble the parts into the results tables and the manifest."""
+           hashes: dict, gains_src: dict, meta: _PartMeta) -> SweepResult:
+    """Assemble the parts (each checked again) into the results tables and the manifest.
+
+    The manifest goes first and comes last: a folder whose merge was cut short is not
+    taken for a finished one (`SweepResult.load`), and a rerun merges again.
+    """
     t0 = time.perf_counter()
     parts = folder / "parts"
+    (folder / "manifest.json").unlink(missing_ok=True)
     frames = []
     for lab in labels:
-        f = [io.read_parquet(parts / lab / f"c{c:06d}.parquet") for c in range(n_chunks)]
+        f = [_read_part(folder, parts / lab / f"c{c:06d}.parquet", meta.chunk(lab, c))
+             for c in range(n_chunks)]
         d = pd.concat(f, ignore_index=True)
         idx = np.sort(d["rollout"].to_numpy())
         if not np.array_equal(idx, np.arange(study.rollouts)):
@@ -720,8 +919,9 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
     paired = paired_table(df, labels, groups=study.groups, confidence=st.confidence,
                           n_resamples=st.bootstrap, seed=study.seed)
     if study.record.rollouts:
-        traces = pd.concat([io.read_parquet(parts / lab / _traces_name(study))
-                            for lab in labels], ignore_index=True)
+        traces = pd.concat([_read_part(folder, parts / lab / _traces_name(study),
+                                       meta.traces(lab)) for lab in labels],
+                           ignore_index=True)
         io.write_parquet(traces, folder / "traces.parquet")
     else:
         (folder / "traces.parquet").unlink(missing_ok=True)
@@ -734,9 +934,10 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
     runs = []
     for p in sorted(parts.glob("run-*.json")):
         runs.extend(json.loads(p.read_text()))
+    runs.sort(key=lambda r: r.get("started", ""))  # one file per role: in time order
     rates = {}
     for r in runs:
-        a = rates.setdefault(r["process"], [0, 0.0])
+        a = rates.setdefault(r.get("role", r["process"]), [0, 0.0])
         a[0] += r["rollouts_flown"]
         a[1] += r["fly_s"]
     rps = sum(n / s for n, s in rates.values() if s > 0)
@@ -758,7 +959,8 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
         "host": io.host_info(),
         "devices": {"platform": devs[0].platform, "kind": devs[0].device_kind,
                     "local": len(devs), "processes": jax.process_count()},
-        "execution": {"chunk": chunk_rows, "chunks": n_chunks},
+        "execution": {"chunk": chunk_rows, "chunks": n_chunks,
+                      "roles": sorted({r.get("role", "all") for r in runs})},
         "runs": runs,
         "throughput": {
             "rollouts_per_s": rps,

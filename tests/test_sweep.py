@@ -198,8 +198,8 @@ def test_killed_on_two_devices_resumes_on_one_to_the_same_rows(reference, tmp_pa
         proc.wait(timeout=60)
     written = sorted(parts.glob("c*.parquet"))
     assert len(written) >= 2, "the 2-device run wrote no parts"
-    run = json.loads((out / "parts" / "run-0.json").read_text())[0] if (
-        out / "parts" / "run-0.json").is_file() else None
+    record = out / "parts" / "run-all.json"
+    run = json.loads(record.read_text())[0] if record.is_file() else None
     assert run is None or run["batch"] == 4  # 2 rows padded to 2 per device
     ref = reference.rollouts.drop(columns="success").set_index("rollout")
     for p in written:  # device count: the 2-device parts hold the 1-device rows

@@ -58,12 +58,18 @@ def _arguments(p) -> None:
                    help="keep compiled programs in DIR, so that a rerun skips compiling "
                    "(as JAX_COMPILATION_CACHE_DIR does)")
     p.add_argument("--shard", type=_shard, default=None, metavar="I/N",
-                   help="fly only chunk c with c %% N == I (independent processes)")
+                   help="fly only chunk c with c %% N == I (independent processes, e.g. a "
+                        "job array; the last to finish, or any rerun, merges)")
     p.add_argument("--distributed", action="store_true",
-                   help="jax.distributed.initialize() first (SLURM etc. auto-detected)")
-    p.add_argument("--coordinator", default=None, help="coordinator HOST:PORT (--distributed)")
-    p.add_argument("--num-processes", type=int, default=None, help="with --coordinator")
-    p.add_argument("--process-id", type=int, default=None, help="with --coordinator")
+                   help="jax.distributed.initialize() first (SLURM etc. auto-detected); "
+                        "the processes split the chunks and process 0 merges")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="coordinator of a distributed run (implies --distributed; needs "
+                        "--num-processes and --process-id)")
+    p.add_argument("--num-processes", type=int, default=None,
+                   help="processes of the distributed run (with --coordinator)")
+    p.add_argument("--process-id", type=int, default=None,
+                   help="this process's index, 0..N-1 (with --coordinator)")
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=run)
 
@@ -84,6 +90,56 @@ def _default_host_devices() -> None:
     import jax
 
     jax.config.update("jax_num_cpu_devices", max(1, min(os.cpu_count() or 1, 8)))
+
+
+def _check_process_flags(args) -> None:
+    """No flag of a split run is ignored: the coordinator flags imply --distributed.
+
+    Raises:
+        ConfigError: some but not all of --coordinator/--num-processes/--process-id, a
+            process index out of range, or --shard together with a distributed run.
+    """
+    given = {flag: v for flag, v in (("--coordinator", args.coordinator),
+                                     ("--num-processes", args.num_processes),
+                                     ("--process-id", args.process_id)) if v is not None}
+    if given:
+        missing = [f for f in ("--coordinator", "--num-processes", "--process-id")
+                   if f not in given]
+        if missing:
+            raise ConfigError(f"{', '.join(given)}: needs {' and '.join(missing)} too (every "
+                              "process of a distributed run names the coordinator, the "
+                              "number of processes and its own index)")
+        if args.num_processes < 1 or not 0 <= args.process_id < args.num_processes:
+            raise ConfigError(f"--process-id: expected 0..{args.num_processes - 1} with "
+                              f"--num-processes {args.num_processes}, got {args.process_id}")
+        args.distributed = True
+    if args.shard is not None and args.distributed:
+        raise ConfigError("--shard: not with --distributed/--coordinator (the processes of a "
+                          "distributed run split the chunks by their index)")
+
+
+def resume_command(args) -> str:
+    """The command that resumes this sweep (the same one, less --force and test flags)."""
+    import shlex
+
+    words = ["qbjax", "sweep", args.config]
+    for flag, value in (("--out", args.out), ("--n", args.n), ("--chunk", args.chunk),
+                        ("--host-devices", args.host_devices), ("--devices", args.devices),
+                        ("--compile-cache", args.compile_cache),
+                        ("--coordinator", args.coordinator),
+                        ("--num-processes", args.num_processes),
+                        ("--process-id", args.process_id)):
+        if value is not None:
+            words += [flag, str(value)]
+    if args.shard is not None:
+        words += ["--shard", f"{args.shard[0]}/{args.shard[1]}"]
+    if args.distributed and args.coordinator is None:
+        words.append("--distributed")
+    if args.group != "all":
+        words += ["--group", args.group]
+    if args.no_progress:
+        words.append("--no-progress")
+    return shlex.join(words)
 
 
 def _setup_backend(args) -> None:
@@ -115,10 +171,19 @@ def _setup_backend(args) -> None:
         if args.coordinator is not None:
             kw = {"coordinator_address": args.coordinator, "num_processes": args.num_processes,
                   "process_id": args.process_id}
-        jax.distributed.initialize(**kw)
+        try:
+            jax.distributed.initialize(**kw)
+        except ValueError as exc:  # no cluster found, nothing given
+            raise ConfigError(f"--distributed: {exc}; outside SLURM and the other clusters "
+                              "JAX detects, give --coordinator HOST:PORT, --num-processes N "
+                              "and --process-id I") from None
+        print(f"qbjax sweep: process {jax.process_index()} of {jax.process_count()} "
+              f"(jax.distributed): flies chunks c with c % {jax.process_count()} == "
+              f"{jax.process_index()}", file=sys.stderr)
 
 
 def run(args) -> int:
+    _check_process_flags(args)
     _setup_backend(args)
     if args.compile_cache:
         import jax
@@ -134,10 +199,27 @@ def run(args) -> int:
         return 0
     import jax
 
-    from qbjax.sweep import format_summary, sweep
+    from qbjax.sweep import (
+        SweepInterrupted,
+        SweepOutputError,
+        SweepPartError,
+        format_summary,
+        sweep,
+    )
 
-    result = sweep(study, chunk=args.chunk, force=args.force, progress=not args.no_progress,
-                   shard=args.shard, devices=args.devices, stop_after=args.stop_after)
+    try:
+        result = sweep(study, chunk=args.chunk, force=args.force,
+                       progress=not args.no_progress, shard=args.shard, devices=args.devices,
+                       stop_after=args.stop_after)
+    except SweepInterrupted as exc:
+        left = "" if exc.remaining is None else f", {exc.remaining} still to fly"
+        print(f"qbjax sweep: stopped by {exc.name}: {exc.written} part(s) written by this run"
+              f"{left}; nothing half-written is left. Resume with:\n  "
+              f"{resume_command(args)}", file=sys.stderr)
+        return exc.exit_code
+    except (SweepOutputError, SweepPartError) as exc:
+        print(f"qbjax sweep: error: {exc}", file=sys.stderr)
+        return 1
     if result is None:
         print(f"qbjax sweep: shard {args.shard[0]}/{args.shard[1]} done; other shards "
               "remain (rerun without --shard to merge once they finish)", file=sys.stderr)
