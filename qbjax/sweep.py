@@ -20,7 +20,8 @@ Several machines. Processes started with `jax.distributed.initialize()` (or
 ``qbjax sweep --distributed``) split the chunks round-robin by process index; each flies its
 share on its local devices and writes its own parts into the shared results folder; process
 0 merges once all have finished. Without a coordinator, ``--shard I/N`` does the same split
-(e.g. a job array); whichever shard finishes last (or any later rerun) merges. Recipe::
+(e.g. a job array); whichever shard finishes last (or any later rerun) merges. More in
+``docs/cluster.md``. Recipe::
 
     # one node, all its GPUs: the local devices are used by default
     qbjax sweep configs/fault15.yaml --n 100000
@@ -30,6 +31,14 @@ share on its local devices and writes its own parts into the shared results fold
     qbjax sweep STUDY --distributed --coordinator host0:1234 --num-processes 4 --process-id I
     # no coordinator at all: independent shards, then any rerun merges
     for i in 0 1 2 3; do qbjax sweep STUDY --shard $i/4 & done; wait; qbjax sweep STUDY
+
+What goes wrong. A results folder is locked (`qbjax.io.FolderLock`): a whole sweep
+exclusively, each share of a split run its own role, so a second writer is refused with a
+message naming the holder. SIGINT and SIGTERM stop the sweep between parts
+(`SweepInterrupted`); a failed write (a full disk) raises `SweepOutputError` naming the
+folder. Parts carry their checksum and provenance (`qbjax.io.write_part`); on resume and at
+the merge a damaged part, or one of another qbjax version or part format, is flown again,
+never merged. Every file is written atomically, so nothing half-done is ever left.
 
 Compilation. Each controller's rollout is compiled once per run (plus once more when
 trajectories are recorded), all programs concurrently; ``--compile-cache DIR`` (or JAX's
@@ -49,9 +58,12 @@ Results folder layout (``<output>/``)::
     paired.parquet, .csv     paired differences of every two controllers (`paired_table`)
     traces.parquet           decimated trajectories of the first `record.rollouts` scenarios
     parts/state.json         scenario hash and chunk size the parts belong to
-    parts/<label>/c000000.parquet   one chunk of one controller (rollouts rows)
+    parts/<label>/c000000.parquet   one chunk of one controller (rollouts rows; checksum
+                                    and provenance in the Parquet metadata)
     parts/<label>/traces-<n>-<every>.parquet   that controller's recorded trajectories
-    parts/run-<process>.json        timing of each run of each process
+    parts/run-<role>.json    each run of a role (all, shard-I-of-N, process-I-of-N): timing,
+                             pid, host, the chunks it flew, parts flown again, its stop
+    .sweep.lock, .sweep.lock.d/<role>   the folder's locks (who holds a role, and since when)
 
 Rollouts columns: ``controller`` (label), ``rollout`` (scenario index; equal indices are the
 same scenario for every controller); the sampled scenario: ``p_<param>`` (true plant),

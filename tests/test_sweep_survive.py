@@ -55,10 +55,11 @@ STUDY = {  # test_sweep.STUDY
 }
 CHUNKS = ["c000000.parquet", "c000001.parquet", "c000002.parquet"]
 
-# A sweep on the command line whose part writes each take `PAUSE` seconds longer, so that
-# a signal can be sent while it runs.
-SLOW_CLI = """
-import os, sys, time
+# `qbjax sweep` run once for each command line in argv[1] (JSON), in one process (the second
+# reuses the first's compiled programs); each part write takes PAUSE seconds longer, so that
+# a signal can be sent while a sweep runs; the process exits with the last return code.
+SWEEPS = """
+import json, os, sys, time
 import qbjax.io as io
 write = io.write_part
 def slow(*args, **kw):
@@ -67,7 +68,10 @@ def slow(*args, **kw):
     return out
 io.write_part = slow
 from qbjax.cli.main import main
-sys.exit(main(sys.argv[1:]))
+for argv in json.loads(sys.argv[1]):
+    rc = main(argv)
+    print("returned", rc, flush=True)
+sys.exit(rc)
 """
 
 HOLD_LOCK = """
@@ -176,52 +180,94 @@ def test_no_process_flag_is_ignored(cfg, tmp_path, capsys, flags, message):
     assert not out.exists()
 
 
+# --- 5. Processes of one distributed run (first: they fill the compile cache) ----------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_coordinated_processes_split_the_chunks(reference, cfg, env, tmp_path):
+    """The README's command, without --distributed (the coordinator flags imply it), on two
+    processes of this machine: each flies its own chunks, process 0 merges, the rows are
+    those of one process."""
+    out = tmp_path / "two"
+    port = free_port()
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg), "--out", str(out),
+         "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
+         "--no-progress"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    try:
+        done = [p.communicate(timeout=400) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for i, (p, (_, err)) in enumerate(zip(procs, done, strict=True)):
+        assert p.returncode == 0, err[-3000:]
+        assert f"process {i} of 2 (jax.distributed)" in err
+    assert "20 rollouts x 1 controllers" in done[0][0]  # process 0 merged and reports
+    result = SweepResult.load(out)
+    m = result.manifest
+    assert m["devices"]["processes"] == 2
+    by_role = {r["role"]: r for r in m["runs"]}
+    assert set(by_role) == {"process-0-of-2", "process-1-of-2"}
+    assert by_role["process-0-of-2"]["chunks"] == [0, 2]
+    assert by_role["process-1-of-2"]["chunks"] == [1]
+    frames_equal(result, reference)
+
+
 # --- 2. SIGINT and SIGTERM ---------------------------------------------------------------
 
 
 def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, tmp_path,
                                                           capsys):
-    """Ctrl-C on a whole sweep, SIGTERM (a SLURM time limit) on shard 0 of 2 (chunks 0, 2),
-    both once their first part is written: each stops after that part, leaves nothing
-    half-written, exits 130 / 143 and prints the command that resumes it, which does."""
-    runs = {}
-    for sig, extra in ((signal.SIGINT, []), (signal.SIGTERM, ["--shard", "0/2"])):
-        out = tmp_path / sig.name
-        runs[sig] = out, subprocess.Popen(
-            [sys.executable, "-c", SLOW_CLI, "sweep", str(cfg), "--out", str(out),
-             "--no-progress", *extra], cwd=ROOT, env={**env, "PAUSE": "3"},
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    """Ctrl-C on a whole sweep, then SIGTERM (a SLURM time limit) on shard 0 of 2 (chunks
+    0, 2), each sent from here once the sweep's first part is written: each stops after
+    that part, leaves nothing half-written, returns 130 / 143 (the process's exit code)
+    and prints the command that resumes it, which does.
+
+    Both sweeps run in one subprocess, one after the other (`SWEEPS`), to pay for one
+    start of JAX and one compilation.
+    """
+    outs = {signal.SIGINT: tmp_path / "SIGINT", signal.SIGTERM: tmp_path / "SIGTERM"}
+    argvs = [["sweep", str(cfg), "--out", str(outs[signal.SIGINT]), "--no-progress"],
+             ["sweep", str(cfg), "--out", str(outs[signal.SIGTERM]), "--no-progress",
+              "--shard", "0/2"]]
+    proc = subprocess.Popen([sys.executable, "-c", SWEEPS, json.dumps(argvs)], cwd=ROOT,
+                            env={**env, "PAUSE": "1"}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 240
-        waiting = dict(runs)
-        while waiting and time.monotonic() < deadline:
-            for sig, (out, proc) in list(waiting.items()):
-                if (out / "parts" / "smc" / CHUNKS[0]).is_file() or proc.poll() is not None:
-                    proc.send_signal(sig)
-                    del waiting[sig]
-            time.sleep(0.01)
-        results = {sig: (out, proc.wait(timeout=120), proc.communicate(timeout=60)[1])
-                   for sig, (out, proc) in runs.items()}
+        deadline = time.monotonic() + 300
+        for sig, out in outs.items():
+            while not (out / "parts" / "smc" / CHUNKS[0]).is_file():
+                assert proc.poll() is None and time.monotonic() < deadline, "no part written"
+                time.sleep(0.01)
+            proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=120)
     finally:
-        for _, proc in runs.values():
-            if proc.poll() is None:
-                proc.kill()
-    for sig, (out, rc, err) in results.items():
-        assert rc == 128 + sig, err[-2000:]
-        assert f"stopped by {sig.name}: 1 part(s) written by this run" in err, err[-2000:]
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-3000:]
+    assert stdout.split() == ["returned", "130", "returned", "143"]
+    commands = [block.splitlines()[0].strip() for block in stderr.split("Resume with:\n")[1:]]
+    assert len(commands) == 2, stderr[-3000:]
+    for (sig, out), command in zip(outs.items(), commands, strict=True):
+        assert f"stopped by {sig.name}: 1 part(s) written by this run" in stderr
         assert sorted(p.name for p in (out / "parts" / "smc").glob("c*")) == [CHUNKS[0]]
         no_temporaries(out)
         assert not (out / "rollouts.parquet").exists()
-        command = err.split("Resume with:\n")[1].strip().splitlines()[0]
         words = shlex.split(command)
         assert words[:3] == ["qbjax", "sweep", str(cfg)] and str(out) in words
         assert main(words[1:]) == 0  # the printed command, in this process
         records = json.loads(next((out / "parts").glob("run-*.json")).read_text())
         assert records[0]["stopped"] == sig.name and records[0]["chunks"] == [0]
-    out = results[signal.SIGINT][0]
-    frames_equal(SweepResult.load(out), reference)
-    # The shard killed and rerun has flown its chunks 0 and 2; shard 1 merges.
-    out = results[signal.SIGTERM][0]
+    frames_equal(SweepResult.load(outs[signal.SIGINT]), reference)
+    # The shard stopped and rerun has flown its chunks 0 and 2; shard 1 merges.
+    out = outs[signal.SIGTERM]
     assert "shard 0/2 done; other shards remain" in capsys.readouterr().err
     assert main(["sweep", str(cfg), "--out", str(out), "--shard", "1/2", "--no-progress"]) == 0
     merged = SweepResult.load(out)
@@ -329,43 +375,3 @@ def test_damaged_parts_are_flown_again_never_merged(reference, tmp_path, capsys)
         assert again.manifest["runs"][-1]["reflown"] == [f"parts/smc/{c}" for c in CHUNKS]
         frames_equal(again, reference)
     no_temporaries(out)
-
-
-# --- 5. Processes of one distributed run -------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_two_coordinated_processes_split_the_chunks(reference, cfg, env, tmp_path):
-    """The README's command, without --distributed (the coordinator flags imply it), on two
-    processes of this machine: each flies its own chunks, process 0 merges, the rows are
-    those of one process."""
-    out = tmp_path / "two"
-    port = free_port()
-    procs = [subprocess.Popen(
-        [sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg), "--out", str(out),
-         "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
-         "--no-progress"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True) for i in (0, 1)]
-    try:
-        done = [p.communicate(timeout=400) for p in procs]
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-    for i, (p, (_, err)) in enumerate(zip(procs, done, strict=True)):
-        assert p.returncode == 0, err[-3000:]
-        assert f"process {i} of 2 (jax.distributed)" in err
-    assert "20 rollouts x 1 controllers" in done[0][0]  # process 0 merged and reports
-    result = SweepResult.load(out)
-    m = result.manifest
-    assert m["devices"]["processes"] == 2
-    by_role = {r["role"]: r for r in m["runs"]}
-    assert set(by_role) == {"process-0-of-2", "process-1-of-2"}
-    assert by_role["process-0-of-2"]["chunks"] == [0, 2]
-    assert by_role["process-1-of-2"]["chunks"] == [1]
-    frames_equal(result, reference)
