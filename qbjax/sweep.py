@@ -665,47 +665,46 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
         run_rec["compile_s"] += time.perf_counter() - t0
         current = None
         for c, lab in units:
-            # A signal here waits for this part to be written (or abandons it, if a
-            # second one comes): the sweep stops between parts.
-            with signals.deferred():
-                t0 = time.perf_counter()
-                if current is None or current[0] != c:
-                    lo = c * chunk_rows
-                    rows = min(chunk_rows, study.rollouts - lo)
-                    idx = np.arange(lo, lo + batch, dtype=np.int32)
-                    scen, extra = sampler(idx)
-                    factors = factor_table(scen, extra, study.sim.dt_control, rows)
-                    current = (c, scen, factors, rows, idx[:rows])
-                _, scen, factors, rows, ridx = current
-                out = runners[lab](scen)
-                df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
-                                   "rollout": ridx.astype(np.int64), **factors,
-                                   **metric_table(out, rows)})
-                io.write_part(df, parts / lab / f"c{c:06d}.parquet", meta.chunk(lab, c))
-                run_rec["fly_s"] += time.perf_counter() - t0
-                run_rec["unit_s"].append(round(time.perf_counter() - t0, 4))
-                run_rec["units_run"] += 1
-                run_rec["rollouts_flown"] += rows
-                if not run_rec["chunks"] or run_rec["chunks"][-1] != c:
-                    run_rec["chunks"].append(c)
-                written += 1
-                bar.update(1)
-                if run_rec["fly_s"] > 0:
-                    bar.set_postfix_str(f"{run_rec['rollouts_flown'] / run_rec['fly_s']:.0f}"
-                                        " rollouts/s")
+            signals.hold()  # a signal now waits for this part: the sweep stops between parts
+            t0 = time.perf_counter()
+            if current is None or current[0] != c:
+                lo = c * chunk_rows
+                rows = min(chunk_rows, study.rollouts - lo)
+                idx = np.arange(lo, lo + batch, dtype=np.int32)
+                scen, extra = sampler(idx)
+                factors = factor_table(scen, extra, study.sim.dt_control, rows)
+                current = (c, scen, factors, rows, idx[:rows])
+            _, scen, factors, rows, ridx = current
+            out = runners[lab](scen)
+            df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
+                               "rollout": ridx.astype(np.int64), **factors,
+                               **metric_table(out, rows)})
+            io.write_part(df, parts / lab / f"c{c:06d}.parquet", meta.chunk(lab, c))
+            run_rec["fly_s"] += time.perf_counter() - t0
+            run_rec["unit_s"].append(round(time.perf_counter() - t0, 4))
+            run_rec["units_run"] += 1
+            run_rec["rollouts_flown"] += rows
+            if not run_rec["chunks"] or run_rec["chunks"][-1] != c:
+                run_rec["chunks"].append(c)
+            written += 1
+            bar.update(1)
+            if run_rec["fly_s"] > 0:
+                bar.set_postfix_str(f"{run_rec['rollouts_flown'] / run_rec['fly_s']:.0f} "
+                                    "rollouts/s")
+            signals.release()  # raises SweepInterrupted if a signal came meanwhile
             if stop_after is not None and written >= stop_after:
                 raise KeyboardInterrupt(f"stopped after {written} parts (stop_after)")
         for lab in traces_todo:
-            with signals.deferred():
-                t0 = time.perf_counter()
-                out = rec_runners[lab](rec_scen)
-                io.write_part(trace_table(lab, out["record"], rec_idx[:rec_n],
-                                          out["crash_time"]),
-                              parts / lab / _traces_name(study), meta.traces(lab))
-                run_rec["traces_s"] += time.perf_counter() - t0
-                run_rec["traces_run"] += 1
-                written += 1
-                bar.update(1)
+            signals.hold()
+            t0 = time.perf_counter()
+            out = rec_runners[lab](rec_scen)
+            io.write_part(trace_table(lab, out["record"], rec_idx[:rec_n], out["crash_time"]),
+                          parts / lab / _traces_name(study), meta.traces(lab))
+            run_rec["traces_s"] += time.perf_counter() - t0
+            run_rec["traces_run"] += 1
+            written += 1
+            bar.update(1)
+            signals.release()
     except KeyboardInterrupt as exc:
         run_rec["stopped"] = getattr(exc, "name", "KeyboardInterrupt")
         if isinstance(exc, SweepInterrupted):
@@ -761,9 +760,9 @@ class SweepInterrupted(KeyboardInterrupt):
 class _Signals:
     """SIGINT and SIGTERM (a SLURM job's time limit) as `SweepInterrupted`.
 
-    Inside `deferred` a first signal is held until the block (one part: fly, write) ends,
-    so that a sweep stops between parts; a second one, or one outside, raises at once. A
-    part is written atomically either way, so nothing half-done is left.
+    Between `hold` and `release` (one part: fly, write) a first signal is held until the
+    part is written, so that a sweep stops between parts; a second one, or one outside,
+    raises at once. A part is written atomically either way, so nothing half-done is left.
     """
 
     def __init__(self):
@@ -787,15 +786,22 @@ class _Signals:
             return
         raise SweepInterrupted(signum)
 
-    @contextlib.contextmanager
-    def deferred(self):
+    def hold(self) -> None:
+        """From now on, hold a first signal (until `release`)."""
         self.defer = True
-        try:
-            yield
-        finally:
-            self.defer = False
+
+    def release(self) -> None:
+        """Stop holding; raise `SweepInterrupted` for a signal held meanwhile."""
+        self.defer = False
         if self.pending is not None:
             raise SweepInterrupted(self.pending)
+
+    @contextlib.contextmanager
+    def deferred(self):
+        """`hold` for the block, then `release` (unless the block raised)."""
+        self.hold()
+        yield
+        self.release()
 
 
 class SweepOutputError(RuntimeError):
