@@ -33,7 +33,7 @@ import yaml
 from qbjax import io
 from qbjax.cli.main import main
 from qbjax.io import FolderBusy, FolderLock
-from qbjax.sweep import SweepResult, sweep
+from qbjax.sweep import SweepOutputError, SweepResult, sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDY = {  # test_sweep.STUDY
@@ -268,7 +268,9 @@ def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, t
     frames_equal(SweepResult.load(outs[signal.SIGINT]), reference)
     # The shard stopped and rerun has flown its chunks 0 and 2; shard 1 merges.
     out = outs[signal.SIGTERM]
-    assert "shard 0/2 done; other shards remain" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "shard 0 of 2: flies chunks c with c % 2 == 0" in err
+    assert "shard 0/2 done; other shards remain" in err
     assert main(["sweep", str(cfg), "--out", str(out), "--shard", "1/2", "--no-progress"]) == 0
     merged = SweepResult.load(out)
     frames_equal(merged, reference)
@@ -308,6 +310,29 @@ def test_a_full_disk_names_the_folder_keeps_whole_parts_and_resumes(
     done = SweepResult.load(out)
     frames_equal(done, reference)
     assert [r["chunks"] for r in done.manifest["runs"]] == [[0], [1, 2]]
+
+
+def test_a_real_full_disk(reference, tmp_path):
+    """The same on a 160 KiB tmpfs, where the machine lets the tests mount one (as root):
+    the disk fills up while the second part (77 kB) is written."""
+    mnt = tmp_path / "tmpfs"
+    mnt.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=160k", "tmpfs", str(mnt)],
+            capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here")
+    try:
+        out = mnt / "out"
+        with pytest.raises(SweepOutputError, match=f"{out}: cannot write the results folder"):
+            sweep(STUDY, out=out)
+        no_temporaries(out)
+        kept = sorted((out / "parts" / "smc").glob("c*.parquet"))
+        assert [p.name for p in kept] == [CHUNKS[0]]
+        io.read_part(kept[0], {"chunk": 0, "rows": 7})  # whole
+        subprocess.run(["mount", "-o", "remount,size=20m", str(mnt)], check=True)
+        frames_equal(sweep(STUDY, out=out), reference)
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
 
 
 def test_an_unwritable_output_is_a_clear_error(cfg, tmp_path, capsys):

@@ -207,6 +207,10 @@ def run(args) -> int:
         sweep,
     )
 
+    if args.shard is not None:
+        i, k = args.shard
+        print(f"qbjax sweep: shard {i} of {k}: flies chunks c with c % {k} == {i}",
+              file=sys.stderr)
     try:
         result = sweep(study, chunk=args.chunk, force=args.force,
                        progress=not args.no_progress, shard=args.shard, devices=args.devices,
