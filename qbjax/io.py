@@ -216,16 +216,15 @@ class FolderLock:
             if self.role != "merge":
                 self._take(self.folder / LOCK_FILE,
                            fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX, block=False)
-            self._take(self.folder / LOCK_DIR / self.role, fcntl.LOCK_EX,
-                       block=self.role == "merge")
+            fd = self._take(self.folder / LOCK_DIR / self.role, fcntl.LOCK_EX,
+                            block=self.role == "merge")
         except BaseException:
             self.release()
             raise
-        if self._fds:
+        if fd is not None:
             info = {"pid": os.getpid(), "host": socket.gethostname(), "role": self.role,
                     "started": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                     "command": shlex.join(sys.argv)}
-            fd = self._fds[-1]
             os.ftruncate(fd, 0)
             os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
         return self
@@ -233,7 +232,8 @@ class FolderLock:
     def __exit__(self, *exc) -> None:
         self.release()
 
-    def _take(self, path: Path, how: int, block: bool) -> None:
+    def _take(self, path: Path, how: int, block: bool) -> int | None:
+        """Lock `path`; its descriptor, or None where the filesystem has no locks."""
         import fcntl
 
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -251,8 +251,9 @@ class FolderLock:
                 print(f"qbjax: warning: {self.folder}: this filesystem has no file locks "
                       f"({exc.strerror}); nothing stops a second sweep writing here",
                       file=sys.stderr)
-            return
+            return None
         self._fds.append(fd)
+        return fd
 
     def release(self) -> None:
         while self._fds:

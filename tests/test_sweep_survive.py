@@ -400,3 +400,19 @@ def test_damaged_parts_are_flown_again_never_merged(reference, tmp_path, capsys)
         assert again.manifest["runs"][-1]["reflown"] == [f"parts/smc/{c}" for c in CHUNKS]
         frames_equal(again, reference)
     no_temporaries(out)
+
+
+def test_a_damaged_part_of_another_shard_stops_the_merge(reference, cfg, tmp_path, capsys):
+    """Shard 0 merges, but shard 1's part was damaged meanwhile: the merge refuses it
+    (exit status 1, the part removed), and rerunning shard 1 flies it again and merges."""
+    out = tmp_path / "shards"
+    args = ["sweep", str(cfg), "--out", str(out), "--no-progress", "--shard"]
+    assert main([*args, "1/2"]) == 0
+    _flip(out / "parts" / "smc" / CHUNKS[1])
+    assert main([*args, "0/2"]) == 1
+    err = capsys.readouterr().err
+    assert f"{out}: parts/smc/{CHUNKS[1]}:" in err and "not merged, and removed" in err
+    assert not (out / "parts" / "smc" / CHUNKS[1]).exists()
+    assert not (out / "manifest.json").exists()
+    assert main([*args, "1/2"]) == 0
+    frames_equal(SweepResult.load(out), reference)
