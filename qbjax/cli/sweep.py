@@ -24,7 +24,10 @@ def _shard(text: str) -> tuple[int, int]:
 DESCRIPTION = (
     "Fly every controller of a study over the same sampled scenarios, in resumable chunks, "
     "and write rollouts.parquet, summary.parquet/.csv, paired differences, traces and "
-    "manifest.json into the results folder. Rerunning an interrupted sweep resumes it."
+    "manifest.json into the results folder. Rerunning an interrupted sweep resumes it: "
+    "Ctrl-C and SIGTERM stop between parts and print the command that resumes; damaged "
+    "parts are flown again. One sweep writes a folder at a time (shards of one run share "
+    "it). Clusters: docs/cluster.md."
 )
 
 
@@ -66,9 +69,9 @@ def _arguments(p) -> None:
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="coordinator of a distributed run (implies --distributed; needs "
                         "--num-processes and --process-id)")
-    p.add_argument("--num-processes", type=int, default=None,
+    p.add_argument("--num-processes", type=int, default=None, metavar="N",
                    help="processes of the distributed run (with --coordinator)")
-    p.add_argument("--process-id", type=int, default=None,
+    p.add_argument("--process-id", type=int, default=None, metavar="I",
                    help="this process's index, 0..N-1 (with --coordinator)")
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=run)
