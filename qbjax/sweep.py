@@ -729,14 +729,14 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
         multihost_utils.sync_global_devices("qbjax-sweep-parts")
         result = None
         if pi == 0:
-            with signals.deferred(), io.FolderLock(folder, "merge"):
+            with signals.merging(), io.FolderLock(folder, "merge"):
                 result = _merge(*merge)
         multihost_utils.sync_global_devices("qbjax-sweep-merged")
         return result if pi == 0 else SweepResult.load(folder)
     if not _complete(parts, labels, n_chunks, _traces_name(study) if rec_n else None):
         return None
     # Shards finishing together both merge, one after the other (the same tables).
-    with signals.deferred(), io.FolderLock(folder, "merge"):
+    with signals.merging(), io.FolderLock(folder, "merge"):
         return _merge(*merge)
 
 
@@ -797,11 +797,15 @@ class _Signals:
             raise SweepInterrupted(self.pending)
 
     @contextlib.contextmanager
-    def deferred(self):
-        """`hold` for the block, then `release` (unless the block raised)."""
+    def merging(self):
+        """Hold a first signal during the merge; once merged, the sweep is complete, so
+        it ends normally (saying that the signal came too late to stop anything)."""
         self.hold()
         yield
-        self.release()
+        self.defer = False
+        if self.pending is not None:
+            print(f"qbjax sweep: {signal.Signals(self.pending).name} came during the merge; "
+                  "the sweep is complete", file=sys.stderr)
 
 
 class SweepOutputError(RuntimeError):

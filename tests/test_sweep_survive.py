@@ -277,6 +277,23 @@ def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, t
     assert [r["chunks"] for r in merged.manifest["runs"]] == [[0], [2], [1]]
 
 
+def test_a_signal_during_the_merge_lets_it_finish(reference, tmp_path, monkeypatch, capsys):
+    """SIGTERM to this process while it merges: the merge completes, the sweep ends."""
+    import qbjax.sweep as sweep_module
+
+    real = sweep_module.summarize
+
+    def summarize(*args, **kw):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(sweep_module, "summarize", summarize)
+    before = signal.getsignal(signal.SIGTERM)
+    frames_equal(sweep(STUDY, out=tmp_path / "merging"), reference)
+    assert "SIGTERM came during the merge; the sweep is complete" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before  # the sweep's handlers are gone
+
+
 # --- 3. A full disk, an unwritable folder ------------------------------------------------
 
 
