@@ -238,7 +238,7 @@ def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, t
              ["sweep", str(cfg), "--out", str(outs[signal.SIGTERM]), "--no-progress",
               "--shard", "0/2"]]
     proc = subprocess.Popen([sys.executable, "-c", SWEEPS, json.dumps(argvs)], cwd=ROOT,
-                            env={**env, "PAUSE": "1"}, stdout=subprocess.PIPE,
+                            env={**env, "PAUSE": "2"}, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 300
