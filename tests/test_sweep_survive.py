@@ -120,7 +120,7 @@ def env(tmp_path_factory):
     return e
 
 
-# --- 1. One writer per results folder ----------------------------------------------------
+# --- One writer per results folder ----------------------------------------------------
 
 
 def test_a_second_writer_is_refused_until_the_first_exits(reference, cfg, tmp_path, capsys):
@@ -180,7 +180,7 @@ def test_no_process_flag_is_ignored(cfg, tmp_path, capsys, flags, message):
     assert not out.exists()
 
 
-# --- 5. Processes of one distributed run (first: they fill the compile cache) ----------
+# --- Processes of one distributed run (first: they fill the compile cache) ----------
 
 
 def free_port() -> int:
@@ -220,7 +220,7 @@ def test_two_coordinated_processes_split_the_chunks(reference, cfg, env, tmp_pat
     frames_equal(result, reference)
 
 
-# --- 2. SIGINT and SIGTERM ---------------------------------------------------------------
+# --- SIGINT and SIGTERM ---------------------------------------------------------------
 
 
 def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, tmp_path,
@@ -294,7 +294,7 @@ def test_a_signal_during_the_merge_lets_it_finish(reference, tmp_path, monkeypat
     assert signal.getsignal(signal.SIGTERM) is before  # the sweep's handlers are gone
 
 
-# --- 3. A full disk, an unwritable folder ------------------------------------------------
+# --- A full disk, an unwritable folder ------------------------------------------------
 
 
 def test_a_full_disk_names_the_folder_keeps_whole_parts_and_resumes(
@@ -359,7 +359,7 @@ def test_an_unwritable_output_is_a_clear_error(cfg, tmp_path, capsys):
     assert f"{blocker / 'out'}: cannot write the results folder" in capsys.readouterr().err
 
 
-# --- 4. Damaged parts --------------------------------------------------------------------
+# --- Damaged parts --------------------------------------------------------------------
 
 
 def _rewrite(path: Path, change_meta=None, change_rows=False):
