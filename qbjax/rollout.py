@@ -179,10 +179,29 @@ class Acc(NamedTuple):
     last_above: jnp.ndarray  # last time after onset with |e| > recovery_tol
     crashed: jnp.ndarray
     crash_time: jnp.ndarray
-    crash_cause: jnp.ndarray  # 0 none, 1 tilt, 2 hard touchdown, 3 fly-away, 4 non-finite
+    crash_cause: jnp.ndarray  # index into CRASH_CAUSES
 
 
-CRASH_CAUSES = ("none", "tilt", "touchdown", "flyaway", "nonfinite")
+CRASH_CAUSES = ("none", "tilt", "touchdown", "flyaway", "nonfinite", "nonfinite_command")
+"""Names of the ``crash_cause`` codes (the code is the index; codes are never renumbered,
+new causes are appended). A crash ends the flight at the end of the control period in which
+it is seen; the vehicle is frozen there and its metrics cover what it flew before.
+
+0 ``none``: no crash.
+1 ``tilt``: |pitch| or |roll| beyond `SimConfig.tilt_crash` after any physics step,
+  checked before the ground contact levels the vehicle, so touching down tipped over is a
+  tilt crash however slowly it lands.
+2 ``touchdown``: the ground reached faster than `SimConfig.touchdown_crash` (sink rate).
+3 ``flyaway``: the position error beyond `SimConfig.flyaway` (a lost vehicle).
+4 ``nonfinite``: the plant state turned inf or NaN under finite rotor commands (the
+  physics blew up, e.g. a sampled mass of zero).
+5 ``nonfinite_command``: the controller commanded an inf or NaN rotor force while the
+  measured state was finite (a division by zero or a NaN gain in the control law). The
+  command of that period enters neither the effort nor the saturation time.
+
+When several hold in one period the first of nonfinite_command, nonfinite, tilt,
+touchdown, flyaway is recorded (a bad command is why the state went bad).
+"""
 
 
 class Carry(NamedTuple):
@@ -370,19 +389,22 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
 
     @functools.partial(_finite_or_no_gradient, batch_last=True)
     def physics(x, F_cmd, p, eff, Omega, wind):
-        def sub(x, hit):
+        def sub(x, hit, tip):
             x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind)
             hard = (x_new[plant.Z] < 0.0) & (x_new[plant.ZD] < -cfg.touchdown_crash)
-            return plant.ground_contact(x_new), hit | hard
+            # Tilt before the ground contact levels the vehicle: a tipped landing is a crash.
+            tipped = jnp.maximum(jnp.abs(x_new[plant.TH]), jnp.abs(x_new[plant.PH])) \
+                > cfg.tilt_crash
+            return plant.ground_contact(x_new), hit | hard, tip | tipped
 
-        hard = jnp.zeros((B,), bool)
+        hard = tip = jnp.zeros((B,), bool)
         if cfg.substeps <= _UNROLL_SUBSTEPS:
             for _ in range(cfg.substeps):
-                x, hard = sub(x, hard)
+                x, hard, tip = sub(x, hard, tip)
         else:
-            (x, hard), _ = jax.lax.scan(lambda c, _: (sub(*c), None), (x, hard), None,
-                                        length=cfg.substeps)
-        return x, hard
+            (x, hard, tip), _ = jax.lax.scan(lambda c, _: (sub(*c), None), (x, hard, tip),
+                                             None, length=cfg.substeps)
+        return x, hard, tip
 
     def control_step(carry: Carry, kw):
         k, w, (eff, Omega, wind) = kw
@@ -405,6 +427,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         ref = reference(t, cfg.square)
         F_cmd, cstate_new = vcontrol(gains, nominal, meas, ref, cstate, t)
         F_sat = plant.saturate(p, F_cmd)
+        cmd_ok = jnp.all(jnp.isfinite(F_cmd), axis=0)  # else a crash (nonfinite_command)
 
         # Metrics of the state at t, before it is advanced.
         pos = x[plant.POS]  # (3, B) x, y, z (a strided slice)
@@ -428,8 +451,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             err_max=jnp.where(alive, jnp.maximum(acc.err_max, en), acc.err_max),
             tilt_max=jnp.where(alive, jnp.maximum(acc.tilt_max, tilt_now), acc.tilt_max),
             rate_sq=acc.rate_sq + a * (x[plant.THD] ** 2 + x[plant.PHD] ** 2),
-            effort=acc.effort + a * jnp.sum(F_sat * F_sat, axis=0),
-            sat=acc.sat + a * at_limit.astype(dtype),
+            effort=acc.effort + jnp.where(cmd_ok, a * jnp.sum(F_sat * F_sat, axis=0), 0.0),
+            sat=acc.sat + (a * cmd_ok) * at_limit.astype(dtype),
             pf_n=acc.pf_n + af,
             pf_err_sq=acc.pf_err_sq + af * e2,
             pf_z_sq=acc.pf_z_sq + af * e[2] * e[2],
@@ -439,11 +462,11 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
 
         # Advance the plant over one control period with the command held.
         held = plant.computed_once(F_sat, eff, Omega, wind)
-        x_new, hard = physics(x, held[0], p, *held[1:])
-        tilt = jnp.maximum(jnp.abs(x_new[plant.TH]), jnp.abs(x_new[plant.PH])) > cfg.tilt_crash
+        x_new, hard, tilt = physics(x, held[0], p, *held[1:])
         away = en > cfg.flyaway
         bad = ~jnp.all(jnp.isfinite(x_new), axis=0)
-        cause = jnp.where(bad, 4, jnp.where(tilt, 1, jnp.where(hard, 2, jnp.where(away, 3, 0))))
+        cause = jnp.where(~cmd_ok, 5, jnp.where(bad, 4, jnp.where(
+            tilt, 1, jnp.where(hard, 2, jnp.where(away, 3, 0)))))
         crash_now = alive & (cause > 0)
         acc = acc._replace(
             crashed=acc.crashed | crash_now,

@@ -61,10 +61,14 @@ same scenario for every controller); the sampled scenario: ``p_<param>`` (true p
 (`qbjax.rollout`): ``win_mean_<window>_<axis>``, ``win_var_<window>_<axis>`` (windows
 5_15 .. 60_75 and overall), ``rmse``, ``rmse_x/y/z``, ``max_err``, ``max_tilt`` (largest
 |pitch| or |roll| [rad]), ``rate_rms`` (RMS pitch and roll rate [rad/s]), ``effort``,
-``sat_time``, ``flight_time``, ``crashed``, ``crash_time``, ``crash_cause`` (none, tilt,
-touchdown, flyaway, nonfinite), ``has_fault``, ``pf_rmse``, ``pf_z_rmse``, ``pf_max_err``,
-``recovery_time``; ``ctrl_<name>`` for every controller diagnostic (vectors get _1.. or
-_x/_y/_z suffixes); and ``success`` (the study's success criteria).
+``sat_time``, ``flight_time``, ``crashed``, ``crash_time``, ``crash_cause`` (``none``;
+``tilt``: |pitch| or |roll| over the limit, a tipped touchdown included; ``touchdown``: the
+ground hit faster than the limit; ``flyaway``: the position error over the limit;
+``nonfinite``: the plant state inf/NaN; ``nonfinite_command``: an inf/NaN rotor command from
+a finite measurement; see `qbjax.rollout.CRASH_CAUSES`), ``has_fault``, ``pf_rmse``,
+``pf_z_rmse``, ``pf_max_err``, ``recovery_time``; ``ctrl_<name>`` for every controller
+diagnostic (vectors get _1.. or _x/_y/_z suffixes); and ``success`` (the study's success
+criteria).
 
 Traces columns (float32): controller, rollout, t, crashed (t at or after the crash: the
 vehicle is frozen there), the 12 states (x .. psid), x_ref, y_ref, z_ref, err (|position

@@ -244,7 +244,7 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
 
         Omega = d.gyro_mean + d.gyro_amp * np.sin(2.0 * np.pi * d.gyro_freq * t + d.gyro_phase)
         wind = d.wind_mean + d.gust_amp * np.sin(2.0 * np.pi * d.gust_freq * t + d.gust_phase)
-        xn, hard = x, np.zeros(B, bool)
+        xn, hard, tilt = x, np.zeros(B, bool), np.zeros(B, bool)
         for _ in range(cfg.substeps):
             k1 = vector_field(xn, F_sat, p, eff, Omega, wind)
             k2 = vector_field(xn + (0.5 * dt) * k1, F_sat, p, eff, Omega, wind)
@@ -253,11 +253,11 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
             xn = xn + h * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             below = xn[Z] < 0.0
             hard |= below & (xn[ZD] < -cfg.touchdown_crash)
+            tilt |= np.maximum(np.abs(xn[TH]), np.abs(xn[PH])) > cfg.tilt_crash  # before contact
             if below.any():
                 grounded = np.where(GROUND_ZERO[:, None], 0.0, xn).astype(dt_)
                 grounded[ZD] = np.maximum(xn[ZD], 0.0)
                 xn = np.where(below, grounded, xn)
-        tilt = np.maximum(np.abs(xn[TH]), np.abs(xn[PH])) > cfg.tilt_crash
         with np.errstate(invalid="ignore"):
             bad = ~np.all(np.isfinite(xn), axis=0)
         cause = np.where(bad, 4, np.where(tilt, 1, np.where(hard, 2, np.where(
