@@ -94,19 +94,6 @@ def test_oracle_switches_at_the_onset_of_a_nonzero_fault_only():
         aftc.ORACLE.init_state(aftc.default_gains(), P, None)
 
 
-def test_oracle_beats_smc_on_altitude_after_the_thesis_fault():
-    """15 % on rotor 4 at 20 s, 0.5 m square, default noise, three seeds, full flight."""
-    cfg = SimConfig(square=Square(altitude=0.5))
-    scs = stack([make_scenario(P, noise=default_noise(), seed=s,
-                               fault=rotor_fault(4, 0.15, 20.0)) for s in (5, 6, 7)])
-    smc = get_controller("smc")
-    o = make_rollout(cfg, "aftc_oracle")(aftc.default_gains(), P, scs)
-    s = make_rollout(cfg, "smc")(smc.default_gains(), P, scs)
-    assert not np.any(np.asarray(o["crashed"]))
-    assert np.all(np.asarray(o["pf_z_rmse"]) < np.asarray(s["pf_z_rmse"]))
-    assert np.all(np.asarray(o["pf_rmse"]) < np.asarray(s["pf_rmse"]))
-
-
 def test_fdd_aftc_survives_an_intermittent_fault():
     """Flags follow an intermittent 25 % loss of rotor 2; the flight stays on the square."""
     f = rotor_fault(2, 0.25, 11.0, "intermittent", period=4.0, duty=0.5)

@@ -9,7 +9,7 @@ from qbjax import plant
 from qbjax.controllers import bsc, get_controller
 from qbjax.integrators import rk4
 from qbjax.params import hover_force, nominal_params
-from qbjax.reference import Ref, Square, reference
+from qbjax.reference import Square, reference
 from qbjax.rollout import SimConfig, make_rollout, reference_rows, rollout_one
 from qbjax.scenario import make_scenario, stack
 
@@ -77,17 +77,27 @@ def test_bsc_flies_the_nominal_square():
     assert float(out["ctrl"]["floored_steps"]) == 0.0
 
 
-def test_lyapunov_function_matches_the_thesis_definition():
+def test_lyapunov_function_decays_at_the_designed_rate_with_fast_actuators():
+    """eq. 4-43 with a5 = a6 = a: V' = -a e1^2 - a e2^2 = -2 a V, so log V of the z channel
+    falls on a straight line of slope -2a. Checked on a closed-loop flight whose rotors lag
+    by 1/400 s only (the designed dynamics ignore the lag): a V built from the wrong errors,
+    or a law that does not realise it, gives another slope or no straight line."""
+    p = nominal_params(drag=False)
+    fast = p.replace(omega_act=400.0)
     g = BSC.default_gains()
-    meas = jnp.zeros(12).at[4].set(0.35).at[5].set(0.1).at[6].set(0.02).at[7].set(-0.1)
-    z3 = jnp.zeros(3)
-    ref = Ref(jnp.array([0.0, 0.0, 0.4]), jnp.array([0.0, 0.0, 0.05]), z3, z3, z3,
-              jnp.zeros(()))
-    V = bsc.lyapunov(g, meas, ref, jnp.array([0.01, 0.0, 0.0]))
-    e1z, e2z = 0.4 - 0.35, 0.1 - 0.05 - 2.0 * (0.4 - 0.35)  # e2 = x2 - (x1_d' + a1 e1)
-    e1t, e2t = 0.01 - 0.02, -0.1 - 5.0 * (0.01 - 0.02)
-    np.testing.assert_allclose(float(V[2]), 0.5 * (e1z**2 + e2z**2), rtol=1e-6)
-    np.testing.assert_allclose(float(V[3]), 0.5 * (e1t**2 + e2t**2), rtol=1e-6)
+    sq = Square(altitude=0.4)
+    x0 = plant.hover_state(p, 0.4).at[plant.Z].add(0.05)
+    n = 400  # 2 s
+    meas, _, t = closed_loop(g, p, fast, x0, sq, 5.0, n)
+    V = jax.vmap(lambda m, tt: bsc.lyapunov(g, m, reference(tt, sq), jnp.zeros(3)))(meas, t)
+    Vz = np.asarray(V[:, 2], np.float64)
+    a = float(g.alpha1[2])
+    tt = np.arange(n) * DTC
+    use = (tt > 0.05) & (Vz > 1e-6 * Vz[0])  # after the lag's first instants
+    slope = np.polyfit(tt[use], np.log(Vz[use]), 1)[0]
+    assert slope == pytest.approx(-2.0 * a, rel=0.02)
+    resid = np.log(Vz[use]) - np.polyval(np.polyfit(tt[use], np.log(Vz[use]), 1), tt[use])
+    assert np.max(np.abs(resid)) < 0.02
 
 
 def test_lyapunov_function_decreases_along_the_position_channel():
@@ -156,13 +166,3 @@ def test_bsc_gradient_wrt_gains_is_finite():
     leaves = jax.tree.leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     assert any(np.any(np.asarray(x) != 0.0) for x in leaves)
-
-
-def test_bsc_accepts_smooth_keyword():
-    p = nominal_params()
-    g = BSC.default_gains()
-    x = plant.hover_state(p, 0.4)[:12].at[0].set(0.01)
-    ref = reference(5.0, Square())
-    F1, _ = BSC.control(g, p, x, ref, BSC.init_state(g, p), 5.0, DTC, smooth=0.1)
-    F2, _ = BSC.control(g, p, x, ref, BSC.init_state(g, p), 5.0, DTC)
-    np.testing.assert_array_equal(np.asarray(F1), np.asarray(F2))

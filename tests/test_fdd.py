@@ -1,5 +1,8 @@
 """The effectiveness estimator: its model against the plant, isolation, delay, false alarms."""
 
+import sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +14,8 @@ from qbjax.params import nominal_params
 from qbjax.reference import Square
 from qbjax.rollout import SimConfig, make_rollout
 from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
 
 P = nominal_params()
 AFTC = get_controller("aftc")
@@ -118,48 +123,75 @@ def test_noise_free_estimate_converges_to_the_true_effectiveness():
     assert int(st.det_rotor) == 3 and 10.0 <= float(st.det_time) < 10.3
 
 
-def test_isolates_abrupt_faults_quickly_at_default_noise():
-    """20 seeds of 15 % on rotor 4 (and 4 each on rotors 1..3), onset 12 s, 16 s flights.
+PER_ROTOR = 4
 
-    Requirement: the right rotor, median delay <= 0.3 s; published estimators detect real
-    propeller losses in 30-130 ms.
+
+def test_isolates_abrupt_faults_as_the_readme_states():
+    """15 % abrupt loss of each rotor, 4 seeds each, onset 20 s (+ 13 ms steps, so that the
+    onset falls at every phase of the control period), default noise, the 30 s flight of
+    the AFTC closed-loop tests (`studies/aftc_compensation.py`, same compiled rollout).
+
+    README: isolated in 85 ms median, 95 ms worst (results/chapter5). Held here: the right
+    rotor every time, median delay <= 0.12 s for each rotor, no flight over 0.2 s, and the
+    estimate 10 s after the onset within 0.02 of the true 15 %.
     """
-    cfg = SimConfig(square=Square(altitude=0.5, duration=16.0))
-    rotors = [4] * 20 + [1, 2, 3] * 4
-    scs = [make_scenario(P, noise=default_noise(), seed=100 + i,
-                         fault=rotor_fault(r, 0.15, 12.0 + 0.013 * i))
-           for i, r in enumerate(rotors)]
-    batch = stack(scs)
-    out = make_rollout(cfg, "aftc")(AFTC.default_gains(), P, batch)
-    rep = fdd.detection_report(out["ctrl"], batch.fault)
-    np.testing.assert_array_equal(np.asarray(out["ctrl"]["fdd_rotor"]), rotors)
-    assert not np.any(np.asarray(rep["false_alarm"]))
-    assert np.all(np.asarray(rep["correct"]))
-    delay = np.asarray(rep["delay"])
-    # The controller's own per-rollout record says the same.
-    np.testing.assert_allclose(np.asarray(out["ctrl"]["fdd_delay"]), delay, atol=1e-5)
-    assert not np.any(np.asarray(out["ctrl"]["fdd_false_alarm"]))
-    assert np.median(delay[:20]) <= 0.3
-    assert np.max(delay) < 0.3
-    # The estimate after 4 s of faulty flight, within 3 points of the true 15 %.
-    np.testing.assert_allclose(np.asarray(out["ctrl"]["fdd_k"]), 0.15, atol=0.03)
-    assert not np.any(np.asarray(out["crashed"]))
+    import aftc_compensation
 
-
-def test_no_false_alarm_in_100_noisy_fault_free_squares():
-    """The full square (84 s), default noise, 100 seeds: no detection at all."""
-    cfg = SimConfig(square=Square(altitude=0.5))
-    scs = [make_scenario(P, noise=default_noise(), seed=1000 + i) for i in range(100)]
-    batch = stack(scs)
-    out = make_rollout(cfg, "aftc")(AFTC.default_gains(), P, batch)
+    cfg = aftc_compensation.sim_config()
+    rotors = [r for r in (1, 2, 3, 4) for _ in range(PER_ROTOR)]
+    onsets = 20.0 + 0.013 * np.arange(len(rotors))
+    batch = stack([make_scenario(P, noise=default_noise(), seed=100 + i,
+                                 fault=rotor_fault(r, 0.15, float(onsets[i])))
+                   for i, r in enumerate(rotors)])
+    out = jax.tree.map(np.asarray, make_rollout(cfg, "aftc")(AFTC.default_gains(), P, batch))
     c = out["ctrl"]
-    assert not np.any(np.asarray(c["fdd_detected"]))
-    assert np.all(np.isinf(np.asarray(c["switch_time"])))
-    # The estimates end near 1 (the landing freezes them): a margin to the 7 % threshold.
-    for i in range(1, 5):
-        assert np.max(np.abs(np.asarray(c[f"fdd_k{i}"]))) < 0.035
-    assert not np.any(np.asarray(c["fdd_false_alarm"]))
-    assert not np.any(np.asarray(fdd.detection_report(c, batch.fault)["false_alarm"]))
+    np.testing.assert_array_equal(c["fdd_rotor"], rotors)
+    # Delay by hand from the detector's own record and the onset the test set.
+    delay = c["fdd_time"] - onsets.astype(np.float32)
+    assert np.all(delay >= 0.0)
+    np.testing.assert_allclose(c["fdd_delay"], delay, atol=1e-5)
+    assert not np.any(c["fdd_false_alarm"]) and np.all(c["fdd_correct"])
+    for r in (1, 2, 3, 4):
+        assert np.median(delay[np.asarray(rotors) == r]) <= 0.12, r
+    assert np.max(delay) < 0.2
+    np.testing.assert_allclose(c["fdd_k"], 0.15, atol=0.02)
+    assert not np.any(out["crashed"])
+
+
+N_HEALTHY = 300
+
+
+def test_no_false_alarm_in_300_uncertain_windy_healthy_flights():
+    """300 fault-free flights drawn from configs/fault15.yaml's full uncertainty (mass,
+    inertias, arm, rotor bandwidth, yaw gain, rotor inertia, drag), its gyroscopic term and
+    sensor noise, with wind and gusts added (`studies/fdd_study.py`'s WIND): no detection.
+    With none in n = 300, the 95 % upper bound on the per-flight false-alarm rate is
+    1 - 0.05^(1/300) = 1.0 %.
+
+    Why 30 s flights suffice for this statistic: the estimator runs only above 0.15 m, and
+    what drives its estimate off 1 is the model error times the excitation, largest at
+    take-off and at the corners of the square; wind, gusts and noise are stationary. 30 s
+    cover the take-off, the hover, the 15 s corner (y starts: roll) and the first half of
+    the leg; the other corners are the same manoeuvre about the other axis or reversed.
+    The full 84 s squares (both axes, the landing) are counted in results/fdd/
+    (studies/fdd_study.py: 300 flights).
+    """
+    import fdd_study
+
+    study = fdd_study.study_with_wind()
+    batch = fdd_study.healthy_scenarios(study, np.arange(5000, 5000 + N_HEALTHY))
+    assert float(np.max(np.abs(np.asarray(batch.dist.wind_mean[:, :2])))) > 0.15
+    assert float(np.max(np.abs(np.asarray(batch.dist.gust_amp[:, :2])))) > 0.25
+    assert float(np.std(np.asarray(batch.params.m))) > 0.05  # the uncertainty is there
+    import aftc_compensation
+
+    run = make_rollout(aftc_compensation.sim_config(), "aftc")
+    out = run(AFTC.default_gains(), study.nominal(), batch)
+    c = jax.tree.map(np.asarray, out["ctrl"])
+    assert not np.any(np.asarray(out["crashed"]))
+    assert not np.any(c["fdd_detected"]), np.nonzero(c["fdd_detected"])
+    assert np.all(np.isinf(c["switch_time"]))
+    assert 1 - 0.05 ** (1 / N_HEALTHY) == pytest.approx(0.00994, abs=1e-5)
 
 
 def test_detection_report_by_hand():

@@ -227,13 +227,3 @@ def test_flc_gradient_wrt_gains_is_finite():
     leaves = jax.tree.leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     assert any(np.any(np.asarray(x) != 0.0) for x in leaves)
-
-
-def test_flc_accepts_smooth_keyword():
-    p = nominal_params()
-    g = FLC.default_gains()
-    x = plant.hover_state(p, 0.4)[:12]
-    ref = reference(5.0, Square())
-    F1, _ = FLC.control(g, p, x, ref, FLC.init_state(g, p), 5.0, DTC, smooth=0.1)
-    F2, _ = FLC.control(g, p, x, ref, FLC.init_state(g, p), 5.0, DTC)
-    np.testing.assert_array_equal(np.asarray(F1), np.asarray(F2))

@@ -226,13 +226,3 @@ def test_gradient_finite_and_tuning_space_holds_att_ff():
     g0 = space.gains(space.zeros())
     np.testing.assert_allclose(np.asarray(g0.k_att), np.asarray(CTRL.default_gains().k_att),
                                rtol=1e-5)
-
-
-def test_accepts_smooth_keyword():
-    p = nominal_params()
-    g = CTRL.default_gains()
-    x = plant.hover_state(p, 0.4)[:12].at[6].set(0.05)
-    ref = reference(20.0, Square())
-    F1, _ = CTRL.control(g, p, x, ref, CTRL.init_state(g, p), 20.0, DTC, smooth=0.1)
-    F2, _ = CTRL.control(g, p, x, ref, CTRL.init_state(g, p), 20.0, DTC)
-    np.testing.assert_array_equal(np.asarray(F1), np.asarray(F2))

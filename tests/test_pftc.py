@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from qbjax import plant
 from qbjax.controllers import get_controller, pftc
-from qbjax.controllers.smc import SMCGains
 from qbjax.params import nominal_params
 from qbjax.plant import mixer
 from qbjax.reference import Ref, Square
@@ -57,15 +57,31 @@ def test_switching_term_is_kps_times_clip_of_s(scale):
     assert inside == (scale < 1.0)  # the two cases do test both branches
 
 
-def test_same_law_as_smc_with_ks_kps_delta():
+def test_attitude_commands_by_hand_with_drag_and_coupling():
+    """u2, u3 of eq. 5-1..5-3 written out by hand at a hover point with the attitude off and
+    all three rates non-zero (drag and inertia coupling in play). Position and velocity
+    are on the reference, so the desired pitch and roll are 0 and
+    u2 = (-(Jy - Jz)/Jx phid psid + dtheta thetad + lam de + 2 kp e) / l
+         + kps clip(de + lam e + kp e dt, -delta, delta),  e = -theta, de = -thetad,
+    u3 likewise with (Jz - Jx)/Jy thetad psid, phi, phid."""
     g = pftc.default_gains()
-    smc = get_controller("smc")
-    sg = pftc.as_smc_gains(g)
-    assert isinstance(sg, SMCGains)
-    meas = jnp.asarray(np.random.default_rng(0).normal(0, 0.05, 12), jnp.float32)
-    F_p, _ = PFTC.control(g, P, meas, _hover_ref(), PFTC.init_state(g, P), 0.0, 0.005)
-    F_s, _ = smc.control(sg, P, meas, _hover_ref(), smc.init_state(sg, P), 0.0, 0.005)
-    np.testing.assert_allclose(np.asarray(F_p), np.asarray(F_s), rtol=1e-6)
+    lam, kp, kps, delta = (np.asarray(v, np.float64) for v in (g.lam, g.kp, g.kps, g.delta))
+    th, thd, ph, phd, psd = 0.01, 0.2, -0.015, -0.3, 0.4
+    meas = np.zeros(12)
+    meas[4] = 0.5
+    meas[[6, 7, 8, 9, 11]] = [th, thd, ph, phd, psd]
+    dt = 0.005
+    U = _U(g, jnp.asarray(meas, jnp.float32))
+    Jx, Jy, Jz, l = 0.03, 0.03, 0.04, 0.2  # Table 3-1, 3-2
+    d = 0.05  # rotational drag, nominal_params()
+    for i, (e, de, coup) in enumerate(((-th, -thd, (Jy - Jz) / Jx * phd * psd),
+                                       (-ph, -phd, (Jz - Jx) / Jy * thd * psd))):
+        c = 3 + i
+        s = de + lam[c] * e + kp[c] * e * dt
+        want = (-coup + d * (-de) + lam[c] * de + 2 * kp[c] * e) / l \
+            + kps[c] * np.clip(s, -delta[c], delta[c])
+        assert U[1 + i] == pytest.approx(want, rel=1e-4), i
+    assert abs(U[1]) > 1.0 and abs(U[2]) > 1.0  # not a trivial zero
 
 
 def test_layer_authority_covers_the_design_fault():
@@ -83,23 +99,30 @@ def test_layer_authority_covers_the_design_fault():
 
 
 def test_linearised_attitude_loop_with_rotor_lag():
-    """Poles of the in-layer attitude loop through the 15 rad/s lag, as the docstring states.
-
-    theta'' = a (delivered), a' = omega (c - a), c = lam de + 2 kp e + K (de + lam e + kp I),
-    e = -theta, I' = e; K = l kps.
-    """
+    """Poles of the in-layer pitch loop through the 15 rad/s rotor lag, as the module
+    docstring states (-2.5, -6.0, -3.2 +- 13.8j), from the real law and plant: the
+    continuous closed loop (PFTC's command at a vanishing control period, the plant's
+    vector field) is linearised by jax.jacfwd at hover in (int e_theta, theta, thetad,
+    F1, F2). The fifth pole is the collective lag, -omega_act."""
     g = pftc.default_gains()
-    lam, kp = float(g.lam[3]), float(g.kp[3])
-    K = float(P.l * g.kps[3])
-    w = float(P.omega_act)
-    A = np.zeros((4, 4))  # [I, theta, theta', a]
-    A[0, 1] = -1.0
-    A[1, 2] = 1.0
-    A[2, 3] = 1.0
-    A[3] = w * np.array([K * kp, -2 * kp - K * lam, -lam - K, -1.0])
+    p = nominal_params()
+    x_h = plant.hover_state(p, 0.5)
+    ref = _hover_ref()
+
+    def f(v):
+        I, th, thd, F1, F2 = v
+        x = x_h.at[plant.TH].set(th).at[plant.THD].set(thd).at[12].set(F1).at[13].set(F2)
+        st = PFTC.init_state(g, p)._replace(int_e=jnp.zeros(6).at[3].set(I))
+        F, _ = PFTC.control(g, p, x[:12], ref, st, 0.0, 1e-9)
+        dx = plant.vector_field(x, F, p, jnp.ones(4))
+        return jnp.stack([-th, dx[plant.TH], dx[plant.THD], dx[12], dx[13]])
+
+    v0 = jnp.array([0.0, 0.0, 0.0, x_h[12], x_h[13]])
+    with jax.enable_x64(True):
+        A = np.asarray(jax.jacfwd(f)(jnp.asarray(v0, jnp.float64)), np.float64)
     ev = np.sort_complex(np.linalg.eigvals(A))
-    np.testing.assert_allclose(ev, np.sort_complex([-6.03, -2.49, -3.24 + 13.76j,
-                                                    -3.24 - 13.76j]), atol=0.02)
+    want = np.sort_complex([-15.0, -6.03, -2.49, -3.24 + 13.76j, -3.24 - 13.76j])
+    np.testing.assert_allclose(ev, want, atol=0.02)
 
 
 def test_flies_the_square_and_rejects_a_15_percent_loss_better_than_smc():

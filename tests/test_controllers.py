@@ -1,0 +1,69 @@
+"""Every registered controller: what all of them must do, checked once over the registry."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qbjax import controllers, plant
+from qbjax.controllers import get_controller
+from qbjax.params import nominal_params
+from qbjax.reference import Ref
+from qbjax.scenario import make_scenario
+
+P = nominal_params()
+DTC = 0.005
+NAMES = controllers.names()
+# Controllers with a sliding-mode switching law, the only place `smooth` acts (tanh for
+# sign / sat while tuning). The others have no discontinuity and take the argument only so
+# that every controller is called alike.
+SWITCHING = {"smc", "pftc", "aftc", "aftc_oracle"}
+
+
+def _ref(z):
+    z3 = jnp.zeros(3)
+    return Ref(jnp.array([0.0, 0.0, z]), z3, z3, z3, z3, jnp.zeros(()))
+
+
+def _state(ctrl):
+    g = ctrl.default_gains()
+    return g, ctrl.init_state(g, P, make_scenario(P))
+
+
+def test_registry_covers_the_thesis_controllers():
+    assert set(NAMES) == {"flc", "flc_att", "smc", "bsc", "pftc", "aftc", "aftc_oracle"}
+    assert SWITCHING <= set(NAMES)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_hover_on_the_reference_commands_the_hover_share(name):
+    """At rest on the reference at 1 m every law asks each rotor for m g / 4 = 3.4875 N
+    (Table 3-2: m = 1.422 kg), nothing else, whatever its gains."""
+    ctrl = get_controller(name)
+    g, st = _state(ctrl)
+    x = plant.hover_state(P, 1.0)[:12]
+    F, _ = ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC)
+    np.testing.assert_allclose(np.asarray(F), 1.422 * 9.81 / 4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_smooth_acts_only_on_switching_laws_and_vanishes_with_its_width(name):
+    """Away from hover, outside every channel's boundary layer (SMC's and PFTC's: |s| above
+    delta; x, y 0.1 m and 0.2 m/s off, z 0.2 m low, pitch and roll rates 3 rad/s against
+    their errors, yaw rate 0.5 rad/s): the true law has sw = +-1 on every channel, so
+    tanh(s / (w delta)) gives the same as w -> 0, and differs visibly at w = 10. Laws
+    without a switching term must not change at all."""
+    ctrl = get_controller(name)
+    g, st = _state(ctrl)
+    x = (plant.hover_state(P, 1.0)[:12].at[plant.X].set(-0.1).at[plant.XD].set(-0.2)
+         .at[plant.Y].set(-0.1).at[plant.YD].set(-0.2).at[plant.Z].set(0.8)
+         .at[plant.TH].set(0.02).at[plant.THD].set(-3.0).at[plant.PH].set(-0.02)
+         .at[plant.PHD].set(3.0).at[plant.PS].set(0.02).at[plant.PSD].set(0.5))
+    exact = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC)[0])
+    tight = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, smooth=1e-3)[0])
+    wide = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, smooth=10.0)[0])
+    if name in SWITCHING:
+        np.testing.assert_allclose(tight, exact, rtol=1e-5, atol=1e-5)
+        assert np.max(np.abs(wide - exact)) > 0.01
+    else:
+        np.testing.assert_array_equal(tight, exact)
+        np.testing.assert_array_equal(wide, exact)
