@@ -891,8 +891,20 @@ def _parse_controllers(raw, ctx: _Ctx, base: Path, check_registry: bool):
 _POSITIVE = ("m", "Jx", "Jy", "Jz", "l", "omega_act", "F_max", "Ka", "g")
 
 
+# Params fields the plant never reads: the controllers command rotor forces F directly
+# (F = Ka * PWM is never formed), so sampling one would silently change nothing.
+NOT_IN_MODEL: dict[str, str] = {
+    "Ka": "the plant takes rotor forces, not PWM (F = Ka * PWM is never formed), so an "
+          "uncertain Ka would change nothing; sample F_max (thrust limit) or omega_act "
+          "(rotor bandwidth) instead",
+}
+
+
 def _parse_uncertainty(raw, ctx: _Ctx, nominal: Params) -> dict[str, Dist]:
     d = _mapping(raw, ctx, (*PARAM_NAMES, "drag"))
+    for k in d:
+        if k in NOT_IN_MODEL:
+            raise ctx[k].error(f"not an uncertain parameter: {NOT_IN_MODEL[k]}")
     out: dict[str, Dist] = {}
     for k, v in d.items():
         fields = DRAG_FIELDS if k == "drag" else (k,)
