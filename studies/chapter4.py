@@ -13,6 +13,12 @@ drag, the gyroscopic term and sensor noise to the plant):
     noise            nominal plant, sensor noise, SEEDS seeds
     drag+gyro+noise  all three, SEEDS seeds (gyro phase drawn per seed, U(0, 2 pi))
 
+Beside SMC and BSC fly their variants ``smc_ff`` and ``bsc_ff``, which track the desired
+pitch and roll with their derivatives along the model (as FLC-att does) where the thesis'
+laws take them as zero, and ``smc_sign``, SMC with the thesis' pure sign law (delta = 0), whose
+chattering (rotor command total variation at the full control rate) is measured beside the
+boundary layer's (``chattering.csv``).
+
 Noise is `qbjax.scenario.default_noise()`: sigma 2 mm on position, 1 cm/s on velocity
 (indoor motion capture, the Qball-X4's position source), 5 mrad on attitude and 0.02 rad/s on
 rates (a filtered MEMS IMU), white at the 200 Hz control rate. The same seed gives the same
@@ -65,11 +71,19 @@ from qbjax.scenario import (  # noqa: E402
 )
 from qbjax.tables import to_markdown, window_table  # noqa: E402
 
-CONTROLLERS = ("flc", "flc_att", "smc", "bsc")  # the thesis' order, the FLC variant by FLC
-LABELS = {"flc_att": "FLC-att"}  # table and legend names (others: upper case)
-COLORS = {"flc": "C0", "smc": "C1", "bsc": "C2", "flc_att": "C3"}  # thesis' three as before
+CONTROLLERS = ("flc", "flc_att", "smc", "bsc", "smc_ff", "bsc_ff", "smc_sign")
+# the thesis' order, the FLC variant by FLC; then the variants of SMC and BSC that track the
+# desired attitude's derivatives along the model (`smc_ff`, `bsc_ff`), and SMC with the
+# thesis' pure sign law (delta = 0, `smc_sign`).
+LABELS = {"flc_att": "FLC-att", "smc_ff": "SMC-ff", "bsc_ff": "BSC-ff",
+          "smc_sign": "SMC-sign"}  # table and legend names (others: upper case)
+COLORS = {"flc": "C0", "smc": "C1", "bsc": "C2", "flc_att": "C3", "smc_ff": "C4",
+          "bsc_ff": "C5", "smc_sign": "C6"}  # thesis' three as before
+FIGURE_CONTROLLERS = ("flc", "flc_att", "smc", "bsc", "smc_ff", "bsc_ff")
 PAIRS = (("smc", "bsc"), ("bsc", "flc"), ("smc", "flc"),
-         ("flc_att", "flc"), ("smc", "flc_att"), ("bsc", "flc_att"))
+         ("flc_att", "flc"), ("smc", "flc_att"), ("bsc", "flc_att"),
+         ("smc_ff", "smc"), ("bsc_ff", "bsc"), ("smc_ff", "bsc_ff"), ("bsc_ff", "flc"),
+         ("bsc_ff", "flc_att"), ("smc_sign", "smc"))
 GYRO_AMP = 100.0  # rad/s, amplitude of Omega(t) (module docstring)
 GYRO_FREQ = 0.5  # Hz
 RECORD_EVERY = 10  # control periods (50 ms) between recorded samples
@@ -109,13 +123,21 @@ def build_cases(seeds: int):
     return stack(scs), names
 
 
+def entry(c: str):
+    """(registered controller, default gains) of a study label."""
+    if c == "smc_sign":
+        g = get_controller("smc").default_gains()
+        return "smc", dataclasses.replace(g, delta=jnp.zeros_like(g.delta))
+    return c, get_controller(c).default_gains()
+
+
 def run(cfg: SimConfig, batch, names):
     """Fly the batch with every controller; returns outputs (NumPy) and timings."""
     nominal = nominal_params(drag=False)
     outs, timing = {}, []
     for c in CONTROLLERS:
-        gains = get_controller(c).default_gains()
-        fn = make_rollout(cfg, c)
+        name, gains = entry(c)
+        fn = make_rollout(cfg, name)
         t0 = time.perf_counter()
         compiled = fn.lower(gains, nominal, batch).compile()
         t1 = time.perf_counter()
@@ -194,12 +216,12 @@ def figures(outs, names, case, out_dir: Path) -> list[Path]:
     with plt.rc_context(STYLE):
         for kind in ("tracking", "error"):
             fig, axs = plt.subplots(3, 1, figsize=(7.5, 6.5), sharex=True)
-            rec0 = outs[CONTROLLERS[0]]["record"]
+            rec0 = outs[FIGURE_CONTROLLERS[0]]["record"]
             t, ref = rec0["t"][i], rec0["ref"][i]
             for j, (ax, lab) in enumerate(zip(axs, "xyz", strict=True)):
                 if kind == "tracking":  # on top of the flights, which hide it otherwise
                     ax.plot(t, ref[:, j], zorder=5, **REF_STYLE)
-                for c in CONTROLLERS:
+                for c in FIGURE_CONTROLLERS:
                     pos = outs[c]["record"]["state"][i][:, 2 * j]
                     y = pos if kind == "tracking" else 1e3 * (ref[:, j] - pos)
                     ax.plot(t, y, color=COLORS[c], label=label(c), linewidth=1.0)
@@ -214,6 +236,29 @@ def figures(outs, names, case, out_dir: Path) -> list[Path]:
             plt.close(fig)
             written.append(path)
     return written
+
+
+def command_variation(cfg: SimConfig, batch, names, cases=("nominal", "noise")):
+    """Chattering of SMC's switching laws: total variation of the rotor commands per
+    second, sum_i sum_k |F_i(k+1) - F_i(k)| / T, at the full 200 Hz control rate, for the
+    boundary layer (default) and the pure sign law (delta = 0), on the given cases."""
+    nominal = nominal_params(drag=False)
+    idx = np.concatenate([np.where(np.asarray(names) == c)[0][:5] for c in cases])
+    sub = jax.tree.map(lambda v: v[idx], batch)
+    full = cfg.replace(record_every=1)
+    rows = []
+    for c in ("smc", "smc_sign", "smc_ff"):
+        name, gains = entry(c)
+        rec = jax.tree.map(np.asarray, make_rollout(full, name)(gains, nominal, sub))
+        F = rec["record"]["F_cmd"].astype(np.float64)
+        tv = np.abs(np.diff(F, axis=1)).sum(axis=(1, 2)) / cfg.square.duration
+        for case in cases:
+            sel = np.asarray(names)[idx] == case
+            rows.append({"controller": c, "case": case, "runs": int(sel.sum()),
+                         "command_tv_N_per_s": float(tv[sel].mean()),
+                         "rmse": float(rec["rmse"][sel].mean()),
+                         "crashed": int(rec["crashed"][sel].sum())})
+    return pd.DataFrame(rows)
 
 
 def main(argv=None):
@@ -240,7 +285,7 @@ def main(argv=None):
         "plant_drag": float(nominal_params(drag=True).dx),
         "controller_model": "nominal_params(drag=False)",
         "gains": {c: jax.tree.map(lambda v: np.asarray(v).tolist(),
-                                  dataclasses.asdict(get_controller(c).default_gains()))
+                                  dataclasses.asdict(entry(c)[1]))
                   for c in CONTROLLERS},
     }
     (out_dir / "config.json").write_text(json.dumps(resolved, indent=1, default=str))
@@ -262,6 +307,13 @@ def main(argv=None):
            "half-width of the 95 % t-interval over seeds.", "",
            "## Paired RMSE differences (same noise sequence per seed) [m]", ""]
     md.append(to_markdown(pair.set_index(["case", "difference"]), sig=3))
+    chat = command_variation(cfg, batch, names)
+    chat.to_csv(out_dir / "chattering.csv", index=False)
+    md += ["", "## Chattering: rotor command total variation [N/s]", "",
+           to_markdown(chat.set_index(["controller", "case"]), sig=3),
+           "sum over rotors and control periods of |F_i(k+1) - F_i(k)| over the 84 s "
+           "flight, at the full 200 Hz rate; smc_sign: SMC with the thesis' pure sign law "
+           "(delta = 0), smc: the boundary layer (default); noise: the first 5 seeds.", ""]
     md += ["", "## Timing (this machine)", "", to_markdown(timing.set_index("controller"))]
     (out_dir / "summary.md").write_text("\n".join(md))
 
@@ -282,6 +334,7 @@ def main(argv=None):
 
     print(show.to_string(index=False))
     print(pair.to_string(index=False))
+    print(chat.to_string(index=False))
     print(timing.to_string(index=False))
 
 

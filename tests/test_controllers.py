@@ -16,7 +16,7 @@ NAMES = controllers.names()
 # Controllers with a sliding-mode switching law, the only place `smooth` acts (tanh for
 # sign / sat while tuning). The others have no discontinuity and take the argument only so
 # that every controller is called alike.
-SWITCHING = {"smc", "pftc", "aftc", "aftc_oracle"}
+SWITCHING = {"smc", "smc_ff", "pftc", "aftc", "aftc_oracle"}
 
 
 def _ref(z):
@@ -30,7 +30,8 @@ def _state(ctrl):
 
 
 def test_registry_covers_the_thesis_controllers():
-    assert set(NAMES) == {"flc", "flc_att", "smc", "bsc", "pftc", "aftc", "aftc_oracle"}
+    assert set(NAMES) == {"flc", "flc_att", "smc", "bsc", "pftc", "aftc", "aftc_oracle",
+                          "smc_ff", "bsc_ff"}
     assert SWITCHING <= set(NAMES)
 
 

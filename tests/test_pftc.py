@@ -105,7 +105,7 @@ def test_linearised_attitude_loop_with_rotor_lag():
     vector field) is linearised by jax.jacfwd at hover in (int e_theta, theta, thetad,
     F1, F2). The fifth pole is the collective lag, -omega_act."""
     g = pftc.default_gains()
-    p = nominal_params()
+    p = nominal_params(drag=False)  # the docstring's model: rigid body and rotor lag
     x_h = plant.hover_state(p, 0.5)
     ref = _hover_ref()
 
@@ -119,7 +119,7 @@ def test_linearised_attitude_loop_with_rotor_lag():
 
     v0 = jnp.array([0.0, 0.0, 0.0, x_h[12], x_h[13]])
     with jax.enable_x64(True):
-        A = np.asarray(jax.jacfwd(f)(jnp.asarray(v0, jnp.float64)), np.float64)
+        A = np.asarray(jax.jit(jax.jacfwd(f))(jnp.asarray(v0, jnp.float64)), np.float64)
     ev = np.sort_complex(np.linalg.eigvals(A))
     want = np.sort_complex([-15.0, -6.03, -2.49, -3.24 + 13.76j, -3.24 - 13.76j])
     np.testing.assert_allclose(ev, want, atol=0.02)

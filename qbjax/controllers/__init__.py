@@ -16,6 +16,8 @@ REGISTRY: dict[str, str] = {
     "flc": "qbjax.controllers.flc",
     "flc_att": "qbjax.controllers.flc_att",
     "bsc": "qbjax.controllers.bsc",
+    "smc_ff": "qbjax.controllers.smc_ff",
+    "bsc_ff": "qbjax.controllers.bsc_ff",
     "pftc": "qbjax.controllers.pftc",
     "aftc": "qbjax.controllers.aftc",
     "aftc_oracle": "qbjax.controllers.aftc_oracle",

@@ -23,6 +23,8 @@ The position loop gives u1 and the virtual inputs (ux, uy); the desired pitch an
 from them (`desired_attitude`), and the attitude loop tracks them. As in the SMC, the desired
 attitude's rate and acceleration are taken as zero: the thesis' eq. 4-44 leaves them
 undefined, and differentiating the commanded angles would need the unmeasured acceleration.
+The ``bsc_ff`` variant takes them along the model instead (the model acceleration for the
+unmeasured one, as `qbjax.controllers.flc_att` does; `desired_attitude_rates`).
 
 Error dynamics. In (e1, e2) each channel is ``e1' = -alpha1 e1 - e2``, ``e2' = e1 - alpha2 e2``,
 i.e. ``e1'' + (alpha1 + alpha2) e1' + (1 + alpha1 alpha2) e1 = 0``: natural frequency
@@ -81,14 +83,16 @@ def init_state(gains: BSCGains, nominal: Params, scenario=None) -> BSCState:
     return BSCState(floored=jnp.zeros((), jnp.result_type(nominal.m, jnp.float32)))
 
 
-def errors(gains: BSCGains, meas, ref, att_d) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+def errors(gains: BSCGains, meas, ref, att_d, att_d_dot=None
+           ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Backstepping errors of all six channels.
 
     Args:
         gains: the gains (alpha1 enters e2).
         meas: (12,) measured rigid-body state.
         ref: the position reference (`qbjax.reference.Ref`).
-        att_d: (3,) desired (theta, phi, psi); their rates are taken as zero.
+        att_d: (3,) desired (theta, phi, psi).
+        att_d_dot: (3,) their rates; None: taken as zero (the thesis' law).
 
     Returns:
         ``(e1, de1, e2)`` each (6,): tracking error, its rate, and ``x2 - (x1_d' + a1 e1)``.
@@ -96,7 +100,8 @@ def errors(gains: BSCGains, meas, ref, att_d) -> tuple[jnp.ndarray, jnp.ndarray,
     x1 = meas[jnp.array([0, 2, 4, 6, 8, 10])]
     x2 = meas[jnp.array([1, 3, 5, 7, 9, 11])]
     x1_d = jnp.concatenate([ref.pos, att_d])
-    x2_d = jnp.concatenate([ref.vel, jnp.zeros(3, x2.dtype)])
+    rates_d = jnp.zeros(3, x2.dtype) if att_d_dot is None else att_d_dot.astype(x2.dtype)
+    x2_d = jnp.concatenate([ref.vel, rates_d])
     e1 = x1_d - x1
     de1 = x2_d - x2
     e2 = x2 - x2_d - gains.alpha1 * e1
@@ -109,15 +114,12 @@ def lyapunov(gains: BSCGains, meas, ref, att_d) -> jnp.ndarray:
     return 0.5 * (e1 * e1 + e2 * e2)
 
 
-def bsc_inputs(gains: BSCGains, nominal: Params, meas, ref):
-    """The BSC law: ``(U, att_d, floored)`` with U = (u1, u2, u3, u4)."""
-    p = nominal
+def _position_loop(gains: BSCGains, p: Params, meas, ref):
+    """Position loop (eq. 4-34, 4-39, 4-44 for u1): ``(u1, th_d, ph_d, cc)``."""
     th, ph, ps = meas[6], meas[8], meas[10]
     vel = meas[jnp.array([1, 3, 5])]
-    rates = meas[jnp.array([7, 9, 11])]
     a1, a2 = gains.alpha1, gains.alpha2
-
-    # Position loop (eq. 4-34, 4-39, 4-44 for u1): desired accelerations b u = ...
+    # desired accelerations b u = ...
     e1, de1, e2 = errors(gains, meas, ref, jnp.zeros(3, meas.dtype))
     drag_p = jnp.stack([p.dx, p.dy, p.dz])
     a_p = e1[:3] + ref.acc + a1[:3] * de1[:3] + drag_p * vel - a2[:3] * e2[:3]
@@ -128,26 +130,90 @@ def bsc_inputs(gains: BSCGains, nominal: Params, meas, ref):
     ux = a_p[0] / u1_div
     uy = a_p[1] / u1_div
     th_d, ph_d = desired_attitude(ux, uy, ps, TILT_CMD_MAX)
+    return u1, th_d, ph_d, cc
+
+
+def desired_attitude_rates(gains: BSCGains, p: Params, meas, ref):
+    """Desired pitch and roll with their derivatives along the model, as in SMC's
+    `qbjax.controllers.smc.desired_attitude_rates` (a jvp of the position loop: position at
+    the measured velocity, velocity at the model acceleration, angles at the measured
+    rates, the reference at its derivatives; second derivatives from the reference alone).
+
+    Returns:
+        ``(u1, cc, att_d (2,), att_d_dot (2,), att_d_ddot (2,))``.
+    """
+    from qbjax.controllers.flc import thrust_direction
+    from qbjax.controllers.flc_att import reference_attitude_ddot
+
+    def loop(meas, pos, vel, acc):
+        u1, th_d, ph_d, cc = _position_loop(gains, p, meas, ref._replace(pos=pos, vel=vel,
+                                                                          acc=acc))
+        return jnp.stack([th_d, ph_d]), (u1, cc)
+
+    _, (u1, cc) = loop(meas, ref.pos, ref.vel, ref.acc)
+    q = meas[jnp.array([6, 8, 10])]
+    vel = meas[jnp.array([1, 3, 5])]
+    acc = u1 * thrust_direction(q) - jnp.stack([p.dx, p.dy, p.dz]) * vel
+    acc = acc.at[2].add(-p.g)
+    dmeas = jnp.zeros_like(meas)
+    dmeas = dmeas.at[jnp.array([0, 2, 4])].set(vel).at[jnp.array([1, 3, 5])].set(acc)
+    dmeas = dmeas.at[jnp.array([6, 8, 10])].set(meas[jnp.array([7, 9, 11])])
+    primals = (meas, ref.pos, ref.vel, ref.acc)
+    tangents = jax.tree.map(lambda t, x: jnp.asarray(t, jnp.result_type(x)),
+                            (dmeas, ref.vel, ref.acc, ref.jerk), primals)
+    att_d, att_d_dot, (u1, cc) = jax.jvp(loop, primals, tangents, has_aux=True)
+    return u1, cc, att_d, att_d_dot, reference_attitude_ddot(p, ref)
+
+
+def bsc_inputs(gains: BSCGains, nominal: Params, meas, ref, att_ff: bool = False):
+    """The BSC law: ``(U, att_d, floored)`` with U = (u1, u2, u3, u4).
+
+    With `att_ff` (the ``bsc_ff`` controller) the attitude loop takes the desired pitch and
+    roll's rates into x2_d and their accelerations as x1_d'' (`desired_attitude_rates`);
+    the thesis' law (default) takes them as zero.
+    """
+    p = nominal
+    rates = meas[jnp.array([7, 9, 11])]
+    a1, a2 = gains.alpha1, gains.alpha2
+
+    if att_ff:
+        u1, cc, ang, ang_dot, ang_ddot = desired_attitude_rates(gains, p, meas, ref)
+        th_d, ph_d = ang[0], ang[1]
+        zero = jnp.zeros((1,), meas.dtype)
+        att_d_dot = jnp.concatenate([ang_dot, zero])
+        att_d_ddot = jnp.concatenate([ang_ddot, zero]).astype(meas.dtype)
+    else:
+        u1, th_d, ph_d, cc = _position_loop(gains, p, meas, ref)
+        att_d_dot = None
     att_d = jnp.stack([th_d, ph_d, ref.psi])
 
     # Attitude loop (eq. 4-44): cancel inertia coupling and drag, divide by l or c.
-    e1, de1, e2 = errors(gains, meas, ref, att_d)
+    e1, de1, e2 = errors(gains, meas, ref, att_d, att_d_dot)
     drag_a = jnp.stack([p.dtheta, p.dphi, p.dpsi])
     acc_a = (e1[3:] + a1[3:] * de1[3:] - gyro_coupling(p, meas) + drag_a * rates
              - a2[3:] * e2[3:])
+    if att_ff:
+        acc_a = acc_a + att_d_ddot
     u234 = acc_a / jnp.stack([p.l, p.l, p.c])
     floored = (cc < 0.5) | (u1 < 0.25 * p.g)
     return jnp.concatenate([u1[None], u234]), att_d, floored
 
 
-def control(gains: BSCGains, nominal: Params, meas, ref, state: BSCState, t, dt, smooth=False):
-    """One BSC period: rotor force commands (4,) [N].
+def _make_control(att_ff: bool):
+    def control(gains: BSCGains, nominal: Params, meas, ref, state: BSCState, t, dt,
+                smooth=False):
+        """One BSC period: rotor force commands (4,) [N].
 
-    `smooth` is accepted for the common interface; the law has no switching to smooth.
-    """
-    U, _, floored = bsc_inputs(gains, nominal, meas, ref)
-    one = jnp.ones_like(state.floored)
-    return mixer_inv(nominal, U), BSCState(state.floored + jnp.where(floored, one, 0.0))
+        `smooth` is accepted for the common interface; the law has no switching to smooth.
+        """
+        U, _, floored = bsc_inputs(gains, nominal, meas, ref, att_ff)
+        one = jnp.ones_like(state.floored)
+        return mixer_inv(nominal, U), BSCState(state.floored + jnp.where(floored, one, 0.0))
+
+    return control
+
+
+control = _make_control(False)
 
 
 def diagnostics(state: BSCState) -> dict[str, jnp.ndarray]:
@@ -163,3 +229,13 @@ CONTROLLER = Controller(
     control=control,
     diagnostics=diagnostics,
 )
+
+FF = Controller(
+    name="bsc_ff",
+    gains_type=BSCGains,
+    default_gains=default_gains,
+    init_state=init_state,
+    control=_make_control(True),
+    diagnostics=diagnostics,
+)
+"""BSC with the desired pitch and roll derivatives along the model (registered ``bsc_ff``)."""
