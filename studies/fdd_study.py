@@ -146,17 +146,85 @@ def _replay_statistic(study, cfg, scs, window):
     return np.concatenate(stats)  # (n, len(PERSIST))
 
 
+def _table(df):
+    cols = list(df.columns)
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in df.itertuples(index=False):
+        out.append("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v)
+                                     for v in r) + " |")
+    return "\n".join(out)
+
+
+def roc_study(study, n, magnitude, window, out_dir, suffix=""):
+    """Part 3 of the module docstring: roc<suffix>.csv/.png and the summary's lines."""
+    cfg_roc = SimConfig(square=Square(altitude=0.5))
+    hs = healthy_scenarios(study, np.arange(n))
+    stat_h = _replay_statistic(study, cfg_roc, hs, (0.0, cfg_roc.square.duration))
+    dur = float(np.ceil(ONSET + window + 1.0))
+    cfg_f = SimConfig(square=Square(altitude=0.5, duration=dur))
+    fs = with_fault(hs, [1 + i % 4 for i in range(n)], magnitude, "abrupt")
+    stat_f = _replay_statistic(study, cfg_f, fs, (ONSET, ONSET + window))
+    thresholds = np.round(np.arange(0.01, 0.151, 0.005), 4)
+    rows = []
+    for j, P in enumerate(PERSIST):
+        for thr in thresholds:
+            rows.append({"persist": P, "threshold": thr,
+                         "false_alarm_rate": float(np.mean(stat_h[:, j] > thr)),
+                         "detection_rate": float(np.mean(stat_f[:, j] > thr))})
+    roc = pd.DataFrame(rows)
+    roc.to_csv(out_dir / f"roc{suffix}.csv", index=False)
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    for P in PERSIST:
+        s = roc[roc.persist == P]
+        ax.plot(s.false_alarm_rate, s.detection_rate, "o-", ms=3, label=f"persist {P}")
+    d0 = roc[(roc.persist == 10) & np.isclose(roc.threshold, 0.07)]
+    ax.plot(d0.false_alarm_rate, d0.detection_rate, "k*", ms=12, label="default")
+    ax.set(xlabel=f"false-alarm rate ({n} healthy 84 s flights)",
+           ylabel=f"detected within {window:g} s ({100 * magnitude:g} % abrupt)",
+           xlim=(-0.02, 1.02), ylim=(-0.02, 1.02))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_dir / f"roc{suffix}.png", dpi=120)
+    plt.close(fig)
+    best = []
+    for P in PERSIST:
+        s = roc[(roc.persist == P) & (roc.false_alarm_rate == 0.0)]
+        if len(s):
+            r = s.iloc[0]
+            best.append({"persist": P, "threshold": r.threshold,
+                         "detection_rate": r.detection_rate})
+    return ["## Threshold and persistence (ROC)", "",
+            f"Replayed offline on SMC flights (module docstring): {n} healthy 84 s flights "
+            f"and the same {n} scenarios with {100 * magnitude:g} % abrupt loss (rotors 1-4 "
+            f"in turn) at 20 s, detected within {window:g} s. Lowest threshold with no false "
+            "alarm, per persistence, and its detection rate:", "", _table(pd.DataFrame(best)),
+            "", f"![](roc{suffix}.png)"]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--healthy", type=int, default=300)
     ap.add_argument("--per-cell", type=int, default=16)
     ap.add_argument("--roc", type=int, default=100)
+    ap.add_argument("--roc-magnitude", type=float, default=0.15,
+                    help="loss of the faulty set of the ROC")
+    ap.add_argument("--roc-window", type=float, default=1.0,
+                    help="a detection counts within this long after the onset [s]")
+    ap.add_argument("--only-roc", action="store_true",
+                    help="only the ROC (writes roc_<magnitude>.csv/.png/.md)")
     ap.add_argument("--out", default="results/fdd")
     args = ap.parse_args(argv)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     study = study_with_wind()
     t0 = time.perf_counter()
+    if args.only_roc:
+        roc_md = roc_study(study, args.roc, args.roc_magnitude, args.roc_window, out_dir,
+                           suffix=f"_{round(100 * args.roc_magnitude)}")
+        (out_dir / f"roc_{round(100 * args.roc_magnitude)}.md").write_text(
+            "\n".join(roc_md + ["", f"Wall time {time.perf_counter() - t0:.0f} s."]))
+        print("\n".join(roc_md))
+        return
     md = ["# The fault detector under fault15's uncertainty, noise, gyroscopic term and wind",
           "", f"`python studies/fdd_study.py --healthy {args.healthy} --per-cell "
           f"{args.per_cell} --roc {args.roc}`; scenarios of `{STUDY}` with wind and gusts "
@@ -215,61 +283,16 @@ def main(argv=None):
     fig.tight_layout()
     fig.savefig(out_dir / "detection.png", dpi=120)
 
-    # 3. ROC: threshold x persistence, replayed offline on SMC flights.
-    cfg_roc = SimConfig(square=Square(altitude=0.5))
-    hs = healthy_scenarios(study, np.arange(args.roc))
-    stat_h = _replay_statistic(study, cfg_roc, hs, (0.0, cfg_roc.square.duration))
-    cfg_f = SimConfig(square=Square(altitude=0.5, duration=24.0))
-    fs = with_fault(hs, [1 + i % 4 for i in range(args.roc)], 0.15, "abrupt")
-    stat_f = _replay_statistic(study, cfg_f, fs, (ONSET, ONSET + 1.0))
-    thresholds = np.round(np.arange(0.01, 0.151, 0.005), 4)
-    roc = []
-    for j, P in enumerate(PERSIST):
-        for thr in thresholds:
-            roc.append({"persist": P, "threshold": thr,
-                        "false_alarm_rate": float(np.mean(stat_h[:, j] > thr)),
-                        "detection_rate_1s": float(np.mean(stat_f[:, j] > thr))})
-    roc = pd.DataFrame(roc)
-    roc.to_csv(out_dir / "roc.csv", index=False)
-    fig, ax = plt.subplots(figsize=(5.5, 4.2))
-    for P in PERSIST:
-        s = roc[roc.persist == P]
-        ax.plot(s.false_alarm_rate, s.detection_rate_1s, "o-", ms=3, label=f"persist {P}")
-    d0 = roc[(roc.persist == 10) & np.isclose(roc.threshold, 0.07)]
-    ax.plot(d0.false_alarm_rate, d0.detection_rate_1s, "k*", ms=12, label="default")
-    ax.set(xlabel=f"false-alarm rate ({args.roc} healthy 84 s flights)",
-           ylabel="detected within 1 s (15 % abrupt)", xlim=(-0.02, 1.02), ylim=(-0.02, 1.02))
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out_dir / "roc.png", dpi=120)
+    roc_md = roc_study(study, args.roc, args.roc_magnitude, args.roc_window, out_dir)
 
-    def table(df):
-        cols = list(df.columns)
-        out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-        for r in df.itertuples(index=False):
-            out.append("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v)
-                                         for v in r) + " |")
-        return "\n".join(out)
-
+    table = _table
     md += ["## Misses and delay against magnitude and shape", "",
            f"{args.per_cell} flights per point (rotors 1-4 in turn), onset 20 s, 40 s "
            "flights; a miss: no detection by 40 s. Incipient: 5 s ramp; intermittent: 4 s "
            "period, 50 % duty. k_err_max: largest |estimated - true loss| of the isolated "
            "rotor at the end of the flight.", "", table(det), "", "![](detection.png)", "",
-           "## Threshold and persistence (ROC)", "",
-           f"Replayed offline on SMC flights (module docstring): {args.roc} healthy 84 s "
-           f"flights and the same {args.roc} scenarios with 15 % abrupt loss (rotors 1-4 in "
-           "turn) at 20 s, detected within 1 s. Lowest threshold with no false alarm, per "
-           "persistence:", ""]
-    best = []
-    for P in PERSIST:
-        s = roc[(roc.persist == P) & (roc.false_alarm_rate == 0.0)]
-        if len(s):
-            r = s.iloc[0]
-            best.append({"persist": P, "threshold": r.threshold,
-                         "detection_rate_1s": r.detection_rate_1s})
-    md += [table(pd.DataFrame(best)), "", "![](roc.png)", "",
-           f"Wall time {time.perf_counter() - t0:.0f} s on a loaded 2-core CPU."]
+           ]
+    md += roc_md + ["", f"Wall time {time.perf_counter() - t0:.0f} s on a loaded 2-core CPU."]
     (out_dir / "summary.md").write_text("\n".join(md))
     print("\n".join(md))
 
