@@ -201,6 +201,28 @@ def roc_study(study, n, magnitude, window, out_dir, suffix=""):
             "", f"![](roc{suffix}.png)"]
 
 
+def detection_figure(det: pd.DataFrame, per_cell: int, path: Path) -> None:
+    """Missed-detection rate and median delay against magnitude, one line per shape."""
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    ticks = [100 * k for k in MAGNITUDES]
+    for shape, style in zip(SHAPES, ("o-", "s--", "^:"), strict=True):
+        s = det[det["shape"] == shape]
+        ax[0].plot(100 * s.magnitude, s.miss_rate, style, label=shape)
+        ax[1].plot(100 * s.magnitude, s.delay_median, style, label=shape)
+    ax[0].set(ylabel="missed (no detection 20 s after onset)")
+    ax[1].set(ylabel="median delay [s]", yscale="log")
+    for a in ax:
+        a.set_xscale("log")
+        a.minorticks_off()
+        a.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        a.set_xlabel("loss [%]")
+    ax[0].legend()
+    fig.suptitle(f"FDD: {per_cell} flights per point, rotors 1-4, fault15 + wind")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--healthy", type=int, default=300)
@@ -271,17 +293,7 @@ def main(argv=None):
     det = pd.DataFrame(rows)
     det.to_csv(out_dir / "detection.csv", index=False)
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
-    for shape in SHAPES:
-        s = det[det["shape"] == shape]
-        ax[0].plot(100 * s.magnitude, s.miss_rate, "o-", label=shape)
-        ax[1].plot(100 * s.magnitude, s.delay_median, "o-", label=shape)
-    ax[0].set(xlabel="loss [%]", ylabel="missed detections (20 s after onset)", xscale="log")
-    ax[1].set(xlabel="loss [%]", ylabel="median delay [s]", xscale="log", yscale="log")
-    ax[0].legend()
-    fig.suptitle(f"FDD: {args.per_cell} flights per point, rotors 1-4, fault15 + wind")
-    fig.tight_layout()
-    fig.savefig(out_dir / "detection.png", dpi=120)
+    detection_figure(det, args.per_cell, out_dir / "detection.png")
 
     roc_md = roc_study(study, args.roc, args.roc_magnitude, args.roc_window, out_dir)
 
