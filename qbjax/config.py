@@ -11,8 +11,9 @@ Schema (every section optional except ``controllers``)::
     name: fault15                  # study name (default: the file's stem)
     seed: 2011                     # one seed for every random factor
     rollouts: 200                  # scenarios per controller (--n overrides)
-    controllers:                   # registry names, or mappings
-      - smc
+    controllers:                   # names, or mappings
+      - smc                        # built-in, or your own: mylab.lqr:CONTROLLER (module:
+                                   # attribute) or an entry point of `qbjax.controllers`
       - {name: aftc, knowledge: oracle, label: aftc_oracle, gains: gains/aftc.yaml}
     sim:                           # SimConfig and the reference square
       duration: 84.0               # flight [s]
@@ -439,7 +440,8 @@ class ControllerSpec:
 
     Attributes:
         label: its name in the results (unique; default: the registry name).
-        name: registry name (`qbjax.controllers.REGISTRY`).
+        name: controller name: built-in (`qbjax.controllers.REGISTRY`), ``module:attribute``
+            or a ``qbjax.controllers`` entry point (`qbjax.controllers.get_controller`).
         gains: gains file (absolute after loading) or None for the default search.
     """
 
@@ -845,6 +847,7 @@ def _parse_params(raw, ctx: _Ctx) -> dict[str, float]:
 
 def _parse_controllers(raw, ctx: _Ctx, base: Path, check_registry: bool):
     from qbjax.controllers import REGISTRY
+    from qbjax.controllers import default_label as controller_label
 
     if isinstance(raw, str):
         raw = [raw]
@@ -866,11 +869,17 @@ def _parse_controllers(raw, ctx: _Ctx, base: Path, check_registry: bool):
                     f"only the aftc has a fault-knowledge source, not {name}"
                 )
             name = "aftc_oracle" if k == "oracle" else "aftc"
+        default_label = name
         if check_registry and name not in REGISTRY:
-            raise c["name"].error(
-                f"unknown controller {name!r}; registered: {', '.join(sorted(REGISTRY))}"
-            )
-        label = _string(e.get("label", name), c["label"])
+            # module:attribute or an entry point: imported and checked now, so that a typo
+            # is an error naming this field before anything flies.
+            try:
+                default_label = controller_label(name)
+            except ConfigError as exc:
+                raise c["name"].error(str(exc).removeprefix("controller: ")) from None
+        elif ":" in name:
+            default_label = re.sub(r"[^A-Za-z0-9_.-]", "_", name.rpartition(":")[2])
+        label = _string(e.get("label", default_label), c["label"])
         if not re.match(r"^[A-Za-z0-9_.-]+$", label):
             raise c["label"].error("letters, digits, '_', '-' and '.' only")
         gains = None

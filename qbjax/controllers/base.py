@@ -1,15 +1,34 @@
 """What every controller is, and the pieces the thesis' controllers share.
 
-A controller is a set of pure functions; gains travel as an explicit pytree so that
-`jax.grad` reaches them:
+The controller protocol. A controller is a set of pure functions; gains travel as an
+explicit pytree so that `jax.grad` reaches them:
 
+    default_gains() -> gains                          # the hand-chosen gains pytree
     init_state(gains, nominal, scenario) -> ctrl_state
     control(gains, nominal, meas, ref, ctrl_state, t, dt) -> (F_cmd, ctrl_state)
     diagnostics(ctrl_state) -> dict[str, scalar]     # recorded per rollout
 
-`nominal` is the controller's model (never the sampled truth), `meas` the (12,) measured
-rigid-body state, `ref` a `qbjax.reference.Ref`, `dt` the control period, and `F_cmd` the
-(4,) rotor force commands [N] before saturation.
+`nominal` is the controller's model (never the sampled truth, a `qbjax.params.Params`),
+`meas` the (12,) measured rigid-body state ``[x, xd, y, yd, z, zd, theta, thetad, phi,
+phid, psi, psid]``, `ref` a `qbjax.reference.Ref` (position, its four derivatives and yaw),
+`t` the time [s], `dt` the control period [s], and `F_cmd` the (4,) rotor force commands
+[N] before saturation. `scenario` is the rollout's `qbjax.scenario.Scenario` (most
+controllers ignore it; the oracle AFTC reads its fault). Each function sees one rollout:
+the rollout vmaps them over the batch and jits the whole flight, so they must be
+traceable (no Python branching on traced values, no host callbacks); `ctrl_state` is any
+pytree of arrays with a shape that does not change over the flight.
+
+The gains are a frozen dataclass registered as a pytree (``jax.tree_util.register_dataclass``)
+or a NamedTuple, whose fields are arrays (or nested gains of the same kind): gains files
+(``configs/gains/<name>.yaml``) map field names to lists of numbers, and `qbjax tune`
+tunes every positive floating entry. A controller may accept a keyword ``smooth`` in
+`control` (a tanh width that replaces its discontinuities while gains are tuned by
+gradient); one that does not is tuned with its own law.
+
+A controller of your own needs no change to qbjax: build a `Controller` in any importable
+module and name it in a study as ``module:attribute`` (or register it as an entry point of
+the group ``qbjax.controllers``; see `qbjax.controllers`). ``examples/mylab`` is one, an
+LQR position and attitude controller.
 """
 
 from __future__ import annotations
@@ -33,6 +52,51 @@ class Controller(NamedTuple):
     init_state: Callable[..., Any]
     control: Callable[..., tuple[jnp.ndarray, Any]]
     diagnostics: Callable[[Any], dict[str, jnp.ndarray]]
+
+
+PROTOCOL: tuple[str, ...] = ("default_gains", "init_state", "control", "diagnostics")
+"""The functions every controller has (module docstring)."""
+
+
+def _is_gains(gains) -> bool:
+    """A dataclass instance or a NamedTuple: the gains layouts files and tuning read."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(gains) and not isinstance(gains, type):
+        return True
+    return isinstance(gains, tuple) and hasattr(gains, "_fields")
+
+
+def as_controller(obj) -> Controller:
+    """`obj` as a `Controller`, checked against the protocol (module docstring).
+
+    Accepts a `Controller`, or any object with the protocol's functions (and optionally
+    ``name`` and ``gains_type``), e.g. a module or a class instance.
+
+    Raises:
+        TypeError: what is missing or wrong.
+    """
+    if not isinstance(obj, Controller):
+        missing = [f for f in PROTOCOL if not callable(getattr(obj, f, None))]
+        if missing:
+            raise TypeError(f"{type(obj).__name__} object lacks {', '.join(missing)} (a "
+                            "controller needs default_gains, init_state, control and "
+                            "diagnostics; see qbjax.controllers.base)")
+        name = getattr(obj, "name", None) or getattr(obj, "__name__", type(obj).__name__)
+        obj = Controller(name=str(name), gains_type=getattr(obj, "gains_type", object),
+                         default_gains=obj.default_gains, init_state=obj.init_state,
+                         control=obj.control, diagnostics=obj.diagnostics)
+    bad = [f for f in PROTOCOL if not callable(getattr(obj, f))]
+    if bad:
+        raise TypeError(f"{', '.join(bad)} must be callable")
+    try:
+        gains = obj.default_gains()
+    except Exception as exc:
+        raise TypeError(f"default_gains() failed: {exc!r}") from None
+    if not _is_gains(gains):
+        raise TypeError(f"default_gains() returned {type(gains).__name__}; gains must be a "
+                        "dataclass (registered as a pytree) or a NamedTuple of arrays")
+    return obj
 
 
 def no_diagnostics(ctrl_state) -> dict[str, jnp.ndarray]:

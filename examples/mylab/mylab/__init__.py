@@ -1,0 +1,1 @@
+"""A research group's own controllers for qbjax, kept outside qbjax itself."""
