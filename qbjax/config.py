@@ -64,6 +64,10 @@ Schema (every section optional except ``controllers``)::
     execution: {chunk: 1000}       # rollouts per compiled call (memory bound; not hashed)
     output: results/fault15        # relative to the working directory (--out overrides)
     gains_dir: gains               # tuned gains <gains_dir>/<controller>.yaml, when present
+    reference: {kind: circle, radius: 0.75, period: 25, laps: 2}   # default: the square
+      # circle | figure8 (size) | waypoints (points: [[t, x, y(, z)], ...]) | csv (file,
+      # smoothing): see qbjax.reference; altitude and duration come from sim; every
+      # kind takes off and lands as the square (takeoff: [0.5, 4.5], landing, smooth)
 
 Distributions (``dist:``), for any field that takes one; a bare number is a fixed value:
 ``fixed`` (value), ``uniform`` (low, high | pct), ``normal`` (mean, std | pct),
@@ -580,6 +584,7 @@ class Study:
     output: str
     gains_dir: str
     source: str | None = None
+    reference: Any = None  # a qbjax.reference trajectory; None: the thesis square
 
     def replace(self, **changes) -> Study:
         return dataclasses.replace(self, **changes)
@@ -599,6 +604,16 @@ class Study:
     def resolved(self) -> dict[str, Any]:
         """The complete config as plain data (every default, absolute distributions)."""
         return study_to_dict(self)
+
+    def trajectory(self):
+        """The reference the rollouts fly (`qbjax.reference`), at the sim's altitude and
+        duration."""
+        from qbjax.reference import Square
+
+        if self.reference is None:
+            return Square(altitude=self.sim.altitude, duration=self.sim.duration)
+        return dataclasses.replace(self.reference, altitude=self.sim.altitude,
+                                   duration=self.sim.duration)
 
 
 # --- Gains files -----------------------------------------------------------------------
@@ -721,7 +736,7 @@ def _read_yaml(path: Path):
 TOP_KEYS = (
     "name", "seed", "rollouts", "controllers", "sim", "params", "uncertainty", "noise",
     "disturbance", "initial", "fault", "success", "groups", "stats", "record", "execution",
-    "output", "gains_dir",
+    "output", "gains_dir", "reference",
 )
 
 
@@ -790,6 +805,7 @@ def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path |
     stats = _parse_stats(d.get("stats"), ctx["stats"], controllers)
     record = _parse_record(d.get("record"), ctx["record"], sim, n)
     execution = _parse_execution(d.get("execution"), ctx["execution"])
+    reference = parse_reference(d.get("reference"), ctx["reference"], base, sim)
     out = output if output is not None else d.get("output", f"results/{name}")
     out = _string(str(out) if isinstance(out, os.PathLike) else out, ctx["output"])
     study = Study(
@@ -797,6 +813,7 @@ def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path |
         uncertainty=uncertainty, noise=noise, disturbance=disturbance, initial=initial,
         fault=fault, success=success, groups=(), stats=stats, record=record,
         execution=execution, output=out, gains_dir=str(gains_dir_path), source=file,
+        reference=reference,
     )
     groups = _parse_groups(d.get("groups"), ctx["groups"], factor_columns(study))
     return study.replace(groups=groups)
@@ -834,6 +851,81 @@ def _parse_sim(raw, ctx: _Ctx) -> SimSpec:
             f"{sim.duration} s is not a whole number of control periods ({sim.dt_control} s)"
         )
     return sim
+
+
+REFERENCE_KEYS: dict[str, tuple[str, ...]] = {
+    "square": (),
+    "circle": ("radius", "period", "laps", "start", "ramp", "takeoff", "landing", "smooth"),
+    "figure8": ("size", "period", "laps", "start", "ramp", "takeoff", "landing", "smooth"),
+    "waypoints": ("points", "takeoff", "landing", "smooth"),
+    "csv": ("file", "smoothing", "sha256"),
+}
+"""Keys of each ``reference.kind`` (`qbjax.reference.TRAJECTORIES`); altitude and duration
+come from ``sim``."""
+
+
+def parse_reference(raw, ctx: _Ctx, base: Path, sim: SimSpec):
+    """The ``reference:`` section as a `qbjax.reference` trajectory (None: the square).
+
+    A bare kind (``reference: circle``) takes that kind's defaults.
+    """
+    from qbjax import reference as refmod
+
+    if raw is None:
+        return None
+    if isinstance(raw, str):
+        raw = {"kind": raw}
+    d = _mapping(raw, ctx)
+    if "kind" not in d:
+        raise ctx["kind"].error(f"required: one of {', '.join(REFERENCE_KEYS)}")
+    kind = _string(d.pop("kind"), ctx["kind"], tuple(REFERENCE_KEYS))
+    _mapping(d, ctx, REFERENCE_KEYS[kind])
+    if kind == "square":
+        return None
+    kw: dict[str, Any] = {}
+    for k, v in d.items():
+        c = ctx[k]
+        if k in ("takeoff", "landing"):
+            if not isinstance(v, list) or len(v) != 2:
+                raise c.error("expected [start, end] in seconds")
+            kw[k] = tuple(_number(x, c[i], lo=0.0) for i, x in enumerate(v))
+        elif k == "points":
+            if not isinstance(v, list) or not v:
+                raise c.error("expected a list of [t, x, y] or [t, x, y, z] waypoints")
+            pts = []
+            for i, p in enumerate(v):
+                if not isinstance(p, list) or len(p) not in (3, 4):
+                    raise c[i].error(f"expected [t, x, y] or [t, x, y, z], got {p!r}")
+                q = [_number(x, c[i][j]) for j, x in enumerate(p)]
+                pts.append(tuple(q) if len(q) == 4 else (*q, math.nan))
+            kw[k] = tuple(pts)
+        elif k in ("file", "sha256"):
+            kw[k] = _string(v, c)
+        else:
+            kw[k] = _number(v, c, lo=0.0, lo_open=k != "smoothing")
+    try:
+        if kind == "csv":
+            if "file" not in kw:
+                raise ctx["file"].error("required: the CSV file (t, x, y, z[, psi])")
+            path = base / kw["file"]
+            try:
+                traj = refmod.CsvTrajectory.from_csv(path, kw.get("smoothing", 0.0),
+                                                     duration=sim.duration,
+                                                     altitude=sim.altitude)
+            except ConfigError as exc:
+                raise ctx["file"].error(str(exc)) from None
+            if "sha256" in kw and kw["sha256"] != traj.sha256:
+                raise ctx["sha256"].error(f"{path} changed since this config was resolved "
+                                          f"(content hash {traj.sha256[:12]}..., expected "
+                                          f"{kw['sha256'][:12]}...)")
+            return traj
+        cls = refmod.TRAJECTORIES[kind]
+        return cls(altitude=sim.altitude, duration=sim.duration, **kw)
+    except ConfigError as exc:
+        msg = str(exc)
+        if ctx.file and not msg.startswith(str(ctx.file)):
+            msg = f"{ctx.file}: {msg}"
+        raise ConfigError(msg) from None
 
 
 def _parse_params(raw, ctx: _Ctx) -> dict[str, float]:
@@ -1166,6 +1258,8 @@ def study_to_dict(study: Study, *, gains_paths: Mapping[str, str] | None = None)
         "output": study.output,
         "gains_dir": study.gains_dir,
     }
+    if study.reference is not None:  # absent for the square: its hashes stay as they were
+        out["reference"] = study.reference.as_dict()
     return _plain(out)
 
 
@@ -1195,6 +1289,8 @@ def study_hashes(study: Study, gains: Mapping[str, Any]) -> dict[str, str]:
     ctrl = [{"label": c.label, "name": c.name, "gains": gains_to_data(gains[c.label])}
             for c in study.controllers]
     scen = {k: r[k] for k in SCENARIO_KEYS}
+    if "reference" in r:
+        scen["reference"] = r["reference"]
     scen["controllers"] = ctrl
     full = copy.deepcopy(r)
     for k in ("execution", "output", "gains_dir", "name"):

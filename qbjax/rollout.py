@@ -52,7 +52,8 @@ class SimConfig:
     """Static settings of a rollout (hashable: one compiled function per config).
 
     Attributes:
-        square: the reference trajectory (altitude, timing, corner smoothing, duration).
+        square: the reference trajectory (altitude, timing, corner smoothing, duration):
+            the thesis `Square` or another of `qbjax.reference.TRAJECTORIES`.
         dt: physics step [s].
         substeps: physics steps per control period (control period = dt * substeps).
         integrator: "rk4" or "euler".
@@ -413,7 +414,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         en = _sqrt0(e2)  # |e|; e = 0 at t = 0, where sqrt' would be infinite
         tilt_now = jnp.maximum(jnp.abs(x[plant.TH]), jnp.abs(x[plant.PH]))
         a = alive.astype(dtype)
-        wm = window_masks(t, cfg.square.duration).astype(dtype)[:, None] * a  # (6, B)
+        wm = window_masks(t, cfg.square).astype(dtype)[:, None] * a  # (6, B)
         d = pos[None] - shift[:, :, None]  # (6, 3, B)
         after = (t >= sc.fault.onset) & alive
         af = after.astype(dtype)

@@ -103,7 +103,7 @@ from qbjax.config import (
     study_to_dict,
 )
 from qbjax.errors import ConfigError
-from qbjax.reference import WINDOW_NAMES, Square
+from qbjax.reference import WINDOW_NAMES
 from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
 from qbjax.sampling import factor_table, make_sampler, sample_scenarios
 from qbjax.stats import paired_table, summarize
@@ -217,7 +217,7 @@ def sim_config(study: Study, record_every: int = 0) -> SimConfig:
     s = study.sim
     max_delay = int(round(study.noise.delay.support()[1] / s.dt_control))
     return SimConfig(
-        square=Square(altitude=s.altitude, duration=s.duration),
+        square=study.trajectory(),
         dt=s.dt,
         substeps=s.substeps,
         integrator=s.integrator,

@@ -49,21 +49,21 @@ def _import_target(target: str, what: str):
     """The object `target` (``module:attribute``, the attribute possibly dotted) names."""
     mod_name, _, attr = target.partition(":")
     if not mod_name or not attr:
-        raise ConfigError(f"controller: {what} {target!r}: expected module:attribute")
+        raise ConfigError(f"controller: {what}{target!r}: expected module:attribute")
     try:
         obj = importlib.import_module(mod_name)
     except ModuleNotFoundError as exc:
         if exc.name is not None and mod_name.startswith(exc.name):
-            raise ConfigError(f"controller: {what} {target!r}: no module named {exc.name!r} "
+            raise ConfigError(f"controller: {what}{target!r}: no module named {exc.name!r} "
                               "(is its package installed or on PYTHONPATH?)") from None
-        raise ConfigError(f"controller: {what} {target!r}: importing {mod_name} failed: "
+        raise ConfigError(f"controller: {what}{target!r}: importing {mod_name} failed: "
                           f"{exc}") from None
     except ImportError as exc:  # the module exists but its own imports fail
-        raise ConfigError(f"controller: {what} {target!r}: importing {mod_name} failed: "
+        raise ConfigError(f"controller: {what}{target!r}: importing {mod_name} failed: "
                           f"{exc}") from None
     for part in attr.split("."):
         if not hasattr(obj, part):
-            raise ConfigError(f"controller: {what} {target!r}: module {mod_name} has no "
+            raise ConfigError(f"controller: {what}{target!r}: module {mod_name} has no "
                               f"attribute {attr!r}")
         obj = getattr(obj, part)
     return obj
@@ -113,9 +113,9 @@ def default_label(name: str) -> str:
     Built-in and entry-point names are their own labels; a ``module:attribute`` is labelled
     by the controller's own ``name`` when that is a valid label, else by the attribute.
     """
+    own = get_controller(name).name  # also checks that the name resolves
     if ":" not in name:
         return name
-    own = get_controller(name).name
     if isinstance(own, str) and _LABEL_RE.match(own):
         return own
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name.rpartition(":")[2])
