@@ -923,6 +923,8 @@ def parse_reference(raw, ctx: _Ctx, base: Path, sim: SimSpec):
         return cls(altitude=sim.altitude, duration=sim.duration, **kw)
     except ConfigError as exc:
         msg = str(exc)
+        if msg.startswith("reference") and ctx.field != "reference":
+            msg = ctx.field + msg[len("reference"):]  # e.g. --reference on the CLI
         if ctx.file and not msg.startswith(str(ctx.file)):
             msg = f"{ctx.file}: {msg}"
         raise ConfigError(msg) from None

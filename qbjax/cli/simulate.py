@@ -1,4 +1,4 @@
-"""`qbjax simulate`: one flight of the thesis square, its figure set and per-window table."""
+"""`qbjax simulate`: one flight (the thesis square by default), its figure set and table."""
 
 from __future__ import annotations
 
@@ -43,6 +43,11 @@ def add_parser(sub) -> None:
                    help="loss of effectiveness, e.g. 4:0.15:20 (rotor 4 loses 15%% at 20 s)")
     p.add_argument("--gains", default=None, help="gains YAML file (default: tuned if present)")
     p.add_argument("--duration", type=float, default=84.0, help="flight duration [s]")
+    p.add_argument("--reference", default="square", metavar="KIND|YAML|FILE.csv",
+                   help="trajectory: square, circle, figure8, a YAML mapping such as "
+                   "'{kind: circle, radius: 1.0, period: 20}' or "
+                   "'{kind: waypoints, points: [[10, 1, 0], [20, 1, 1]]}' (the keys of a "
+                   "study's reference section), or a CSV file of t,x,y,z[,psi]")
     p.add_argument("--format", default="png", help="figure formats, comma separated")
     p.add_argument("--out", default=None, help="output folder (default results/simulate/CTRL)")
     p.set_defaults(func=run)
@@ -63,6 +68,29 @@ def _parse_fault(text: str):
     return rotor_fault(rotor, k, onset)
 
 
+def _reference(args):
+    """The trajectory `--reference` names, validated as a study's reference section."""
+    if args.duration <= 0:
+        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    text = args.reference
+    if text == "square":
+        return Square(altitude=args.altitude, duration=args.duration)
+    import yaml
+
+    from qbjax.config import SimSpec, _Ctx, parse_reference
+
+    if text.lower().endswith(".csv"):
+        raw = {"kind": "csv", "file": text}
+    else:
+        try:
+            raw = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--reference: not YAML: {exc}") from None
+    sim = SimSpec(altitude=args.altitude, duration=args.duration)
+    traj = parse_reference(raw, _Ctx(None, "--reference"), Path.cwd(), sim)
+    return traj if traj is not None else Square(altitude=args.altitude, duration=args.duration)
+
+
 def _load_gains(controller: str, path: str | None):
     try:
         from qbjax.config import load_gains
@@ -74,7 +102,10 @@ def _load_gains(controller: str, path: str | None):
 
 
 def run(args) -> int:
+    from qbjax.controllers import default_label
+
     ctrl = get_controller(args.controller)
+    args.label = default_label(args.controller)  # module:attribute -> the controller's name
     if args.altitude <= 0:
         raise ConfigError(f"--altitude: must be > 0, got {args.altitude}")
     if args.noise < 0:
@@ -86,7 +117,7 @@ def run(args) -> int:
         raise ConfigError(f"--format: choose from png, pdf, svg; got {args.format!r}")
     fault = _parse_fault(args.fault) if args.fault else None
 
-    square = Square(altitude=args.altitude, duration=args.duration)
+    square = _reference(args)
     cfg = SimConfig(square=square, noise=args.noise > 0, record_every=2)
     p = nominal_params(drag=args.drag)
     dist = None
@@ -104,7 +135,7 @@ def run(args) -> int:
     out = jax.tree.map(np.asarray, rollout_one(cfg, args.controller, gains, p, sc))
     wall = time.perf_counter() - t0
 
-    out_dir = Path(args.out) if args.out else Path("results") / "simulate" / args.controller
+    out_dir = Path(args.out) if args.out else Path("results") / "simulate" / args.label
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     # Written beside the target and moved in whole: an error leaves no half-written folder.
     tmp = Path(tempfile.mkdtemp(prefix=".simulate-", dir=out_dir.parent))
@@ -129,10 +160,12 @@ def _write(folder: Path, args, cfg, out, wall, formats, fault) -> None:
 
     ref_mean, _ = reference_rows(cfg)
     onset = float(fault.onset) if fault is not None else None
-    flight_figures({args.controller.upper(): out["record"]}, folder, onset, formats)
+    flight_figures({args.label.upper(): out["record"]}, folder, onset, formats)
 
-    md = [f"# {args.controller.upper()} on the thesis square (z* = {args.altitude} m)", ""]
-    rows = {args.controller.upper(): (out["win_mean"], out["win_var"])}
+    where = ("the thesis square" if cfg.square.kind == "square"
+             else f"a {cfg.square.kind} reference (thesis windows: square only)")
+    md = [f"# {args.label.upper()} on {where} (z* = {args.altitude} m)", ""]
+    rows = {args.label.upper(): (out["win_mean"], out["win_var"])}
     csv_frames = []
     for axis in AXES:
         df = window_table(ref_mean, rows, axis)
@@ -161,6 +194,7 @@ def _write(folder: Path, args, cfg, out, wall, formats, fault) -> None:
         "controller": args.controller, "altitude": args.altitude, "noise": args.noise,
         "seed": args.seed, "drag": args.drag, "gyro": args.gyro, "fault": args.fault,
         "duration": args.duration, "dt": cfg.dt, "substeps": cfg.substeps,
+        "reference": args.reference,
         "wall_time_s": wall,
     }
     (folder / "metrics.json").write_text(json.dumps({"run": meta, "metrics": scalars}, indent=2))
