@@ -733,6 +733,87 @@ def _read_yaml(path: Path):
         raise ConfigError(f"{path}: malformed YAML: {where}{problem}") from None
 
 
+def parse_overrides(sets) -> dict[str, Any]:
+    """``--set key.path=value`` strings (or a mapping) as ``{dotted key: value}``.
+
+    Values are parsed as YAML (``0.3`` a number, ``[1, 2]`` a list, ``{dist: uniform, ...}``
+    a mapping, ``null`` None, anything else a string).
+    """
+    if sets is None:
+        return {}
+    if isinstance(sets, Mapping):
+        items = list(sets.items())
+    else:
+        items = []
+        for text in sets:
+            key, eq, value = str(text).partition("=")
+            if not eq or not key.strip():
+                raise ConfigError(f"--set {text}: expected key.path=value, e.g. seed=7 or "
+                                  "fault.magnitude=0.3")
+            try:
+                items.append((key.strip(), yaml.safe_load(value)))
+            except yaml.YAMLError as exc:
+                raise ConfigError(f"--set {key.strip()}: value is not YAML: {exc}") from None
+    out = {}
+    for key, value in items:
+        if not isinstance(key, str) or not key or any(not p for p in key.split(".")):
+            raise ConfigError(f"--set {key!r}: expected a dotted key such as sim.duration")
+        out[key] = value
+    return out
+
+
+def apply_overrides(raw: Mapping[str, Any] | None, overrides: Mapping[str, Any]) -> dict:
+    """A deep copy of the plain config `raw` with each dotted key set to its value.
+
+    Missing mappings on the way are created; a list is indexed by an integer part
+    (``controllers.0.gains``). Validation is left to the parser, so an override is
+    checked exactly as the same value in the file.
+    """
+    data = copy.deepcopy(dict(raw or {}))
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node: Any = data
+        for i, part in enumerate(parts[:-1]):
+            where = ".".join(parts[: i + 1])
+            if isinstance(node, list):
+                if not part.isdigit() or int(part) >= len(node):
+                    parent = where.rpartition(".")[0] or "the top level"
+                    raise ConfigError(f"--set {key}: {parent} is a list of {len(node)}; "
+                                      "index it by 0..n-1")
+                nxt = node[int(part)]
+                if isinstance(nxt, str) and parts[i + 1] in ("name", "label", "gains"):
+                    nxt = node[int(part)] = {"name": nxt}  # `- smc` as {name: smc}
+            elif isinstance(node, Mapping):
+                if node.get(part) is None:
+                    node[part] = {}
+                nxt = node[part]
+            else:
+                raise ConfigError(f"--set {key}: {'.'.join(parts[:i])} is "
+                                  f"{type(node).__name__} {node!r}, not a mapping")
+            node = nxt
+        last = parts[-1]
+        if isinstance(node, list):
+            if not last.isdigit() or int(last) >= len(node):
+                raise ConfigError(f"--set {key}: index {last!r} of a list of {len(node)}")
+            node[int(last)] = value
+        elif isinstance(node, Mapping):
+            node[last] = value
+        else:
+            raise ConfigError(f"--set {key}: {'.'.join(parts[:-1])} is "
+                              f"{type(node).__name__} {node!r}, not a mapping")
+    return data
+
+
+def _blame_override(exc: ConfigError, overrides: Mapping[str, Any], file) -> ConfigError:
+    """An error about an overridden field, reworded to name the ``--set`` that caused it."""
+    msg = str(exc)
+    body = msg[len(f"{file}: "):] if file and msg.startswith(f"{file}: ") else msg
+    for key in sorted(overrides, key=len, reverse=True):
+        if body == key or body.startswith(key + ":") or body.startswith(key + "."):
+            return ConfigError(f"--set {key}={overrides[key]!r}: {body}")
+    return exc
+
+
 TOP_KEYS = (
     "name", "seed", "rollouts", "controllers", "sim", "params", "uncertainty", "noise",
     "disturbance", "initial", "fault", "success", "groups", "stats", "record", "execution",
@@ -741,7 +822,8 @@ TOP_KEYS = (
 
 
 def load_study(path: str | os.PathLike, *, rollouts: int | None = None,
-               output: str | os.PathLike | None = None, check_registry: bool = True) -> Study:
+               output: str | os.PathLike | None = None, check_registry: bool = True,
+               overrides=None) -> Study:
     """Read and validate a study file.
 
     Args:
@@ -750,6 +832,8 @@ def load_study(path: str | os.PathLike, *, rollouts: int | None = None,
         output: override ``output`` (the CLI's ``--out``).
         check_registry: require every controller to be registered (False lets a study that
             names controllers not yet installed be checked for everything else).
+        overrides: ``--set`` values: ``["fault.magnitude=0.3", ...]`` or a mapping of
+            dotted keys to values, applied to the file's data before it is validated.
 
     Raises:
         ConfigError: naming the file, the field and the reason.
@@ -759,13 +843,28 @@ def load_study(path: str | os.PathLike, *, rollouts: int | None = None,
     if raw is None:
         raw = {}
     return parse_study(raw, file=str(path), base=path.parent.resolve(), default_name=path.stem,
-                       rollouts=rollouts, output=output, check_registry=check_registry)
+                       rollouts=rollouts, output=output, check_registry=check_registry,
+                       overrides=overrides)
 
 
 def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path | None = None,
                 default_name: str = "study", rollouts: int | None = None,
-                output: str | os.PathLike | None = None, check_registry: bool = True) -> Study:
-    """Validate a study given as plain data (what `load_study` reads from YAML)."""
+                output: str | os.PathLike | None = None, check_registry: bool = True,
+                overrides=None) -> Study:
+    """Validate a study given as plain data (what `load_study` reads from YAML).
+
+    `overrides` as in `load_study`; an error in an overridden field names its ``--set``.
+    """
+    ov = parse_overrides(overrides)
+    if ov:
+        if not isinstance(raw, Mapping):
+            raise ConfigError(f"{file}: expected a mapping at the top level")
+        try:
+            return parse_study(apply_overrides(raw, ov), file=file, base=base,
+                               default_name=default_name, rollouts=rollouts, output=output,
+                               check_registry=check_registry)
+        except ConfigError as exc:
+            raise _blame_override(exc, ov, file) from None
     ctx = _Ctx(file)
     base = Path(base) if base is not None else Path.cwd()
     d = _mapping(raw, ctx, TOP_KEYS)

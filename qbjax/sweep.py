@@ -81,7 +81,7 @@ import shutil
 import sys
 import time
 import types
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -406,7 +406,9 @@ class _Runner:
 # --- The sweep -------------------------------------------------------------------------
 
 
-def _as_study(config, n, out, check_registry: bool) -> Study:
+def _as_study(config, n, out, check_registry: bool, overrides=None) -> Study:
+    if overrides and isinstance(config, Study):  # re-validated with the overrides applied
+        config = study_to_dict(config)
     if isinstance(config, Study):
         study = config
         if n is not None:
@@ -418,8 +420,10 @@ def _as_study(config, n, out, check_registry: bool) -> Study:
             study = study.replace(output=str(out))
         return study
     if isinstance(config, Mapping):
-        return parse_study(config, rollouts=n, output=out, check_registry=check_registry)
-    return load_study(config, rollouts=n, output=out, check_registry=check_registry)
+        return parse_study(config, rollouts=n, output=out, check_registry=check_registry,
+                           overrides=overrides)
+    return load_study(config, rollouts=n, output=out, check_registry=check_registry,
+                      overrides=overrides)
 
 
 def _process(shard: tuple[int, int] | None) -> tuple[int, int, bool]:
@@ -474,7 +478,8 @@ def _clear(folder: Path) -> None:
 def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
           chunk: int | None = None, force: bool = False, progress: bool = False,
           shard: tuple[int, int] | None = None, devices: int | None = None,
-          check_registry: bool = True, stop_after: int | None = None) -> SweepResult | None:
+          check_registry: bool = True, stop_after: int | None = None,
+          set: Mapping[str, Any] | Sequence[str] | None = None) -> SweepResult | None:
     """Run (or resume) a study and return its results.
 
     Args:
@@ -490,12 +495,15 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         check_registry: see `qbjax.config.load_study`.
         stop_after: raise KeyboardInterrupt after this many parts are written (to test
             resumption).
+        set: overrides of the study's fields, as ``qbjax sweep --set``: a mapping of dotted
+            keys to values (``{"fault.magnitude": 0.3, "seed": 7}``) or ``"key=value"``
+            strings; validated as the file is.
 
     Returns:
         The `SweepResult`, or None when this process's shard is done but others are not.
     """
     t_start = time.perf_counter()
-    study = _as_study(config, n, out, check_registry)
+    study = _as_study(config, n, out, check_registry, set)
     if chunk is not None:
         if int(chunk) < 1:
             raise ConfigError(f"--chunk: must be >= 1, got {chunk}")

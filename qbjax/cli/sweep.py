@@ -16,9 +16,37 @@ from qbjax.errors import ConfigError
 def _shard(text: str) -> tuple[int, int]:
     try:
         i, n = text.split("/")
-        return int(i), int(n)
+        i, n = int(i), int(n)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected I/N such as 0/4, got {text!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"expected 0 <= I < N, got {text!r}")
+    return i, n
+
+
+def _check_flags(args, study) -> None:
+    """Every flag checked before anything is compiled or written (also under --check)."""
+    for flag, v in (("--n", args.n), ("--chunk", args.chunk), ("--devices", args.devices),
+                    ("--num-processes", args.num_processes)):
+        if v is not None and v < 1:
+            raise ConfigError(f"{flag}: must be >= 1, got {v}")
+    if args.process_id is not None and args.process_id < 0:
+        raise ConfigError(f"--process-id: must be >= 0, got {args.process_id}")
+    if args.coordinator is not None and not args.distributed:
+        raise ConfigError("--coordinator: only with --distributed")
+    groups = ["all", *(g.name for g in study.groups)]
+    if args.group not in groups:
+        raise ConfigError(f"--group: the study has no group {args.group!r}; its groups: "
+                          f"{', '.join(groups)}")
+
+
+def gains_sources(study) -> list[tuple[str, str]]:
+    """(label, the gains file each controller will fly, or "defaults")."""
+    out = []
+    for spec in study.controllers:
+        path = study.gains_path(spec)
+        out.append((spec.label, str(path) if path is not None else "defaults"))
+    return out
 
 
 DESCRIPTION = (
@@ -32,7 +60,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "sweep",
         help="run a Monte Carlo study (YAML) and write its rollouts and summary tables",
-        description=DESCRIPTION,
+        description=DESCRIPTION, formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     _arguments(p)
 
@@ -47,8 +75,12 @@ def _arguments(p) -> None:
                    help="replace the parts of a different study in the results folder")
     p.add_argument("--check", action="store_true",
                    help="validate the study and print its resolved config; write nothing")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--group", default="all", help="summary group to print (default: all)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
+                   help="override one field of the study (a dotted key, a YAML value), e.g. "
+                   "--set fault.magnitude=0.3 --set seed=7; checked as the file is")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", dest="quiet", help=argparse.SUPPRESS)
+    p.add_argument("--group", default="all", help="summary group to print")
     p.add_argument("--host-devices", type=int, default=None, metavar="K",
                    help="split the CPU into K JAX devices, each flying its share of a chunk "
                         "(default: one per core, up to 8, unless XLA_FLAGS sets a count or "
@@ -58,7 +90,8 @@ def _arguments(p) -> None:
                    help="keep compiled programs in DIR, so that a rerun skips compiling "
                    "(as JAX_COMPILATION_CACHE_DIR does)")
     p.add_argument("--shard", type=_shard, default=None, metavar="I/N",
-                   help="fly only chunk c with c %% N == I (independent processes)")
+                   help="fly only chunk c with c %% N == I, 0 <= I < N (independent "
+                   "processes)")
     p.add_argument("--distributed", action="store_true",
                    help="jax.distributed.initialize() first (SLURM etc. auto-detected)")
     p.add_argument("--coordinator", default=None, help="coordinator HOST:PORT (--distributed)")
@@ -126,17 +159,23 @@ def run(args) -> int:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
     from qbjax.config import load_study
 
-    study = load_study(args.config, rollouts=args.n, output=args.out)
+    if args.n is not None and args.n < 1:
+        raise ConfigError(f"--n: must be >= 1, got {args.n}")
+    study = load_study(args.config, rollouts=args.n, output=args.out, overrides=args.set)
+    _check_flags(args, study)
     if args.check:
         import yaml
 
         print(yaml.safe_dump(study.resolved(), sort_keys=False, default_flow_style=None))
+        print("# gains each controller flies:")
+        for label, src in gains_sources(study):
+            print(f"#   {label}: {src}")
         return 0
     import jax
 
     from qbjax.sweep import format_summary, sweep
 
-    result = sweep(study, chunk=args.chunk, force=args.force, progress=not args.no_progress,
+    result = sweep(study, chunk=args.chunk, force=args.force, progress=not args.quiet,
                    shard=args.shard, devices=args.devices, stop_after=args.stop_after)
     if result is None:
         print(f"qbjax sweep: shard {args.shard[0]}/{args.shard[1]} done; other shards "
@@ -155,7 +194,8 @@ def run(args) -> int:
 
 def _standalone(argv=None) -> int:
     """``python -m qbjax.cli.sweep ...``: the sweep command alone (no other imports)."""
-    p = argparse.ArgumentParser(prog="qbjax sweep", description=DESCRIPTION)
+    p = argparse.ArgumentParser(prog="qbjax sweep", description=DESCRIPTION,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     _arguments(p)
     args = p.parse_args(argv)
     try:
