@@ -123,10 +123,10 @@ class Report:
 
 
 def default_out(results: str | os.PathLike) -> Path:
-    """Where a report goes by default: ``<parent>/reports/<name>`` of the results folder
-    (``results/fault15`` -> ``results/reports/fault15``)."""
-    results = Path(results).resolve()
-    return results.parent / "reports" / results.name
+    """Where a report goes by default: next to the results it reads, ``<results>/report``
+    (``results/fault15`` -> ``results/fault15/report``), so that reporting one study never
+    replaces another's (or the committed) report; ``--out`` chooses any other folder."""
+    return Path(results).resolve() / "report"
 
 
 def display_names(labels: Sequence[str]) -> dict[str, str]:

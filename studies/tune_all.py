@@ -54,24 +54,12 @@ def run_one(name: str) -> float:
 
 
 def install(name: str, target: Path) -> bool:
-    """Install the tuned gains where sweeps load them, unless they crash more often.
+    """Install the tuned gains where sweeps load them, unless they crash more often
+    (`qbjax.cli.tune.install_if_safer`, the gate of ``qbjax tune --install``)."""
+    from qbjax.cli.tune import install_if_safer
 
-    The gate reads the held-out test (`heldout_summary.csv`): tuned gains that crash in
-    more held-out flights than the hand-chosen ones are left in the tuning folder only,
-    and any gains installed before are removed, so that sweeps fly the hand-chosen ones.
-    """
-    s = pd.read_csv(OUT / name / "heldout_summary.csv").set_index("b").loc["tuned"]
-    n = int(s["n"])
-    safer = round(float(s["crash_b"]) * n) <= round(float(s["crash_a"]) * n)
-    target = Path(target)
-    if safer:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text((OUT / name / "gains.yaml").read_text())
-        print(f"{name}: tuned gains installed as {target}")
-    else:
-        target.unlink(missing_ok=True)
-        print(f"{name}: tuned gains NOT installed (held-out crash rate "
-              f"{float(s['crash_b']):.3f} against {float(s['crash_a']):.3f} hand-chosen)")
+    safer, msg = install_if_safer(OUT / name, target)
+    print(f"{name}: {msg}")
     return safer
 
 

@@ -459,7 +459,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     from qbjax.config import load_gains
 
     cfg = _tiny_config(tmp_path)
-    assert main(["tune", str(cfg), "--quiet", "--baseline", "--test"]) == 0
+    assert main(["tune", str(cfg), "--quiet", "--baseline", "--install"]) == 0
     out = tmp_path / "out"
     for f in ("history.csv", "history.parquet", "gains.yaml", "resolved.yaml",
               "checkpoints/tune.pkl", "baseline_history.csv", "heldout.parquet",

@@ -19,11 +19,30 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="qbjax",
         description="Monte Carlo robustness studies of Qball-X4 quadrotor controllers.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"qbjax {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # Every command shows its defaults in --help (one dialect across commands).
+    add = sub.add_parser
+
+    def add_parser(*a, **kw):
+        kw.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        return add(*a, **kw)
+
+    sub.add_parser = add_parser
     for name in COMMANDS:
         importlib.import_module(f"qbjax.cli.{name}").add_parser(sub)
     return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("qbjax")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
 
 
 def main(argv: list[str] | None = None) -> int:

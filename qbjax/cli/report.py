@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 from pathlib import Path
+
+from qbjax.errors import ConfigError
 
 
 def add_parser(sub) -> None:
@@ -18,17 +21,21 @@ def add_parser(sub) -> None:
     )
     p.add_argument("results", help="results folder written by `qbjax sweep` or `qbjax tune`")
     p.add_argument("--out", default=None,
-                   help="report folder (default: <parent>/reports/<name> of RESULTS, e.g. "
-                   "results/reports/fault15); an older report there is replaced")
-    p.add_argument("--formats", default="png,pdf",
-                   help="figure formats, comma-separated, of png and pdf (default: png,pdf)")
+                   help="report folder (default: RESULTS/report, next to the results it "
+                   "reads); an older report there is replaced")
+    p.add_argument("--format", default="png,pdf", dest="format",
+                   help="figure formats, comma-separated, of png and pdf")
+    p.add_argument("--formats", dest="format", help=argparse.SUPPRESS)  # the old spelling
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from qbjax.report import build_report
 
-    formats = [f for f in args.formats.split(",")]
+    formats = [f.strip() for f in args.format.split(",") if f.strip()]
+    bad = sorted(set(formats) - {"png", "pdf"})
+    if bad or not formats:
+        raise ConfigError(f"--format (--formats): choose from png, pdf; got {args.format!r}")
     rep = build_report(args.results, args.out, formats)
     out = rep.folder
     try:

@@ -4,15 +4,19 @@ Writes into the output folder: ``history.parquet`` / ``history.csv`` (one row pe
 training loss, gradient norm, tanh width, validated loss every few steps), ``gains.yaml``
 (the best validated gains), ``resolved.yaml`` (every setting) and
 ``checkpoints/tune.pkl`` (parameters, optimiser state, step and history; ``--resume``
-continues from it). The best gains are
-installed where the config's ``tune.gains`` says (by default ``configs/gains/<name>.yaml``,
-which sweeps and ``simulate`` load) unless ``--no-install``. ``--baseline`` also runs the
-gradient-free baseline on the same objective and budget; ``--test`` compares the gains on
-the held-out test set.
+continues from it). Nothing outside the output folder changes unless ``--install`` asks:
+then the held-out test runs (as with ``--test``) and the gains are installed where the
+config's ``tune.gains`` says (by default ``configs/gains/<name>.yaml``, which sweeps and
+``simulate`` load) only if they crash in no more held-out flights than the gains the run
+started from (`install_if_safer`, the same gate ``studies/tune_all.py`` applies).
+``--baseline`` also runs the gradient-free baseline on the same objective and budget;
+``--set key.path=value`` overrides a field of the tuning file (``tune.steps=3``) or of its
+study (``study.sim.duration=10``).
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 import time
@@ -42,10 +46,78 @@ def add_parser(sub) -> None:
                    help="compare default and tuned gains on the held-out test set")
     p.add_argument("--test-n", type=int, default=None,
                    help="held-out rollouts (overrides tune.test.rollouts)")
-    p.add_argument("--no-install", action="store_true",
-                   help="write the gains only into the output folder")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--install", action="store_true",
+                   help="after the held-out test, install the gains where tune.gains says "
+                   "if they crash no more often than the starting gains")
+    p.add_argument("--no-install", action="store_true", help=argparse.SUPPRESS)  # the default
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
+                   help="override a field of the tuning file or its study, e.g. "
+                   "--set tune.steps=3 --set study.sim.duration=10")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def install_if_safer(folder: str | Path, target: str | Path) -> tuple[bool, str]:
+    """Install ``<folder>/gains.yaml`` as `target` unless the tuned gains crash more often.
+
+    The gate reads the held-out test of the run (``<folder>/heldout_summary.csv``, written by
+    ``qbjax tune --test``): tuned gains that crash in more held-out flights than the gains
+    the run started from stay in the tuning folder only, and any gains installed at
+    `target` before are removed, so that sweeps fly the hand-chosen ones.
+
+    Returns:
+        (installed, a sentence saying what was done).
+    """
+    import pandas as pd
+
+    folder, target = Path(folder), Path(target)
+    summary = folder / "heldout_summary.csv"
+    if not summary.is_file():
+        raise ConfigError(f"{summary}: missing; the held-out test (--test) decides whether "
+                          "gains are installed")
+    s = pd.read_csv(summary).set_index("b").loc["tuned"]
+    n = int(s["n"])
+    safer = round(float(s["crash_b"]) * n) <= round(float(s["crash_a"]) * n)
+    if safer:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.tmp")
+        tmp.write_text((folder / "gains.yaml").read_text())
+        tmp.replace(target)
+        return True, f"tuned gains installed as {target}"
+    target.unlink(missing_ok=True)
+    return False, (f"tuned gains NOT installed (held-out crash rate {float(s['crash_b']):.3f} "
+                   f"against {float(s['crash_a']):.3f} hand-chosen)")
+
+
+def load_config(args):
+    """The tuning config with ``--steps``, ``--out`` and ``--set`` applied (validated)."""
+    from qbjax import tune_io as tio
+
+    if not args.set:
+        return tio.load_tune_config(args.config, steps=args.steps, output=args.out)
+    from qbjax.config import _blame_override, _read_yaml, apply_overrides, parse_overrides
+
+    path = Path(args.config)
+    raw = _read_yaml(path) or {}
+    ov = parse_overrides(args.set)
+    if (isinstance(raw, dict) and isinstance(raw.get("study"), str)
+            and any(k.startswith("study.") for k in ov)):
+        # The study file is read in and inlined, so that its fields can be overridden too.
+        spath = path.parent / raw["study"]
+        if spath.resolve().parent != path.resolve().parent:
+            raise ConfigError(f"--set {next(k for k in ov if k.startswith('study.'))}: the "
+                              f"study {spath} lies in another folder than {path}; inline it "
+                              "or copy it beside the tuning file")
+        sraw = _read_yaml(spath) or {}
+        if isinstance(sraw, dict):
+            sraw.setdefault("name", spath.stem)
+        raw["study"] = sraw
+    try:
+        return tio.parse_tune_config(apply_overrides(raw, ov), file=str(path),
+                                     base=path.parent, steps=args.steps, output=args.out)
+    except ConfigError as exc:
+        msg = str(exc).replace(f"{path}: study: ", f"{path}: study.", 1)
+        raise _blame_override(ConfigError(msg), ov, str(path)) from None
 
 
 def _fmt(x: float) -> str:
@@ -60,7 +132,11 @@ def run(args) -> int:
     from qbjax import tune_io as tio
     from qbjax.io import write_yaml
 
-    tc = tio.load_tune_config(args.config, steps=args.steps, output=args.out)
+    if args.steps is not None and args.steps < 1:
+        raise ConfigError(f"--steps: must be >= 1, got {args.steps}")
+    tc = load_config(args)
+    if args.install:
+        args.test = True  # the held-out test decides whether the gains are installed
     if args.test_n is not None and args.test_n < 1:
         raise ConfigError(f"--test-n: must be >= 1, got {args.test_n}")
     out = Path(tc.output)
@@ -113,15 +189,14 @@ def run(args) -> int:
         "val_rollouts": tc.val_rollouts, "tuning_duration": tc.duration,
     }
     tio.write_gains(tc, best, out / "gains.yaml", gmeta)
-    installed = None
-    if not args.no_install:
-        installed = tio.write_gains(tc, best, tc.gains, gmeta)
     print(f"{tc.controller}: validated loss {v_start:.5f} -> {state.best_val:.5f} "
           f"(step {state.best_step}); {state.rollouts} training rollouts, "
           f"{state.skipped} steps skipped (non-finite or exploding gradient), "
           f"{state.rollbacks} rollbacks, "
           f"{time.perf_counter() - t0:.0f} s")
-    print(f"gains: {out / 'gains.yaml'}" + (f", installed as {installed}" if installed else ""))
+    print(f"gains: {out / 'gains.yaml'}" + ("" if args.install else
+          f" (not installed; --install installs them as {tio._rel(tc.gains)} after the "
+          "held-out check)"))
 
     candidates = {"default": problem.space.default, "tuned": best}
     if args.baseline:
@@ -168,4 +243,7 @@ def run(args) -> int:
                   f"{r['rmse_a']:.4f} -> {r['rmse_b']:.4f} m (paired diff {r['d_rmse']:+.4f} "
                   f"[{r['d_rmse_lo']:+.4f}, {r['d_rmse_hi']:+.4f}]), crash rate "
                   f"{r['crash_a']:.3f} -> {r['crash_b']:.3f}")
+    if args.install:
+        _, msg = install_if_safer(out, tc.gains)
+        print(f"{tc.controller}: {msg}")
     return 0
