@@ -757,13 +757,14 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
         "scenario_hash": hashes["scenario"],
         "seed": study.seed,
         "rollouts_per_controller": study.rollouts,
-        "controllers": [{"label": c.label, "name": c.name, "gains": gains_src[c.label]}
+        "controllers": [_gains_provenance(study, c, gains_src[c.label], folder)
                         for c in study.controllers],
+        "command": _command_line(),
         "source": study.source,
         "created": datetime.now(UTC).isoformat(),
-        "versions": io.package_versions(),
+        "versions": {**io.package_versions(), **_dependency_versions()},
         "commit": io.git_commit(),
-        "host": io.host_info(),
+        "host": {**io.host_info(), "cpu_model": _cpu_model()},
         "devices": {"platform": devs[0].platform, "kind": devs[0].device_kind,
                     "local": len(devs), "processes": jax.process_count()},
         "execution": {"chunk": chunk_rows, "chunks": n_chunks},
@@ -781,6 +782,61 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
     io.write_json(manifest, folder / "manifest.json")
     # Read back, so that a fresh result and a loaded one are the same object.
     return SweepResult.load(folder)
+
+
+def _gains_provenance(study: Study, spec, source: str, folder: Path) -> dict[str, Any]:
+    """A controller's manifest entry: its gains file relative to the study file (or
+    "defaults") and the SHA-256 of the gains' values (independent of the file's layout)."""
+    import hashlib
+
+    from qbjax.config import gains_to_data
+
+    rel = "defaults"
+    if source != "default_gains()":
+        base = Path(study.source).resolve().parent if study.source else Path.cwd()
+        rel = os.path.relpath(Path(source).resolve(), base)
+    values = gains_to_data(load_gains(spec.name, folder / "gains" / f"{spec.label}.yaml"))
+    digest = hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
+    return {"label": spec.label, "name": spec.name, "gains": rel, "gains_sha256": digest}
+
+
+def _command_line() -> list[str]:
+    """How this process was started (the CLI's arguments, or the calling script's)."""
+    return [os.path.basename(sys.argv[0]) if sys.argv else "", *sys.argv[1:]]
+
+
+def _dependency_versions() -> dict[str, str]:
+    """Versions of every runtime dependency qbjax declares (and of those not yet listed)."""
+    import re
+    from importlib import metadata
+
+    names = {"optax", "matplotlib", "scipy", "tqdm"}
+    try:
+        for req in metadata.requires("qbjax") or ():
+            if "extra ==" not in req:
+                names.add(re.split(r"[ <>=!~;\[]", req, maxsplit=1)[0])
+    except metadata.PackageNotFoundError:
+        pass
+    out = {}
+    for name in sorted(names):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def _cpu_model() -> str | None:
+    """The CPU's model name (Linux /proc/cpuinfo, else what the platform reports)."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("model name", "hardware", "cpu model")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
 
 
 class _CallableModule(types.ModuleType):
