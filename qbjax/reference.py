@@ -198,6 +198,9 @@ def window_masks(t: jnp.ndarray, duration) -> jnp.ndarray:
     return (t >= lo) & (t <= hi)
 
 
+_jit_reference = jax.jit(lambda t, sq: reference(t, sq), static_argnums=1)
+
+
 @functools.lru_cache(maxsize=32)
 def reference_window_stats(sq, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Mean and variance (6, 3) of the reference over each window, sampled every dt.
@@ -208,7 +211,9 @@ def reference_window_stats(sq, dt: float) -> tuple[np.ndarray, np.ndarray]:
     n = int(round(sq.duration / dt))
     t = np.arange(n) * dt  # the control instants k * dt, k = 0 .. n - 1
     with jax.ensure_compile_time_eval():  # host constants, also when called while tracing
-        pos = np.asarray(reference(jnp.asarray(t), sq).pos, dtype=np.float64)
+        # One compiled call: evaluated op by op, the nested derivatives of the other
+        # trajectories took seconds.
+        pos = np.asarray(_jit_reference(jnp.asarray(t), sq).pos, dtype=np.float64)
         mask = np.asarray(window_masks(jnp.asarray(t)[:, None], sq))
     nan = np.full(3, np.nan)
     sel = [pos[mask[:, k]] for k in range(mask.shape[1])]
@@ -421,8 +426,11 @@ class Waypoints(_Flight):
 
     After the climb the vehicle hovers at the origin, then reaches ``(x_i, y_i, z_i)`` at
     ``t_i`` along piecewise-linear legs, holds the last point and lands below it. Every
-    corner is smoothed over +-`smooth` s with exact derivatives (module docstring); the
-    points are reached exactly when consecutive times are at least 2 `smooth` apart.
+    corner is smoothed over +-`smooth` s with exact derivatives (module docstring): outside
+    those windows the path is exactly the straight legs (consecutive times must be at least
+    2 `smooth` apart), and at a waypoint's time it passes inside the corner, by
+    ``2 smooth * 35/512`` times the change of velocity there (the smoothstep's integral at
+    its midpoint), as the square's corners do.
 
     Attributes:
         points: ``(t, x, y, z)`` per waypoint [s, m]; z NaN: the flight altitude.
