@@ -275,8 +275,9 @@ class _Flight:
         duration: flight duration [s].
         takeoff: (start, end) of the climb [s], as the square's.
         landing: (start, end) of the descent [s]; None: the square's timing relative to
-            the end (``(duration - 8, duration - 1)``), or no landing when the flight is
-            too short for one (shorter than the climb, 8 s and a corner).
+            the end (``(duration - 8, duration - 1)``) when the flight leaves room for it
+            after the horizontal motion, else none (the vehicle hovers to the end, as on a
+            square cut short).
         smooth: half-width h of each smoothed corner [s].
     """
 
@@ -292,7 +293,12 @@ class _Flight:
         if self.landing is not None:
             return tuple(self.landing)
         lo = self.duration - 8.0
-        return (lo, self.duration - 1.0) if lo >= self.takeoff[1] + 2 * self.smooth else None
+        room = max(self.takeoff[1] + 2 * self.smooth, self._busy_end() + self.smooth)
+        return (lo, self.duration - 1.0) if lo >= room else None
+
+    def _busy_end(self) -> float:
+        """When the horizontal motion is over [s]."""
+        return -math.inf
 
     def _check_flight(self, busy: tuple[float, float] | None) -> None:
         """The horizontal motion `busy` (start, end) [s] must lie between climb and descent."""
@@ -368,6 +374,9 @@ class _Periodic(_Flight):
     @property
     def end(self) -> float:
         return self.start + self.laps * self.period
+
+    def _busy_end(self) -> float:
+        return self.end + self.ramp
 
     def phase(self, t):
         w = 2.0 * math.pi / self.period
@@ -456,6 +465,9 @@ class Waypoints(_Flight):
             if not math.isnan(p[3]) and not p[3] > 0:
                 raise _error(f"reference.points[{i}]: z must be > 0, got {p[3]}")
         self._check_flight((ts[0], ts[-1] + self.smooth))
+
+    def _busy_end(self) -> float:
+        return max(p[0] for p in self.points) + self.smooth if self.points else -math.inf
 
     def axes(self):
         t1 = self.takeoff[1]
