@@ -801,7 +801,10 @@ def _gains_provenance(study: Study, spec, source: str, folder: Path) -> dict[str
 
 
 def _command_line() -> list[str]:
-    """How this process was started (the CLI's arguments, or the calling script's)."""
+    """The ``qbjax`` command that ran this sweep, else how this process was started."""
+    cli = sys.modules.get("qbjax.cli.main")
+    if cli is not None and getattr(cli, "INVOCATION", None):
+        return list(cli.INVOCATION)
     return [os.path.basename(sys.argv[0]) if sys.argv else "", *sys.argv[1:]]
 
 

@@ -125,7 +125,7 @@ def test_own_controller_sweeps_against_smc_on_fault15(swept):
     assert not df["crashed"].any()
     # Both track the small circle through the 15 % rotor loss within a few centimetres.
     assert (df["max_err"] < 0.1).all(), df[["controller", "max_err"]]
-    assert (df["fault_k"] == 0.15).all() and (df["fault_onset"] == 3.0).all()
+    assert np.allclose(df["fault_k"], 0.15) and np.allclose(df["fault_onset"], 3.0)
     # Not the square: the thesis windows are empty, the whole flight is not.
     assert df["win_mean_5_15_x"].isna().all() and df["win_mean_overall_x"].notna().all()
     summary = pd.read_parquet(swept / "summary.parquet")
@@ -279,3 +279,16 @@ def test_one_cli_dialect(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["sweep", "x.yaml", "--shard", "3/2"])
     assert "0 <= I < N" in capsys.readouterr().err
+
+
+def test_every_rollouts_column_is_documented(swept):
+    """`qbjax columns` (and docs/columns.md, generated from it) describes every column a
+    sweep writes; the committed docs are the generated ones."""
+    import pandas as pd
+
+    from qbjax.cli.columns import markdown, undocumented
+
+    cols = list(pd.read_parquet(swept / "rollouts.parquet").columns)
+    assert undocumented(cols) == []
+    assert undocumented(["rmse", "win_mean_5_15_x", "made_up"]) == ["made_up"]
+    assert (ROOT / "docs" / "columns.md").read_text() == markdown()

@@ -12,7 +12,7 @@ import sys
 
 from qbjax.errors import ConfigError
 
-COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report")
+COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report", "columns")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,8 +45,14 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+INVOCATION: list[str] | None = None
+"""The last command line `main` ran (``["qbjax", ...]``), recorded in sweep manifests."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    global INVOCATION
     parser = build_parser()
+    INVOCATION = ["qbjax", *(sys.argv[1:] if argv is None else argv)]
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
