@@ -1069,7 +1069,10 @@ def _parse_controllers(raw, ctx: _Ctx, base: Path, check_registry: bool):
             try:
                 default_label = controller_label(name)
             except ConfigError as exc:
-                raise c["name"].error(str(exc).removeprefix("controller: ")) from None
+                msg = str(exc).removeprefix("controller: ")
+                if msg.startswith("unknown "):
+                    msg = "unknown controller " + msg.removeprefix("unknown ")
+                raise c["name"].error(msg) from None
         elif ":" in name:
             default_label = re.sub(r"[^A-Za-z0-9_.-]", "_", name.rpartition(":")[2])
         label = _string(e.get("label", default_label), c["label"])

@@ -166,6 +166,23 @@ class SweepResult:
             config=yaml.safe_load((folder / "config.resolved.yaml").read_text()),
         )
 
+    def _repr_html_(self) -> str:
+        """The whole-study summary as an HTML table (what Jupyter shows for a result)."""
+        import html
+
+        s = self.summary[self.summary["group"] == "all"]
+        names = {"controller": "controller", "n": "n", "success_rate": "success",
+                 "crash_rate": "crash rate", "rmse_mean": "RMSE mean [m]",
+                 "rmse_p95": "RMSE p95 [m]", "max_err_p95": "max err p95 [m]",
+                 "recovery_time_median": "recovery [s]", "effort_mean": "effort [N^2]"}
+        names = {k: v for k, v in names.items() if k in s.columns}
+        table = s[list(names)].rename(columns=names).to_html(
+            index=False, float_format=lambda v: f"{v:.4g}", na_rep="-")
+        head = (f"<p><b>{html.escape(str(self.manifest.get('study', '')))}</b>: "
+                f"{self.manifest.get('rollouts_per_controller', '')} rollouts per controller "
+                f"in {html.escape(str(self.folder))}</p>")
+        return head + table
+
     def table(self, group: str = "all") -> str:
         """The summary of one group as a terminal table."""
         return format_summary(self.summary, group)

@@ -81,7 +81,7 @@ BAD = _NotGains()
     ("mylab.lqr:NOPE", "module mylab.lqr has no attribute 'NOPE'"),
     ("qbjax.params:Params", "is not a controller: .*lacks default_gains"),
     ("test_byo:BAD", "gains must be a dataclass"),
-    ("pid", "unknown 'pid'"),
+    ("pid", "unknown controller 'pid'"),
 ])
 def test_bad_controller_names_are_config_errors_naming_file_and_field(name, match):
     sys.modules.setdefault("test_byo", sys.modules[__name__])
@@ -292,3 +292,14 @@ def test_every_rollouts_column_is_documented(swept):
     assert undocumented(cols) == []
     assert undocumented(["rmse", "win_mean_5_15_x", "made_up"]) == ["made_up"]
     assert (ROOT / "docs" / "columns.md").read_text() == markdown()
+
+
+def test_a_result_shows_its_summary_as_html_in_notebooks(swept):
+    import pandas as pd
+
+    from qbjax.sweep import SweepResult
+
+    page = SweepResult.load(swept)._repr_html_()
+    assert page.count("<table") == 1 and "mylab_lqr" in page and "smc" in page
+    s = pd.read_parquet(swept / "summary.parquet").set_index(["group", "controller"])
+    assert f"{s.loc[('all', 'smc'), 'rmse_mean']:.4g}" in page
