@@ -262,3 +262,36 @@ def test_a_reference_section_is_resolved_and_hashed():
     short = parse_study({"controllers": ["smc"], "sim": {"duration": 60.0, "altitude": 0.7},
                          "reference": {"kind": "figure8", "laps": 1}})
     assert short.trajectory().duration == 60.0 and short.trajectory().altitude == 0.7
+
+
+def test_smc_flies_each_reference_closely(tmp_path):
+    """SMC (default gains, noise off) follows a figure-eight, timed waypoints and a CSV path
+    within a few centimetres (the circle flies in tests/test_byo.py's sweep); 5 ms RK4 steps
+    keep the compiled programs small."""
+    from qbjax.controllers import get_controller
+    from qbjax.params import nominal_params
+    from qbjax.rollout import SimConfig, rollout_one
+    from qbjax.scenario import make_scenario, no_noise
+
+    kw = {"duration": 14.0, "takeoff": (0.2, 1.2), "smooth": 0.2}
+    t = np.arange(0.0, 14.0001, 0.1)
+    s = np.clip(t / 2, 0, 1)
+    z = 0.4 * s * s * (3 - 2 * s)  # a climb to 0.4 m by 2 s, then out and back along x
+    x = 0.3 * np.sin(np.pi * np.clip((t - 3) / 8, 0, 1)) ** 2
+    _write_csv(tmp_path / "path.csv", t, (x, 0 * t, z), header="t,x,y,z")
+    trajs = {
+        "figure8": FigureEight(size=0.3, period=10.0, laps=1, start=2.5, ramp=1.0, **kw),
+        "waypoints": Waypoints(points=((4.0, 0.3, 0.0, NAN), (7.0, 0.3, 0.3, NAN),
+                                       (10.0, 0.0, 0.0, NAN)), **kw),
+        "csv": CsvTrajectory.from_csv(tmp_path / "path.csv", duration=14.0),
+    }
+    p = nominal_params(drag=True)
+    sc = make_scenario(p, noise=no_noise())
+    g = get_controller("smc").default_gains()
+    for name, traj in trajs.items():
+        out = rollout_one(SimConfig(square=traj, noise=False, dt=0.005, substeps=1), "smc",
+                          g, p, sc)
+        assert not bool(out["crashed"]), name
+        assert float(out["max_err"]) < 0.06 and float(out["rmse"]) < 0.02, (
+            name, float(out["max_err"]), float(out["rmse"]))
+        assert np.isnan(np.asarray(out["win_mean"])[:-1]).all(), name  # no thesis windows
