@@ -303,3 +303,23 @@ def test_a_result_shows_its_summary_as_html_in_notebooks(swept):
     assert page.count("<table") == 1 and "mylab_lqr" in page and "smc" in page
     s = pd.read_parquet(swept / "summary.parquet").set_index(["group", "controller"])
     assert f"{s.loc[('all', 'smc'), 'rmse_mean']:.4g}" in page
+
+
+def test_tune_set_errors_name_the_set_and_reach_into_a_study_file(tmp_path, capsys):
+    (tmp_path / "study.yaml").write_text("controllers: [smc]\nsim: {duration: 4.0}\n")
+    (tmp_path / "tune.yaml").write_text(yaml.safe_dump({
+        "study": "study.yaml", "tune": {"controller": "smc", "output": str(tmp_path / "o")}}))
+    cfg = str(tmp_path / "tune.yaml")
+    assert main(["tune", cfg, "--quiet", "--set", "tune.steps=0"]) == 2
+    assert "--set tune.steps=0: tune.steps: must be >= 1" in capsys.readouterr().err
+    assert main(["tune", cfg, "--quiet", "--set", "study.sim.duration=-1"]) == 2
+    assert "--set study.sim.duration=-1: study.sim.duration: must be > 0" in (
+        capsys.readouterr().err)
+    from qbjax.cli.main import build_parser
+    from qbjax.cli.tune import load_config
+
+    args = build_parser().parse_args(["tune", cfg, "--set", "study.sim.duration=2.0",
+                                      "--set", "tune.steps=3"])
+    tc = load_config(args)
+    assert tc.study.sim.duration == 2.0 and tc.schedule.steps == 3 and tc.study.name == "study"
+    assert not (tmp_path / "o").exists()  # checked, nothing written
