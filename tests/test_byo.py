@@ -323,3 +323,9 @@ def test_tune_set_errors_name_the_set_and_reach_into_a_study_file(tmp_path, caps
     tc = load_config(args)
     assert tc.study.sim.duration == 2.0 and tc.schedule.steps == 3 and tc.study.name == "study"
     assert not (tmp_path / "o").exists()  # checked, nothing written
+
+
+def test_the_example_study_validates():
+    study = load_study(ROOT / "examples" / "lqr_vs_smc.yaml")
+    assert [c.label for c in study.controllers] == ["smc", "mylab_lqr"]
+    assert study.fault.magnitude.value == 0.15
