@@ -750,6 +750,11 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
         io.write_parquet(traces, folder / "traces.parquet")
     else:
         (folder / "traces.parquet").unlink(missing_ok=True)
+    from qbjax.columns import describe
+
+    # Units and meanings in the schema metadata; one JSON string, as pandas copies attrs
+    # along with every frame derived from this one.
+    df.attrs["columns"] = json.dumps(describe(df.columns))
     io.write_parquet(df, folder / "rollouts.parquet")
     io.write_parquet(summary, folder / "summary.parquet")
     io.write_csv(summary, folder / "summary.csv")

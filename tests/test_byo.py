@@ -286,10 +286,16 @@ def test_every_rollouts_column_is_documented(swept):
     sweep writes; the committed docs are the generated ones."""
     import pandas as pd
 
-    from qbjax.cli.columns import markdown, undocumented
+    from qbjax.columns import markdown, undocumented
 
-    cols = list(pd.read_parquet(swept / "rollouts.parquet").columns)
+    table = pd.read_parquet(swept / "rollouts.parquet")
+    cols = list(table.columns)
     assert undocumented(cols) == []
+    # The same units and meanings travel in the file's schema metadata.
+    docs = json.loads(table.attrs["columns"])
+    assert set(docs) == set(cols)
+    assert docs["rmse"]["unit"] == "m" and docs["p_Jx"]["unit"] == "kg m^2"
+    assert docs["win_var_overall_z"]["unit"] == "m^2"
     assert undocumented(["rmse", "win_mean_5_15_x", "made_up"]) == ["made_up"]
     assert (ROOT / "docs" / "columns.md").read_text() == markdown()
 
