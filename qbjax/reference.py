@@ -317,6 +317,10 @@ class _Flight:
             if lo < t1 + self.smooth:
                 raise _error(f"reference: the horizontal motion starts at {lo:g} s, before "
                              f"the climb is over ({t1 + self.smooth:g} s)")
+            if hi > self.duration:
+                raise _error(f"reference: the horizontal motion lasts until {hi:g} s, after "
+                             f"the flight ends ({self.duration:g} s); shorten it or lengthen "
+                             "sim.duration")
             end = land[0] - self.smooth if land is not None else math.inf
             if hi > end:
                 raise _error(f"reference: the horizontal motion lasts until {hi:g} s, after "

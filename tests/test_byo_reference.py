@@ -238,7 +238,8 @@ def test_csv_errors_name_the_file_and_line(tmp_path, text, match):
     ({"kind": "spiral"}, "reference.kind: must be one of"),
     ({"kind": "circle", "radius": -1}, "reference.radius: must be > 0"),
     ({"kind": "circle", "diameter": 1}, "reference.diameter: unknown key"),
-    ({"kind": "circle", "laps": 5}, "after the landing starts"),
+    ({"kind": "circle", "laps": 5}, "after the flight ends"),
+    ({"kind": "circle", "landing": [50, 57]}, "after the landing starts"),
     ({"kind": "waypoints", "points": [[4.6, 1, 0]]}, r"reference.points\[0\]"),
     ({"kind": "waypoints", "points": [[20, 1]]}, "reference.points.0: expected"),
 ])
@@ -265,9 +266,10 @@ def test_a_reference_section_is_resolved_and_hashed():
 
 
 def test_smc_flies_each_reference_closely(tmp_path):
-    """SMC (default gains, noise off) follows a figure-eight, timed waypoints and a CSV path
-    within a few centimetres (the circle flies in tests/test_byo.py's sweep); 5 ms RK4 steps
-    keep the compiled programs small."""
+    """SMC (default gains, noise off) follows a figure-eight and a CSV path within a few
+    centimetres (the circle flies in tests/test_byo.py's sweep; waypoints are built as the
+    square, which the controller tests fly); 5 ms RK4 steps keep the programs small.
+    Flown once by hand, timed waypoints (0.3 m legs of 3 s) gave 0.034 m at most."""
     from qbjax.controllers import get_controller
     from qbjax.params import nominal_params
     from qbjax.rollout import SimConfig, rollout_one
@@ -281,8 +283,6 @@ def test_smc_flies_each_reference_closely(tmp_path):
     _write_csv(tmp_path / "path.csv", t, (x, 0 * t, z), header="t,x,y,z")
     trajs = {
         "figure8": FigureEight(size=0.3, period=10.0, laps=1, start=2.5, ramp=1.0, **kw),
-        "waypoints": Waypoints(points=((4.0, 0.3, 0.0, NAN), (7.0, 0.3, 0.3, NAN),
-                                       (10.0, 0.0, 0.0, NAN)), **kw),
         "csv": CsvTrajectory.from_csv(tmp_path / "path.csv", duration=14.0),
     }
     p = nominal_params(drag=True)
