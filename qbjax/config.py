@@ -11,8 +11,9 @@ Schema (every section optional except ``controllers``)::
     name: fault15                  # study name (default: the file's stem)
     seed: 2011                     # one seed for every random factor
     rollouts: 200                  # scenarios per controller (--n overrides)
-    controllers:                   # registry names, or mappings
-      - smc
+    controllers:                   # names, or mappings
+      - smc                        # built-in, or your own: mylab.lqr:CONTROLLER (module:
+                                   # attribute) or an entry point of `qbjax.controllers`
       - {name: aftc, knowledge: oracle, label: aftc_oracle, gains: gains/aftc.yaml}
     sim:                           # SimConfig and the reference square
       duration: 84.0               # flight [s]
@@ -63,6 +64,10 @@ Schema (every section optional except ``controllers``)::
     execution: {chunk: 1000}       # rollouts per compiled call (memory bound; not hashed)
     output: results/fault15        # relative to the working directory (--out overrides)
     gains_dir: gains               # tuned gains <gains_dir>/<controller>.yaml, when present
+    reference: {kind: circle, radius: 0.75, period: 25, laps: 2}   # default: the square
+      # circle | figure8 (size) | waypoints (points: [[t, x, y(, z)], ...]) | csv (file,
+      # smoothing): see qbjax.reference; altitude and duration come from sim; every
+      # kind takes off and lands as the square (takeoff: [0.5, 4.5], landing, smooth)
 
 Distributions (``dist:``), for any field that takes one; a bare number is a fixed value:
 ``fixed`` (value), ``uniform`` (low, high | pct), ``normal`` (mean, std | pct),
@@ -439,7 +444,8 @@ class ControllerSpec:
 
     Attributes:
         label: its name in the results (unique; default: the registry name).
-        name: registry name (`qbjax.controllers.REGISTRY`).
+        name: controller name: built-in (`qbjax.controllers.REGISTRY`), ``module:attribute``
+            or a ``qbjax.controllers`` entry point (`qbjax.controllers.get_controller`).
         gains: gains file (absolute after loading) or None for the default search.
     """
 
@@ -578,6 +584,7 @@ class Study:
     output: str
     gains_dir: str
     source: str | None = None
+    reference: Any = None  # a qbjax.reference trajectory; None: the thesis square
 
     def replace(self, **changes) -> Study:
         return dataclasses.replace(self, **changes)
@@ -597,6 +604,16 @@ class Study:
     def resolved(self) -> dict[str, Any]:
         """The complete config as plain data (every default, absolute distributions)."""
         return study_to_dict(self)
+
+    def trajectory(self):
+        """The reference the rollouts fly (`qbjax.reference`), at the sim's altitude and
+        duration."""
+        from qbjax.reference import Square
+
+        if self.reference is None:
+            return Square(altitude=self.sim.altitude, duration=self.sim.duration)
+        return dataclasses.replace(self.reference, altitude=self.sim.altitude,
+                                   duration=self.sim.duration)
 
 
 # --- Gains files -----------------------------------------------------------------------
@@ -716,15 +733,97 @@ def _read_yaml(path: Path):
         raise ConfigError(f"{path}: malformed YAML: {where}{problem}") from None
 
 
+def parse_overrides(sets) -> dict[str, Any]:
+    """``--set key.path=value`` strings (or a mapping) as ``{dotted key: value}``.
+
+    Values are parsed as YAML (``0.3`` a number, ``[1, 2]`` a list, ``{dist: uniform, ...}``
+    a mapping, ``null`` None, anything else a string).
+    """
+    if sets is None:
+        return {}
+    if isinstance(sets, Mapping):
+        items = list(sets.items())
+    else:
+        items = []
+        for text in sets:
+            key, eq, value = str(text).partition("=")
+            if not eq or not key.strip():
+                raise ConfigError(f"--set {text}: expected key.path=value, e.g. seed=7 or "
+                                  "fault.magnitude=0.3")
+            try:
+                items.append((key.strip(), yaml.safe_load(value)))
+            except yaml.YAMLError as exc:
+                raise ConfigError(f"--set {key.strip()}: value is not YAML: {exc}") from None
+    out = {}
+    for key, value in items:
+        if not isinstance(key, str) or not key or any(not p for p in key.split(".")):
+            raise ConfigError(f"--set {key!r}: expected a dotted key such as sim.duration")
+        out[key] = value
+    return out
+
+
+def apply_overrides(raw: Mapping[str, Any] | None, overrides: Mapping[str, Any]) -> dict:
+    """A deep copy of the plain config `raw` with each dotted key set to its value.
+
+    Missing mappings on the way are created; a list is indexed by an integer part
+    (``controllers.0.gains``). Validation is left to the parser, so an override is
+    checked exactly as the same value in the file.
+    """
+    data = copy.deepcopy(dict(raw or {}))
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node: Any = data
+        for i, part in enumerate(parts[:-1]):
+            where = ".".join(parts[: i + 1])
+            if isinstance(node, list):
+                if not part.isdigit() or int(part) >= len(node):
+                    parent = where.rpartition(".")[0] or "the top level"
+                    raise ConfigError(f"--set {key}: {parent} is a list of {len(node)}; "
+                                      "index it by 0..n-1")
+                nxt = node[int(part)]
+                if isinstance(nxt, str) and parts[i + 1] in ("name", "label", "gains"):
+                    nxt = node[int(part)] = {"name": nxt}  # `- smc` as {name: smc}
+            elif isinstance(node, Mapping):
+                if node.get(part) is None:
+                    node[part] = {}
+                nxt = node[part]
+            else:
+                raise ConfigError(f"--set {key}: {'.'.join(parts[:i])} is "
+                                  f"{type(node).__name__} {node!r}, not a mapping")
+            node = nxt
+        last = parts[-1]
+        if isinstance(node, list):
+            if not last.isdigit() or int(last) >= len(node):
+                raise ConfigError(f"--set {key}: index {last!r} of a list of {len(node)}")
+            node[int(last)] = value
+        elif isinstance(node, Mapping):
+            node[last] = value
+        else:
+            raise ConfigError(f"--set {key}: {'.'.join(parts[:-1])} is "
+                              f"{type(node).__name__} {node!r}, not a mapping")
+    return data
+
+
+def _blame_override(exc: ConfigError, overrides: Mapping[str, Any], file) -> ConfigError:
+    """An error about an overridden field, reworded to name the ``--set`` that caused it."""
+    msg = str(exc)
+    body = msg[len(f"{file}: "):] if file and msg.startswith(f"{file}: ") else msg
+    for key in sorted(overrides, key=len, reverse=True):
+        if body == key or body.startswith(key + ":") or body.startswith(key + "."):
+            return ConfigError(f"--set {key}={overrides[key]!r}: {body}")
+    return exc
+
+
 TOP_KEYS = (
     "name", "seed", "rollouts", "controllers", "sim", "params", "uncertainty", "noise",
     "disturbance", "initial", "fault", "success", "groups", "stats", "record", "execution",
-    "output", "gains_dir",
+    "output", "gains_dir", "reference",
 )
 
 
 def load_study(path: str | os.PathLike, *, rollouts: int | None = None,
-               output: str | os.PathLike | None = None, check_registry: bool = True) -> Study:
+               output: str | os.PathLike | None = None, check_registry: bool = True,
+               overrides=None) -> Study:
     """Read and validate a study file.
 
     Args:
@@ -733,6 +832,8 @@ def load_study(path: str | os.PathLike, *, rollouts: int | None = None,
         output: override ``output`` (the CLI's ``--out``).
         check_registry: require every controller to be registered (False lets a study that
             names controllers not yet installed be checked for everything else).
+        overrides: ``--set`` values: ``["fault.magnitude=0.3", ...]`` or a mapping of
+            dotted keys to values, applied to the file's data before it is validated.
 
     Raises:
         ConfigError: naming the file, the field and the reason.
@@ -742,13 +843,28 @@ def load_study(path: str | os.PathLike, *, rollouts: int | None = None,
     if raw is None:
         raw = {}
     return parse_study(raw, file=str(path), base=path.parent.resolve(), default_name=path.stem,
-                       rollouts=rollouts, output=output, check_registry=check_registry)
+                       rollouts=rollouts, output=output, check_registry=check_registry,
+                       overrides=overrides)
 
 
 def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path | None = None,
                 default_name: str = "study", rollouts: int | None = None,
-                output: str | os.PathLike | None = None, check_registry: bool = True) -> Study:
-    """Validate a study given as plain data (what `load_study` reads from YAML)."""
+                output: str | os.PathLike | None = None, check_registry: bool = True,
+                overrides=None) -> Study:
+    """Validate a study given as plain data (what `load_study` reads from YAML).
+
+    `overrides` as in `load_study`; an error in an overridden field names its ``--set``.
+    """
+    ov = parse_overrides(overrides)
+    if ov:
+        if not isinstance(raw, Mapping):
+            raise ConfigError(f"{file}: expected a mapping at the top level")
+        try:
+            return parse_study(apply_overrides(raw, ov), file=file, base=base,
+                               default_name=default_name, rollouts=rollouts, output=output,
+                               check_registry=check_registry)
+        except ConfigError as exc:
+            raise _blame_override(exc, ov, file) from None
     ctx = _Ctx(file)
     base = Path(base) if base is not None else Path.cwd()
     d = _mapping(raw, ctx, TOP_KEYS)
@@ -788,6 +904,7 @@ def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path |
     stats = _parse_stats(d.get("stats"), ctx["stats"], controllers)
     record = _parse_record(d.get("record"), ctx["record"], sim, n)
     execution = _parse_execution(d.get("execution"), ctx["execution"])
+    reference = parse_reference(d.get("reference"), ctx["reference"], base, sim)
     out = output if output is not None else d.get("output", f"results/{name}")
     out = _string(str(out) if isinstance(out, os.PathLike) else out, ctx["output"])
     study = Study(
@@ -795,6 +912,7 @@ def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path |
         uncertainty=uncertainty, noise=noise, disturbance=disturbance, initial=initial,
         fault=fault, success=success, groups=(), stats=stats, record=record,
         execution=execution, output=out, gains_dir=str(gains_dir_path), source=file,
+        reference=reference,
     )
     groups = _parse_groups(d.get("groups"), ctx["groups"], factor_columns(study))
     return study.replace(groups=groups)
@@ -834,6 +952,83 @@ def _parse_sim(raw, ctx: _Ctx) -> SimSpec:
     return sim
 
 
+REFERENCE_KEYS: dict[str, tuple[str, ...]] = {
+    "square": (),
+    "circle": ("radius", "period", "laps", "start", "ramp", "takeoff", "landing", "smooth"),
+    "figure8": ("size", "period", "laps", "start", "ramp", "takeoff", "landing", "smooth"),
+    "waypoints": ("points", "takeoff", "landing", "smooth"),
+    "csv": ("file", "smoothing", "sha256"),
+}
+"""Keys of each ``reference.kind`` (`qbjax.reference.TRAJECTORIES`); altitude and duration
+come from ``sim``."""
+
+
+def parse_reference(raw, ctx: _Ctx, base: Path, sim: SimSpec):
+    """The ``reference:`` section as a `qbjax.reference` trajectory (None: the square).
+
+    A bare kind (``reference: circle``) takes that kind's defaults.
+    """
+    from qbjax import reference as refmod
+
+    if raw is None:
+        return None
+    if isinstance(raw, str):
+        raw = {"kind": raw}
+    d = _mapping(raw, ctx)
+    if "kind" not in d:
+        raise ctx["kind"].error(f"required: one of {', '.join(REFERENCE_KEYS)}")
+    kind = _string(d.pop("kind"), ctx["kind"], tuple(REFERENCE_KEYS))
+    _mapping(d, ctx, REFERENCE_KEYS[kind])
+    if kind == "square":
+        return None
+    kw: dict[str, Any] = {}
+    for k, v in d.items():
+        c = ctx[k]
+        if k in ("takeoff", "landing"):
+            if not isinstance(v, list) or len(v) != 2:
+                raise c.error("expected [start, end] in seconds")
+            kw[k] = tuple(_number(x, c[i], lo=0.0) for i, x in enumerate(v))
+        elif k == "points":
+            if not isinstance(v, list) or not v:
+                raise c.error("expected a list of [t, x, y] or [t, x, y, z] waypoints")
+            pts = []
+            for i, p in enumerate(v):
+                if not isinstance(p, list) or len(p) not in (3, 4):
+                    raise c[i].error(f"expected [t, x, y] or [t, x, y, z], got {p!r}")
+                q = [_number(x, c[i][j]) for j, x in enumerate(p)]
+                pts.append(tuple(q) if len(q) == 4 else (*q, math.nan))
+            kw[k] = tuple(pts)
+        elif k in ("file", "sha256"):
+            kw[k] = _string(v, c)
+        else:
+            kw[k] = _number(v, c, lo=0.0, lo_open=k != "smoothing")
+    try:
+        if kind == "csv":
+            if "file" not in kw:
+                raise ctx["file"].error("required: the CSV file (t, x, y, z[, psi])")
+            path = base / kw["file"]
+            try:
+                traj = refmod.CsvTrajectory.from_csv(path, kw.get("smoothing", 0.0),
+                                                     duration=sim.duration,
+                                                     altitude=sim.altitude)
+            except ConfigError as exc:
+                raise ctx["file"].error(str(exc)) from None
+            if "sha256" in kw and kw["sha256"] != traj.sha256:
+                raise ctx["sha256"].error(f"{path} changed since this config was resolved "
+                                          f"(content hash {traj.sha256[:12]}..., expected "
+                                          f"{kw['sha256'][:12]}...)")
+            return traj
+        cls = refmod.TRAJECTORIES[kind]
+        return cls(altitude=sim.altitude, duration=sim.duration, **kw)
+    except ConfigError as exc:
+        msg = str(exc)
+        if msg.startswith("reference") and ctx.field != "reference":
+            msg = ctx.field + msg[len("reference"):]  # e.g. --reference on the CLI
+        if ctx.file and not msg.startswith(str(ctx.file)):
+            msg = f"{ctx.file}: {msg}"
+        raise ConfigError(msg) from None
+
+
 def _parse_params(raw, ctx: _Ctx) -> dict[str, float]:
     d = _mapping(raw, ctx, PARAM_NAMES)
     out = {}
@@ -845,6 +1040,7 @@ def _parse_params(raw, ctx: _Ctx) -> dict[str, float]:
 
 def _parse_controllers(raw, ctx: _Ctx, base: Path, check_registry: bool):
     from qbjax.controllers import REGISTRY
+    from qbjax.controllers import default_label as controller_label
 
     if isinstance(raw, str):
         raw = [raw]
@@ -866,11 +1062,20 @@ def _parse_controllers(raw, ctx: _Ctx, base: Path, check_registry: bool):
                     f"only the aftc has a fault-knowledge source, not {name}"
                 )
             name = "aftc_oracle" if k == "oracle" else "aftc"
+        default_label = name
         if check_registry and name not in REGISTRY:
-            raise c["name"].error(
-                f"unknown controller {name!r}; registered: {', '.join(sorted(REGISTRY))}"
-            )
-        label = _string(e.get("label", name), c["label"])
+            # module:attribute or an entry point: imported and checked now, so that a typo
+            # is an error naming this field before anything flies.
+            try:
+                default_label = controller_label(name)
+            except ConfigError as exc:
+                msg = str(exc).removeprefix("controller: ")
+                if msg.startswith("unknown "):
+                    msg = "unknown controller " + msg.removeprefix("unknown ")
+                raise c["name"].error(msg) from None
+        elif ":" in name:
+            default_label = re.sub(r"[^A-Za-z0-9_.-]", "_", name.rpartition(":")[2])
+        label = _string(e.get("label", default_label), c["label"])
         if not re.match(r"^[A-Za-z0-9_.-]+$", label):
             raise c["label"].error("letters, digits, '_', '-' and '.' only")
         gains = None
@@ -1169,6 +1374,8 @@ def study_to_dict(study: Study, *, gains_paths: Mapping[str, str] | None = None)
         "output": study.output,
         "gains_dir": study.gains_dir,
     }
+    if study.reference is not None:  # absent for the square: its hashes stay as they were
+        out["reference"] = study.reference.as_dict()
     return _plain(out)
 
 
@@ -1198,6 +1405,8 @@ def study_hashes(study: Study, gains: Mapping[str, Any]) -> dict[str, str]:
     ctrl = [{"label": c.label, "name": c.name, "gains": gains_to_data(gains[c.label])}
             for c in study.controllers]
     scen = {k: r[k] for k in SCENARIO_KEYS}
+    if "reference" in r:
+        scen["reference"] = r["reference"]
     scen["controllers"] = ctrl
     full = copy.deepcopy(r)
     for k in ("execution", "output", "gains_dir", "name"):

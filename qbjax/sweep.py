@@ -102,7 +102,7 @@ import sys
 import threading
 import time
 import types
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -124,7 +124,7 @@ from qbjax.config import (
     study_to_dict,
 )
 from qbjax.errors import ConfigError
-from qbjax.reference import WINDOW_NAMES, Square
+from qbjax.reference import WINDOW_NAMES
 from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
 from qbjax.sampling import factor_table, make_sampler, sample_scenarios
 from qbjax.stats import paired_table, summarize
@@ -187,6 +187,23 @@ class SweepResult:
             config=yaml.safe_load((folder / "config.resolved.yaml").read_text()),
         )
 
+    def _repr_html_(self) -> str:
+        """The whole-study summary as an HTML table (what Jupyter shows for a result)."""
+        import html
+
+        s = self.summary[self.summary["group"] == "all"]
+        names = {"controller": "controller", "n": "n", "success_rate": "success",
+                 "crash_rate": "crash rate", "rmse_mean": "RMSE mean [m]",
+                 "rmse_p95": "RMSE p95 [m]", "max_err_p95": "max err p95 [m]",
+                 "recovery_time_median": "recovery [s]", "effort_mean": "effort [N^2]"}
+        names = {k: v for k, v in names.items() if k in s.columns}
+        table = s[list(names)].rename(columns=names).to_html(
+            index=False, float_format=lambda v: f"{v:.4g}", na_rep="-")
+        head = (f"<p><b>{html.escape(str(self.manifest.get('study', '')))}</b>: "
+                f"{self.manifest.get('rollouts_per_controller', '')} rollouts per controller "
+                f"in {html.escape(str(self.folder))}</p>")
+        return head + table
+
     def table(self, group: str = "all") -> str:
         """The summary of one group as a terminal table."""
         return format_summary(self.summary, group)
@@ -238,7 +255,7 @@ def sim_config(study: Study, record_every: int = 0) -> SimConfig:
     s = study.sim
     max_delay = int(round(study.noise.delay.support()[1] / s.dt_control))
     return SimConfig(
-        square=Square(altitude=s.altitude, duration=s.duration),
+        square=study.trajectory(),
         dt=s.dt,
         substeps=s.substeps,
         integrator=s.integrator,
@@ -427,7 +444,9 @@ class _Runner:
 # --- The sweep -------------------------------------------------------------------------
 
 
-def _as_study(config, n, out, check_registry: bool) -> Study:
+def _as_study(config, n, out, check_registry: bool, overrides=None) -> Study:
+    if overrides and isinstance(config, Study):  # re-validated with the overrides applied
+        config = study_to_dict(config)
     if isinstance(config, Study):
         study = config
         if n is not None:
@@ -439,8 +458,10 @@ def _as_study(config, n, out, check_registry: bool) -> Study:
             study = study.replace(output=str(out))
         return study
     if isinstance(config, Mapping):
-        return parse_study(config, rollouts=n, output=out, check_registry=check_registry)
-    return load_study(config, rollouts=n, output=out, check_registry=check_registry)
+        return parse_study(config, rollouts=n, output=out, check_registry=check_registry,
+                           overrides=overrides)
+    return load_study(config, rollouts=n, output=out, check_registry=check_registry,
+                      overrides=overrides)
 
 
 def _process(shard: tuple[int, int] | None) -> tuple[int, int, bool]:
@@ -495,7 +516,8 @@ def _clear(folder: Path) -> None:
 def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
           chunk: int | None = None, force: bool = False, progress: bool = False,
           shard: tuple[int, int] | None = None, devices: int | None = None,
-          check_registry: bool = True, stop_after: int | None = None) -> SweepResult | None:
+          check_registry: bool = True, stop_after: int | None = None,
+          set: Mapping[str, Any] | Sequence[str] | None = None) -> SweepResult | None:
     """Run (or resume) a study and return its results.
 
     Args:
@@ -511,6 +533,9 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         check_registry: see `qbjax.config.load_study`.
         stop_after: raise KeyboardInterrupt after this many parts are written (to test
             resumption).
+        set: overrides of the study's fields, as ``qbjax sweep --set``: a mapping of dotted
+            keys to values (``{"fault.magnitude": 0.3, "seed": 7}``) or ``"key=value"``
+            strings; validated as the file is.
 
     Returns:
         The `SweepResult`, or None when this process's shard is done but others are not.
@@ -523,7 +548,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         SweepPartError: a part of another process was found damaged while merging.
     """
     t_start = time.perf_counter()
-    study = _as_study(config, n, out, check_registry)
+    study = _as_study(config, n, out, check_registry, set)
     if chunk is not None:
         if int(chunk) < 1:
             raise ConfigError(f"--chunk: must be >= 1, got {chunk}")
@@ -951,6 +976,11 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
         io.write_parquet(traces, folder / "traces.parquet")
     else:
         (folder / "traces.parquet").unlink(missing_ok=True)
+    from qbjax.columns import describe
+
+    # Units and meanings in the schema metadata; one JSON string, as pandas copies attrs
+    # along with every frame derived from this one.
+    df.attrs["columns"] = json.dumps(describe(df.columns))
     io.write_parquet(df, folder / "rollouts.parquet")
     io.write_parquet(summary, folder / "summary.parquet")
     io.write_csv(summary, folder / "summary.csv")
@@ -976,13 +1006,14 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
         "scenario_hash": hashes["scenario"],
         "seed": study.seed,
         "rollouts_per_controller": study.rollouts,
-        "controllers": [{"label": c.label, "name": c.name, "gains": gains_src[c.label]}
+        "controllers": [_gains_provenance(study, c, gains_src[c.label], folder)
                         for c in study.controllers],
+        "command": _command_line(),
         "source": study.source,
         "created": datetime.now(UTC).isoformat(),
-        "versions": io.package_versions(),
+        "versions": {**io.package_versions(), **_dependency_versions()},
         "commit": io.git_commit(),
-        "host": io.host_info(),
+        "host": {**io.host_info(), "cpu_model": _cpu_model()},
         "devices": {"platform": devs[0].platform, "kind": devs[0].device_kind,
                     "local": len(devs), "processes": jax.process_count()},
         "execution": {"chunk": chunk_rows, "chunks": n_chunks,
@@ -1001,6 +1032,64 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
     io.write_json(manifest, folder / "manifest.json")
     # Read back, so that a fresh result and a loaded one are the same object.
     return SweepResult.load(folder)
+
+
+def _gains_provenance(study: Study, spec, source: str, folder: Path) -> dict[str, Any]:
+    """A controller's manifest entry: its gains file relative to the study file (or
+    "defaults") and the SHA-256 of the gains' values (independent of the file's layout)."""
+    import hashlib
+
+    from qbjax.config import gains_to_data
+
+    rel = "defaults"
+    if source != "default_gains()":
+        base = Path(study.source).resolve().parent if study.source else Path.cwd()
+        rel = os.path.relpath(Path(source).resolve(), base)
+    values = gains_to_data(load_gains(spec.name, folder / "gains" / f"{spec.label}.yaml"))
+    digest = hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
+    return {"label": spec.label, "name": spec.name, "gains": rel, "gains_sha256": digest}
+
+
+def _command_line() -> list[str]:
+    """The ``qbjax`` command that ran this sweep, else how this process was started."""
+    cli = sys.modules.get("qbjax.cli.main")
+    if cli is not None and getattr(cli, "INVOCATION", None):
+        return list(cli.INVOCATION)
+    return [os.path.basename(sys.argv[0]) if sys.argv else "", *sys.argv[1:]]
+
+
+def _dependency_versions() -> dict[str, str]:
+    """Versions of every runtime dependency qbjax declares (and of those not yet listed)."""
+    import re
+    from importlib import metadata
+
+    names = {"optax", "matplotlib", "scipy", "tqdm"}
+    try:
+        for req in metadata.requires("qbjax") or ():
+            if "extra ==" not in req:
+                names.add(re.split(r"[ <>=!~;\[]", req, maxsplit=1)[0])
+    except metadata.PackageNotFoundError:
+        pass
+    out = {}
+    for name in sorted(names):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def _cpu_model() -> str | None:
+    """The CPU's model name (Linux /proc/cpuinfo, else what the platform reports)."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("model name", "hardware", "cpu model")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
 
 
 class _CallableModule(types.ModuleType):

@@ -161,14 +161,14 @@ def test_cli_end_to_end(reference, tmp_path, capsys):
     assert "name: tiny" in capsys.readouterr().out
     assert not (tmp_path / "results").exists()
     out = tmp_path / "cli"
-    assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    assert main(["sweep", str(cfg), "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "20 rollouts x 1 controllers" in text and "success %" in text and "smc" in text
     frames_equal(SweepResult.load(out), reference)
     # --n overrides the rollouts (a new study: another folder); its rows are the first 14
     # scenarios of the 20.
     assert main(["sweep", str(cfg), "--out", str(tmp_path / "n14"), "--n", "14",
-                 "--no-progress"]) == 0
+                 "--quiet"]) == 0
     r14 = SweepResult.load(tmp_path / "n14").rollouts
     pd.testing.assert_frame_equal(r14, reference.rollouts.iloc[:14])
 
@@ -185,7 +185,7 @@ def test_killed_on_two_devices_resumes_on_one_to_the_same_rows(reference, tmp_pa
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
            "JAX_PLATFORMS": "cpu"}
     proc = subprocess.Popen([sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg),
-                             "--out", str(out), "--chunk", "2", "--no-progress"], cwd=ROOT,
+                             "--out", str(out), "--chunk", "2", "--quiet"], cwd=ROOT,
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 240
     try:
@@ -228,7 +228,7 @@ def test_two_devices_with_large_chunks_equal_one_device(tmp_path):
            "JAX_PLATFORMS": "cpu"}
     two = tmp_path / "two"
     proc = subprocess.run([sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg),
-                           "--out", str(two), "--no-progress"], cwd=ROOT, env=env,
+                           "--out", str(two), "--quiet"], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     one = sweep(study, out=tmp_path / "one")
@@ -245,7 +245,7 @@ def test_cli_uses_one_cpu_device_per_core_by_default(tmp_path):
     env["JAX_PLATFORMS"] = "cpu"
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg),
-                           "--out", str(out), "--no-progress"], cwd=ROOT, env=env,
+                           "--out", str(out), "--quiet"], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     local = json.loads((out / "manifest.json").read_text())["devices"]["local"]

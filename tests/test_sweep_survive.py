@@ -131,7 +131,7 @@ def test_a_second_writer_is_refused_until_the_first_exits(reference, cfg, tmp_pa
     try:
         assert holder.stdout.readline().strip() == "held"
         before = snapshot(out)
-        assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 2
+        assert main(["sweep", str(cfg), "--out", str(out), "--quiet"]) == 2
         err = capsys.readouterr().err
         assert f"{out}: another sweep is writing this results folder" in err
         assert f"pid {holder.pid} on {socket.gethostname()} since 20" in err
@@ -175,7 +175,7 @@ def test_shares_of_a_split_run_lock_only_themselves(reference, tmp_path):
 ])
 def test_no_process_flag_is_ignored(cfg, tmp_path, capsys, flags, message):
     out = tmp_path / "flags"
-    assert main(["sweep", str(cfg), "--out", str(out), "--no-progress", *flags]) == 2
+    assert main(["sweep", str(cfg), "--out", str(out), "--quiet", *flags]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
 
@@ -198,7 +198,7 @@ def test_two_coordinated_processes_split_the_chunks(reference, cfg, env, tmp_pat
     procs = [subprocess.Popen(
         [sys.executable, "-m", "qbjax.cli.main", "sweep", str(cfg), "--out", str(out),
          "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
-         "--no-progress"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+         "--quiet"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True) for i in (0, 1)]
     try:
         done = [p.communicate(timeout=400) for p in procs]
@@ -234,8 +234,8 @@ def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, t
     start of JAX and one compilation.
     """
     outs = {signal.SIGINT: tmp_path / "SIGINT", signal.SIGTERM: tmp_path / "SIGTERM"}
-    argvs = [["sweep", str(cfg), "--out", str(outs[signal.SIGINT]), "--no-progress"],
-             ["sweep", str(cfg), "--out", str(outs[signal.SIGTERM]), "--no-progress",
+    argvs = [["sweep", str(cfg), "--out", str(outs[signal.SIGINT]), "--quiet"],
+             ["sweep", str(cfg), "--out", str(outs[signal.SIGTERM]), "--quiet",
               "--shard", "0/2"]]
     proc = subprocess.Popen([sys.executable, "-c", SWEEPS, json.dumps(argvs)], cwd=ROOT,
                             env={**env, "PAUSE": "2"}, stdout=subprocess.PIPE,
@@ -271,7 +271,7 @@ def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, t
     err = capsys.readouterr().err
     assert "shard 0 of 2: flies chunks c with c % 2 == 0" in err
     assert "shard 0/2 done; other shards remain" in err
-    assert main(["sweep", str(cfg), "--out", str(out), "--shard", "1/2", "--no-progress"]) == 0
+    assert main(["sweep", str(cfg), "--out", str(out), "--shard", "1/2", "--quiet"]) == 0
     merged = SweepResult.load(out)
     frames_equal(merged, reference)
     assert [r["chunks"] for r in merged.manifest["runs"]] == [[0], [2], [1]]
@@ -314,7 +314,7 @@ def test_a_full_disk_names_the_folder_keeps_whole_parts_and_resumes(
         return real(table, where, **kw)
 
     monkeypatch.setattr(pq, "write_table", fill_up)
-    argv = ["sweep", str(cfg), "--out", str(out), "--no-progress"]
+    argv = ["sweep", str(cfg), "--out", str(out), "--quiet"]
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert f"{out}: cannot write the results folder: No space left on device" in err
@@ -355,7 +355,7 @@ def test_a_real_full_disk(reference, tmp_path):
 def test_an_unwritable_output_is_a_clear_error(cfg, tmp_path, capsys):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
-    assert main(["sweep", str(cfg), "--out", str(blocker / "out"), "--no-progress"]) == 1
+    assert main(["sweep", str(cfg), "--out", str(blocker / "out"), "--quiet"]) == 1
     assert f"{blocker / 'out'}: cannot write the results folder" in capsys.readouterr().err
 
 
@@ -423,7 +423,7 @@ def test_a_damaged_part_of_another_shard_stops_the_merge(reference, cfg, tmp_pat
     """Shard 0 merges, but shard 1's part was damaged meanwhile: the merge refuses it
     (exit status 1, the part removed), and rerunning shard 1 flies it again and merges."""
     out = tmp_path / "shards"
-    args = ["sweep", str(cfg), "--out", str(out), "--no-progress", "--shard"]
+    args = ["sweep", str(cfg), "--out", str(out), "--quiet", "--shard"]
     assert main([*args, "1/2"]) == 0
     _flip(out / "parts" / "smc" / CHUNKS[1])
     assert main([*args, "0/2"]) == 1

@@ -12,22 +12,47 @@ import sys
 
 from qbjax.errors import ConfigError
 
-COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report")
+COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report", "columns")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="qbjax",
         description="Monte Carlo robustness studies of Qball-X4 quadrotor controllers.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"qbjax {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # Every command shows its defaults in --help (one dialect across commands).
+    add = sub.add_parser
+
+    def add_parser(*a, **kw):
+        kw.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        return add(*a, **kw)
+
+    sub.add_parser = add_parser
     for name in COMMANDS:
         importlib.import_module(f"qbjax.cli.{name}").add_parser(sub)
     return parser
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("qbjax")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+INVOCATION: list[str] | None = None
+"""The last command line `main` ran (``["qbjax", ...]``), recorded in sweep manifests."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    global INVOCATION
     parser = build_parser()
+    INVOCATION = ["qbjax", *(sys.argv[1:] if argv is None else argv)]
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
