@@ -91,6 +91,7 @@ import numpy as np
 import pandas as pd
 
 from qbjax import io
+from qbjax.compile_cache import DiskCache, on_device
 from qbjax.config import (
     CHANNELS,
     SCENARIO_KEYS,
@@ -105,7 +106,7 @@ from qbjax.config import (
 from qbjax.errors import ConfigError
 from qbjax.reference import WINDOW_NAMES, Square
 from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
-from qbjax.sampling import factor_table, make_sampler, sample_scenarios
+from qbjax.sampling import factor_table
 from qbjax.stats import paired_table, summarize
 
 FORMAT = 1
@@ -321,16 +322,53 @@ def success_column(df: pd.DataFrame, study: Study) -> np.ndarray:
 
 
 _COMPILED: dict[Any, Any] = {}
-"""Compiled executables of this process, by (what, config, controller, batch, devices)."""
+"""Compiled executables of this process, by (what, config, controller, batch, device)."""
 
 
-def _cached_compile(key, lower):
-    """`lower().compile()` once per key (a sweep rerun in a notebook compiles nothing)."""
-    if key not in _COMPILED:
-        if len(_COMPILED) >= 32:
+def _compile_entry(key, lower, disk: DiskCache | None = None, device=None):
+    """(executable, lowered) of `lower()`, compiled once per key; with `disk`, loaded from
+    or kept in that on-disk cache across processes."""
+    entry = _COMPILED.get(key)
+    if entry is None:
+        lowered = lower()
+        entry = (disk.compile(lowered, device) if disk is not None else lowered.compile(),
+                 lowered)
+        if len(_COMPILED) >= 64:
             _COMPILED.clear()
-        _COMPILED[key] = lower().compile()
-    return _COMPILED[key]
+        _COMPILED[key] = entry
+    return entry
+
+
+def _cached_compile(key, lower, disk: DiskCache | None = None, device=None):
+    """`lower().compile()` once per key (a sweep rerun in a notebook compiles nothing)."""
+    return _compile_entry(key, lower, disk, device)[0]
+
+
+def _sampler(study: Study, batch: int, disk: DiskCache | None):
+    """The study's compiled sampler, ``indices (batch,) -> (scenarios, extra)``.
+
+    The same draws as `qbjax.sampling.make_sampler`, but the seed is an input of the
+    program rather than a constant in it, and the number of rollouts is not part of it: a
+    rerun with another seed or ``--n`` loads the program from the compile cache.
+    """
+    import functools
+
+    from qbjax import sampling
+
+    r = study_to_dict(study)
+    key = ("sampler", json.dumps({k: r[k] for k in SCENARIO_KEYS if k not in ("seed", "rollouts")},
+                                 sort_keys=True, default=str), batch, study.sim.dtype)
+    dtype = np.dtype(study.sim.dtype)
+
+    def sample(seed, idx):
+        seeded = dataclasses.replace(study, seed=seed)
+        return jax.vmap(functools.partial(sampling._sample_one, seeded, dtype))(idx)
+
+    # As jax.random.key(seed) takes a Python int (int64, narrowed without x64).
+    seed = jax.numpy.asarray(np.int64(study.seed))
+    compiled = _cached_compile(
+        key, lambda: jax.jit(sample).lower(seed, np.zeros(batch, np.int32)), disk)
+    return lambda idx: compiled(seed, idx)
 
 
 class _Runner:
@@ -342,14 +380,16 @@ class _Runner:
     (GSPMD or `shard_map`) is optimised differently by XLA (e.g. a division turned into a
     multiplication by a reciprocal in one place and not the other), which moves the last
     bits of some metrics; the single-device program keeps every number independent of the
-    device count. Compiled once per device, concurrently.
+    device count. It is compiled once, for the first device (or loaded from the on-disk
+    cache), and the same executable is loaded onto the others (`on_device`).
     """
 
-    def __init__(self, cfg: SimConfig, name: str, gains, nominal, mesh):
+    def __init__(self, cfg: SimConfig, name: str, gains, nominal, mesh,
+                 disk: DiskCache | None = None):
         from jax.sharding import NamedSharding
         from jax.sharding import PartitionSpec as P
 
-        self.cfg, self.name, self.mesh = cfg, name, mesh
+        self.cfg, self.name, self.mesh, self.disk = cfg, name, mesh, disk
         self.fn = make_rollout(cfg, name, split=False)  # this runner splits the batch itself
         self.devices = list(mesh.devices.flat)
         self.batch = NamedSharding(mesh, P("batch"))
@@ -371,7 +411,7 @@ class _Runner:
         return [jax.tree.unflatten(tree, p) for p in per]
 
     def compile(self, scenarios) -> None:
-        """Compile for batches shaped like `scenarios` (once per device, concurrently)."""
+        """Compile for batches shaped like `scenarios` (once, shared by every device)."""
         if self.compiled is None:
             self._compile(self._shards(scenarios))
 
@@ -386,20 +426,26 @@ class _Runner:
         return jax.tree.map(lambda *xs: np.concatenate(xs), *host)
 
     def _compile(self, shards) -> None:
-        from concurrent.futures import ThreadPoolExecutor
-
         t0 = time.perf_counter()
         b = jax.tree.leaves(shards[0])[0].shape[0]
 
-        def compile_on(i):
-            key = ("rollout", self.cfg, self.name, b, self.devices[i].id,
-                   jax.tree.structure(self.gains[i]),
-                   str(jax.tree.map(lambda x: x.dtype, shards[i])))
-            return _cached_compile(
-                key, lambda: self.fn.lower(self.gains[i], self.nominal[i], shards[i]))
+        def key(i):
+            return ("rollout", self.cfg, self.name, b, self.devices[i].id,
+                    jax.tree.structure(self.gains[i]),
+                    str(jax.tree.map(lambda x: x.dtype, shards[i])))
 
-        with ThreadPoolExecutor(len(self.devices)) as pool:
-            self.compiled = list(pool.map(compile_on, range(len(self.devices))))
+        def lower(i):
+            return self.fn.lower(self.gains[i], self.nominal[i], shards[i])
+
+        first, lowered = _compile_entry(key(0), lambda: lower(0), self.disk, self.devices[0])
+        self.compiled = [first]
+        for i in range(1, len(self.devices)):
+            k = key(i)
+            if k not in _COMPILED:
+                moved = on_device(first, lowered, self.devices[i])
+                if moved is not None:
+                    _COMPILED[k] = moved, lowered
+            self.compiled.append(_cached_compile(k, lambda i=i: lower(i)))
         self.compile_s = time.perf_counter() - t0
 
 
@@ -474,7 +520,8 @@ def _clear(folder: Path) -> None:
 def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
           chunk: int | None = None, force: bool = False, progress: bool = False,
           shard: tuple[int, int] | None = None, devices: int | None = None,
-          check_registry: bool = True, stop_after: int | None = None) -> SweepResult | None:
+          check_registry: bool = True, stop_after: int | None = None,
+          compile_cache: str | os.PathLike | bool | None = None) -> SweepResult | None:
     """Run (or resume) a study and return its results.
 
     Args:
@@ -490,6 +537,9 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         check_registry: see `qbjax.config.load_study`.
         stop_after: raise KeyboardInterrupt after this many parts are written (to test
             resumption).
+        compile_cache: folder of the on-disk cache of compiled programs; None: the default
+            (`qbjax.compile_cache.default_folder`: ``$QBJAX_COMPILE_CACHE`` or
+            ``~/.cache/qbjax/jax``); False: no cache.
 
     Returns:
         The `SweepResult`, or None when this process's shard is done but others are not.
@@ -555,7 +605,11 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
 
     mesh = Mesh(np.array(devs), ("batch",))
     ndev = len(devs)
-    batch = _padded(chunk_rows, ndev)
+    batch = _compiled_batch(chunk_rows, study.execution.chunk, ndev)
+    if compile_cache is None or compile_cache is True:
+        disk = DiskCache.default()
+    else:
+        disk = DiskCache(compile_cache or None)
     nominal = study.nominal().astype(study.sim.dtype)
     by_name = {c.label: c.name for c in study.controllers}
     runners: dict[str, _Runner] = {}
@@ -573,26 +627,28 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     sampler = None
     t0 = time.perf_counter()
     if units:
-        r = study_to_dict(study)
-        key = ("sampler", json.dumps({k: r[k] for k in SCENARIO_KEYS}, sort_keys=True,
-                                     default=str), batch)
-        sampler = _cached_compile(
-            key, lambda: make_sampler(study).lower(np.zeros(batch, np.int32)))
+        sampler = _sampler(study, batch, disk)
     # Compile every program this run needs at once, on as many threads as cores: XLA
     # compiles one program on one core, and a five-controller study needs ten.
     compile_jobs = []
     for lab in dict.fromkeys(lab for _, lab in units):
-        runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh)
+        runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh, disk)
         compile_jobs.append((runners[lab], lambda c=units[0][0]: sampler(
             np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
     rec_runners: dict[str, _Runner] = {}
     if traces_todo:
         rb = _padded(rec_n, ndev)
         rec_idx = np.arange(rb, dtype=np.int32)
-        rec_scen, _ = sample_scenarios(study, rec_idx)
+        if sampler is None or rb > batch:
+            rec_scen = _sampler(study, rb, disk)(rec_idx)[0]
+        else:  # the first rows of the chunk sampler's batch: no other sampler to compile
+            rec_scen = jax.tree.map(lambda v: v[:rb], sampler(np.arange(batch, dtype=np.int32))[0])
         for lab in traces_todo:
-            rec_runners[lab] = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh)
+            rec_runners[lab] = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh, disk)
             compile_jobs.append((rec_runners[lab], lambda: rec_scen))
+    # Largest programs first (the gains' size tells the AFTC from the simple laws), so that
+    # no long compilation starts last.
+    compile_jobs.sort(key=lambda job: -sum(np.size(x) for x in jax.tree.leaves(job[0].gains[0])))
     try:
         if compile_jobs:
             from concurrent.futures import ThreadPoolExecutor
@@ -603,6 +659,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
             bar.set_description_str(study.name)
             bar.reset(total=bar.total)  # the time left from flying, not compiling
         run_rec["compile_s"] += time.perf_counter() - t0
+        run_rec["compile_cache"] = disk.stats()
         current = None
         for c, lab in units:
             t0 = time.perf_counter()
@@ -673,6 +730,21 @@ batch); from two on, a rollout's numbers do not depend on the batch it is flown 
 def _padded(rows: int, ndev: int) -> int:
     """Compiled batch for `rows` rollouts over `ndev` devices (a multiple of ndev)."""
     return max(-(-rows // ndev), MIN_DEVICE_BATCH) * ndev
+
+
+def _compiled_batch(rows: int, chunk: int, ndev: int) -> int:
+    """Compiled batch of chunks of `rows` rollouts (`chunk`: the study's full chunk).
+
+    A study smaller than one chunk flies a power of two per device (at most the full
+    chunk's share), so that studies of other sizes reuse the same compiled programs (a
+    rerun with another ``--n`` loads them from the compile cache); the padding rows are
+    flown and dropped.
+    """
+    need = _padded(rows, ndev)
+    if rows >= chunk:
+        return need
+    per = 1 << (need // ndev - 1).bit_length()
+    return max(min(per, _padded(chunk, ndev) // ndev) * ndev, need)
 
 
 def _traces_name(study: Study) -> str:

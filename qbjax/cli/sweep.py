@@ -55,8 +55,11 @@ def _arguments(p) -> None:
                         "JAX has already started)")
     p.add_argument("--devices", type=int, default=None, help="use the first K local devices")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="keep compiled programs in DIR, so that a rerun skips compiling "
-                   "(as JAX_COMPILATION_CACHE_DIR does)")
+                   help="keep compiled programs in DIR, so that a rerun (another seed or --n "
+                   "too) skips compiling (default: $QBJAX_COMPILE_CACHE, else "
+                   "~/.cache/qbjax/jax)")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="neither read nor write the compile cache")
     p.add_argument("--shard", type=_shard, default=None, metavar="I/N",
                    help="fly only chunk c with c %% N == I (independent processes)")
     p.add_argument("--distributed", action="store_true",
@@ -120,10 +123,8 @@ def _setup_backend(args) -> None:
 
 def run(args) -> int:
     _setup_backend(args)
-    if args.compile_cache:
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+    if args.no_compile_cache and args.compile_cache:
+        raise ConfigError("--compile-cache and --no-compile-cache: choose one")
     from qbjax.config import load_study
 
     study = load_study(args.config, rollouts=args.n, output=args.out)
@@ -137,7 +138,8 @@ def run(args) -> int:
     from qbjax.sweep import format_summary, sweep
 
     result = sweep(study, chunk=args.chunk, force=args.force, progress=not args.no_progress,
-                   shard=args.shard, devices=args.devices, stop_after=args.stop_after)
+                   shard=args.shard, devices=args.devices, stop_after=args.stop_after,
+                   compile_cache=False if args.no_compile_cache else args.compile_cache)
     if result is None:
         print(f"qbjax sweep: shard {args.shard[0]}/{args.shard[1]} done; other shards "
               "remain (rerun without --shard to merge once they finish)", file=sys.stderr)

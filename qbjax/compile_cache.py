@@ -1,0 +1,201 @@
+"""Compiled rollouts kept on disk, and one compiled program shared by every local device.
+
+A sweep compiles one program per controller (and one more per controller when it records
+trajectories); on a 2-core CPU that is most of a small study's wall time. `DiskCache` keeps
+each compiled executable in the user's cache folder, so that a rerun, a resumed sweep or
+another study with the same settings (another seed, another number of rollouts) loads it
+instead of compiling:
+
+    cache = DiskCache.default()            # ~/.cache/qbjax/jax, or $QBJAX_COMPILE_CACHE
+    compiled = cache.compile(jax.jit(f).lower(x))
+
+An entry is keyed by the program's StableHLO text (shapes, dtypes, every constant baked in),
+the JAX and jaxlib versions, the platform, the CPU model and instruction-set flags (XLA
+compiles for the host's CPU) and ``XLA_FLAGS``. Entries are written atomically (a killed run
+leaves no half-written entry); a corrupt or unreadable entry, or a folder that cannot be
+written, costs a warning and a fresh compile, never a failure.
+
+`on_device` moves a compiled single-device program to another device without compiling it
+again: the executable's code does not depend on which CPU device runs it, only its device
+assignment does. (JAX's own persistent cache keys CPU programs by device, so every device
+of a split CPU would compile its own copy.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import platform
+import threading
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ENV = "QBJAX_COMPILE_CACHE"
+"""Environment variable: the cache folder, or ``off`` (also ``0``, ``no``, ``none``, empty)."""
+
+_OFF = ("", "0", "off", "no", "none", "false")
+_FORMAT = b"qbjax-compile-cache-1"
+_SUFFIX = ".xla"
+
+
+def default_folder() -> Path | None:
+    """The cache folder a sweep uses unless told otherwise (None: no cache).
+
+    ``$QBJAX_COMPILE_CACHE`` if set (``off`` disables the cache), else
+    ``$XDG_CACHE_HOME/qbjax/jax``, else ``~/.cache/qbjax/jax``.
+    """
+    v = os.environ.get(ENV)
+    if v is not None:
+        return None if v.strip().lower() in _OFF else Path(v).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "qbjax" / "jax"
+
+
+def _host_fingerprint() -> str:
+    """What a CPU executable depends on besides its program: the CPU and its features."""
+    cpu = [platform.machine(), platform.processor()]
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("model name", "flags", "Features")):
+                cpu.append(line)
+                if line.startswith(("flags", "Features")):
+                    break
+    except OSError:
+        pass
+    return "\n".join(cpu)
+
+
+class DiskCache:
+    """Compiled executables in a folder, one file per program (see the module docstring).
+
+    Attributes:
+        folder: the cache folder, or None when caching is off (or the folder is unusable).
+        hits, misses, writes: counts since this object was made (a sweep reports them).
+    """
+
+    def __init__(self, folder: str | os.PathLike | None):
+        self.folder = None if folder is None else Path(folder).expanduser()
+        self.hits = self.misses = self.writes = 0
+        self._lock = threading.Lock()
+        if self.folder is not None:
+            try:
+                self.folder.mkdir(parents=True, exist_ok=True)
+                probe = self.folder / f".probe-{os.getpid()}-{threading.get_ident()}"
+                probe.write_bytes(b"")
+                probe.unlink()
+            except OSError as exc:
+                warnings.warn(f"compile cache {self.folder}: not usable ({exc}); compiling "
+                              "without it", RuntimeWarning, stacklevel=2)
+                self.folder = None
+
+    @classmethod
+    def default(cls) -> DiskCache:
+        """The cache in `default_folder()`."""
+        return cls(default_folder())
+
+    def stats(self) -> dict:
+        return {"folder": None if self.folder is None else str(self.folder),
+                "hits": self.hits, "misses": self.misses, "writes": self.writes}
+
+    def key(self, lowered) -> str:
+        """The entry name of a lowered program."""
+        dev = jax.devices()[0]
+        h = hashlib.sha256(_FORMAT)
+        for part in (jax.__version__, jax.lib.__version__, dev.platform,
+                     dev.client.platform_version, dev.device_kind, _host_fingerprint(),
+                     os.environ.get("XLA_FLAGS", ""), str(lowered.in_tree),
+                     str(lowered.out_tree), lowered.as_text()):
+            h.update(part.encode())
+            h.update(b"\0")
+        return h.hexdigest()
+
+    def compile(self, lowered, device=None):
+        """`lowered.compile()`, or the executable this cache holds for it.
+
+        Args:
+            lowered: a single-device program (`jax.stages.Lowered`).
+            device: the device `lowered` runs on (default: the first device).
+        """
+        device = device or jax.devices()[0]
+        if self.folder is None:
+            return lowered.compile()
+        key = self.key(lowered)
+        path = self.folder / (key + _SUFFIX)
+        compiled = None
+        if path.is_file():
+            try:
+                compiled = _load(path.read_bytes(), lowered.in_tree, lowered.out_tree,
+                                 device)
+            except Exception as exc:  # noqa: BLE001 - any unreadable entry is a miss
+                warnings.warn(f"compile cache {path}: unreadable entry ({type(exc).__name__}: "
+                              f"{exc}); compiling anew", RuntimeWarning, stacklevel=2)
+                path.unlink(missing_ok=True)
+        if compiled is not None:
+            with self._lock:
+                self.hits += 1
+            return compiled
+        with self._lock:
+            self.misses += 1
+        compiled = lowered.compile()
+        try:
+            payload = _serialize(compiled)
+        except Exception:  # noqa: BLE001 - an executable JAX cannot serialize is not kept
+            return compiled
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}-{threading.get_ident()}")
+        try:
+            tmp.write_bytes(payload)
+            os.replace(tmp, path)
+            with self._lock:
+                self.writes += 1
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            warnings.warn(f"compile cache {self.folder}: could not write ({exc}); going on "
+                          "without it", RuntimeWarning, stacklevel=2)
+        return compiled
+
+
+def _serialize(compiled) -> bytes:
+    from jax.experimental.serialize_executable import serialize
+
+    payload, _, _ = serialize(compiled)
+    return payload
+
+
+def _load(payload: bytes, in_tree, out_tree, device):
+    """A serialized single-device executable, loaded onto `device`."""
+    from jax._src import compiler
+    from jax._src.lib import xla_client as xc
+    from jax.experimental.serialize_executable import _JaxPjrtUnpickler
+
+    class Unpickler(_JaxPjrtUnpickler):
+        # Every device the executable names is `device` (it is a single-device program).
+        def persistent_load(self, pid):
+            if pid[0] == "device":
+                return device
+            if pid[0] == "exec":
+                opts = compiler.get_compile_options(
+                    num_replicas=1, num_partitions=1, device_assignment=np.array([[device]]))
+                return self.backend.deserialize_executable(
+                    pid[1], xc.DeviceList((device,)), opts)
+            return super().persistent_load(pid)
+
+    unloaded, args_flat, no_kwargs = Unpickler(io.BytesIO(payload), device.client,
+                                               [device]).load()
+    return jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_flat), out_tree,
+                               no_kwargs=no_kwargs)
+
+
+def on_device(compiled, lowered, device):
+    """The compiled single-device program `compiled` (of `lowered`), to run on `device`.
+
+    None where the executable cannot be moved (the caller then compiles for `device`).
+    """
+    try:
+        return _load(_serialize(compiled), lowered.in_tree, lowered.out_tree, device)
+    except Exception:  # noqa: BLE001 - moving is an optimisation; compiling always works
+        return None
+
