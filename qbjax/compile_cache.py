@@ -120,31 +120,34 @@ class DiskCache:
             lowered: a single-device program (`jax.stages.Lowered`).
             device: the device `lowered` runs on (default: the first device).
         """
+        return self.compile_payload(lowered, device)[0]
+
+    def compile_payload(self, lowered, device=None):
+        """`compile`, and the executable's serialized form for `on_device` (or None)."""
         device = device or jax.devices()[0]
-        if self.folder is None:
-            return lowered.compile()
+        if self.folder is None or _jax_cache_on():
+            compiled = lowered.compile()
+            return compiled, _payload(compiled)
         key = self.key(lowered)
         path = self.folder / (key + _SUFFIX)
-        compiled = None
         if path.is_file():
             try:
-                compiled = _load(path.read_bytes(), lowered.in_tree, lowered.out_tree,
-                                 device)
+                payload = path.read_bytes()
+                compiled = _load(payload, lowered.in_tree, lowered.out_tree, device)
             except Exception as exc:  # noqa: BLE001 - any unreadable entry is a miss
                 warnings.warn(f"compile cache {path}: unreadable entry ({type(exc).__name__}: "
-                              f"{exc}); compiling anew", RuntimeWarning, stacklevel=2)
+                              f"{exc}); compiling anew", RuntimeWarning, stacklevel=3)
                 path.unlink(missing_ok=True)
-        if compiled is not None:
-            with self._lock:
-                self.hits += 1
-            return compiled
+            else:
+                with self._lock:
+                    self.hits += 1
+                return compiled, payload
         with self._lock:
             self.misses += 1
         compiled = lowered.compile()
-        try:
-            payload = _serialize(compiled)
-        except Exception:  # noqa: BLE001 - an executable JAX cannot serialize is not kept
-            return compiled
+        payload = _payload(compiled)
+        if payload is None:
+            return compiled, None
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}-{threading.get_ident()}")
         try:
             tmp.write_bytes(payload)
@@ -154,8 +157,28 @@ class DiskCache:
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             warnings.warn(f"compile cache {self.folder}: could not write ({exc}); going on "
-                          "without it", RuntimeWarning, stacklevel=2)
-        return compiled
+                          "without it", RuntimeWarning, stacklevel=3)
+        return compiled, payload
+
+
+def _jax_cache_on() -> bool:
+    """Whether JAX's own persistent cache is on (``JAX_COMPILATION_CACHE_DIR``).
+
+    Its executables come back deserialized, and (jaxlib 0.10) serializing a deserialized
+    CPU executable again loses its code; so with JAX's cache on, it does the caching alone.
+    """
+    return bool(jax.config.jax_compilation_cache_dir) and bool(
+        jax.config.jax_enable_compilation_cache)
+
+
+def _payload(compiled) -> bytes | None:
+    """The serialized form of a freshly compiled executable (None: not serializable)."""
+    if _jax_cache_on():
+        return None
+    try:
+        return _serialize(compiled)
+    except Exception:  # noqa: BLE001 - an executable JAX cannot serialize is not kept
+        return None
 
 
 def _serialize(compiled) -> bytes:
@@ -189,13 +212,16 @@ def _load(payload: bytes, in_tree, out_tree, device):
                                no_kwargs=no_kwargs)
 
 
-def on_device(compiled, lowered, device):
-    """The compiled single-device program `compiled` (of `lowered`), to run on `device`.
+def on_device(payload: bytes | None, lowered, device):
+    """The compiled single-device program `lowered` with the serialized executable
+    `payload` (`DiskCache.compile_payload`), loaded to run on `device`.
 
     None where the executable cannot be moved (the caller then compiles for `device`).
     """
+    if payload is None:
+        return None
     try:
-        return _load(_serialize(compiled), lowered.in_tree, lowered.out_tree, device)
+        return _load(payload, lowered.in_tree, lowered.out_tree, device)
     except Exception:  # noqa: BLE001 - moving is an optimisation; compiling always works
         return None
 

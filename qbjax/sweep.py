@@ -326,13 +326,12 @@ _COMPILED: dict[Any, Any] = {}
 
 
 def _compile_entry(key, lower, disk: DiskCache | None = None, device=None):
-    """(executable, lowered) of `lower()`, compiled once per key; with `disk`, loaded from
-    or kept in that on-disk cache across processes."""
+    """(executable, lowered, serialized executable or None) of `lower()`, compiled once per
+    key; with `disk`, loaded from or kept in that on-disk cache across processes."""
     entry = _COMPILED.get(key)
     if entry is None:
         lowered = lower()
-        entry = (disk.compile(lowered, device) if disk is not None else lowered.compile(),
-                 lowered)
+        entry = (*(disk or DiskCache(None)).compile_payload(lowered, device), lowered)
         if len(_COMPILED) >= 64:
             _COMPILED.clear()
         _COMPILED[key] = entry
@@ -437,14 +436,15 @@ class _Runner:
         def lower(i):
             return self.fn.lower(self.gains[i], self.nominal[i], shards[i])
 
-        first, lowered = _compile_entry(key(0), lambda: lower(0), self.disk, self.devices[0])
+        first, payload, lowered = _compile_entry(key(0), lambda: lower(0), self.disk,
+                                                 self.devices[0])
         self.compiled = [first]
         for i in range(1, len(self.devices)):
             k = key(i)
             if k not in _COMPILED:
-                moved = on_device(first, lowered, self.devices[i])
+                moved = on_device(payload, lowered, self.devices[i])
                 if moved is not None:
-                    _COMPILED[k] = moved, lowered
+                    _COMPILED[k] = moved, payload, lowered
             self.compiled.append(_cached_compile(k, lambda i=i: lower(i)))
         self.compile_s = time.perf_counter() - t0
 
