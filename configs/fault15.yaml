@@ -1,10 +1,10 @@
 # The thesis' Chapter 5 scenario (§5.2): a 15 % loss of effectiveness of rotor 4 at t = 20 s,
 # on the 0.5 m square, flown by all five controllers under parameter uncertainty, sensor
-# noise and a random gyroscopic disturbance. Every controller flies the same 200 sampled
-# scenarios (a few minutes on a 2-core laptop); `--n 10000` for the paper-size study.
+# noise and a random gyroscopic disturbance. Every controller flies the same 1,000 sampled
+# scenarios; `--n 10000` for the paper-size study.
 name: fault15
 seed: 2011
-rollouts: 200
+rollouts: 1000
 controllers: [flc, smc, bsc, pftc, aftc]   # aftc: fault knowledge from the FDD
 sim:
   duration: 84.0

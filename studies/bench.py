@@ -15,10 +15,18 @@ Measured in the same run:
 - every controller in `qbjax.controllers.REGISTRY` at batch 1,000 and 10,000 with noise;
 - with `--variants`, what each optimisation is worth (noise blocks, devices, unrolling,
   the rollout before the optimisations when `--before` names a checkout of it);
-- reverse mode over a full flight with and without `remat` (time and peak memory).
+- reverse mode over a full flight with and without `remat` (time and peak memory);
+- with `--peers`, two peers at batches 1 / 100 / 10,000 (`--peer-batches`), each in its own
+  process, beside qbjax's SMC measured in the same run: a plain-JAX rollout of the same plant
+  (jit + vmap + `lax.scan`, RK4 at 400 Hz, a PD controller, no sensors, faults, crash
+  detection or metrics), and crazyflow (PyPI, its own virtual environment since it pins its
+  own JAX; created by this script under ``results/scratch/crazyflow-venv`` unless
+  `--crazyflow-python` names one), its default first-principles model stepped by its Euler
+  `lax.scan` at 500 Hz under its state controller (drone-steps = worlds x steps).
 
     python studies/bench.py                  # writes results/bench/bench.md and .jsonl
     python studies/bench.py --quick          # short flights, a smoke test
+    python studies/bench.py --peers --batches 1,100,10000 --controller-batches 10000
 """
 
 from __future__ import annotations
@@ -147,19 +155,154 @@ def _work_grad(a: dict) -> dict:
             "rate": a["batch"] * cfg.n_physics / wall}
 
 
+def _work_plain(a: dict) -> dict:
+    """The same plant written plainly: one vehicle's (16,) state, jnp.sin/cos, RK4, a PD law,
+    `lax.scan` over control periods, `vmap` over the batch, one `jit`."""
+    import jax
+    import jax.numpy as jnp
+
+    from qbjax.params import nominal_params
+
+    p = nominal_params().astype(jnp.float32)
+    dt, sub = 0.0025, 2
+    n_control = int(round(a["duration"] / (dt * sub)))
+
+    def f(x, F_cmd, m):
+        _, xd, _, yd, _, zd, th, thd, ph, phd, ps, psd = x[:12]
+        F = x[12:]
+        u1 = jnp.sum(F) / m
+        sth, cth, sph, cph = jnp.sin(th), jnp.cos(th), jnp.sin(ph), jnp.cos(ph)
+        sps, cps = jnp.sin(ps), jnp.cos(ps)
+        return jnp.stack([
+            xd, u1 * (cph * sth * cps + sph * sps) - p.dx * xd,
+            yd, u1 * (cph * sth * sps - sph * cps) - p.dy * yd,
+            zd, u1 * cph * cth - p.g - p.dz * zd,
+            thd, (p.Jy - p.Jz) / p.Jx * phd * psd + p.l * (F[0] - F[1]) / p.Jx - p.dtheta * thd,
+            phd, (p.Jz - p.Jx) / p.Jy * thd * psd + p.l * (F[2] - F[3]) / p.Jy - p.dphi * phd,
+            psd, (p.Jx - p.Jy) / p.Jz * thd * phd + p.c * (F[0] + F[1] - F[2] - F[3]) / p.Jz
+            - p.dpsi * psd,
+            *(p.omega_act * (F_cmd - F)),
+        ])
+
+    def pd(x, ref, m):
+        e = ref - x[0:6:2]
+        ev = -x[1:6:2]
+        acc = 2.0 * e + 2.5 * ev  # desired acceleration (x, y, z)
+        th_d = jnp.clip(acc[0] / p.g, -0.3, 0.3)
+        ph_d = jnp.clip(-acc[1] / p.g, -0.3, 0.3)
+        u1 = (p.g + acc[2]) / (jnp.cos(x[6]) * jnp.cos(x[8]))
+        u2 = 40.0 * (th_d - x[6]) - 10.0 * x[7]
+        u3 = 40.0 * (ph_d - x[8]) - 10.0 * x[9]
+        u4 = 10.0 * (0.0 - x[10]) - 4.0 * x[11]
+        s12, s34 = 0.5 * (m * u1 + p.Jz * u4), 0.5 * (m * u1 - p.Jz * u4)
+        d12, d34 = p.Jx * u2, p.Jy * u3
+        F = jnp.stack([0.5 * (s12 + d12), 0.5 * (s12 - d12), 0.5 * (s34 + d34),
+                       0.5 * (s34 - d34)])
+        return jnp.clip(F, 0.0, p.F_max)
+
+    def one(m):
+        ref = jnp.array([0.5, 0.5, 1.0], jnp.float32)
+
+        def period(x, _):
+            F_cmd = pd(x, ref, m)
+            for _ in range(sub):
+                k1 = f(x, F_cmd, m)
+                k2 = f(x + 0.5 * dt * k1, F_cmd, m)
+                k3 = f(x + 0.5 * dt * k2, F_cmd, m)
+                k4 = f(x + dt * k3, F_cmd, m)
+                x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            return x, None
+
+        x, _ = jax.lax.scan(period, jnp.zeros(16, jnp.float32), None, length=n_control)
+        return x
+
+    B = a["batch"]
+    masses = p.m * (1.0 + 0.05 * jnp.sin(jnp.arange(B, dtype=jnp.float32)))
+    fn = jax.jit(jax.vmap(one))
+    t0 = time.perf_counter()
+    compiled = fn.lower(masses).compile()
+    compile_s = time.perf_counter() - t0
+    walls = []
+    for _ in range(a["reps"]):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(masses))
+        walls.append(time.perf_counter() - t0)
+    steps = B * n_control * sub
+    return {"compile_s": compile_s, "wall_s": min(walls), "walls": walls, "steps": steps,
+            "rate": steps / min(walls), "devices": len(jax.devices()),
+            "final_z_mean": float(jnp.mean(out[:, 4]))}
+
+
+def _work_crazyflow(a: dict) -> dict:
+    """crazyflow's own rollout: `Sim.step(n)`, its jitted Euler `lax.scan` (own venv)."""
+    import jax
+    import jax.numpy as jnp
+    from crazyflow.control import Control
+    from crazyflow.sim import Sim
+
+    B = a["batch"]
+    sim = Sim(n_worlds=B, n_drones=1, control=Control.state)
+    sim.reset()
+    cmd = jnp.zeros((B, 1, 16)).at[..., 2].set(0.5).at[..., 12].set(1.0)  # hover at 0.5 m
+    sim.state_control(cmd)
+    n = max(1, int(round(a["duration"] * sim.freq)))
+    t0 = time.perf_counter()
+    sim.step(n)  # compiles (the first call also marks the MuJoCo data stale: a retrace)
+    jax.block_until_ready(sim.data)
+    sim.step(n)
+    jax.block_until_ready(sim.data)
+    compile_s = time.perf_counter() - t0
+    walls = []
+    for _ in range(a["reps"]):
+        t0 = time.perf_counter()
+        sim.step(n)
+        jax.block_until_ready(sim.data)
+        walls.append(time.perf_counter() - t0)
+    import crazyflow
+
+    return {"compile_s": compile_s, "wall_s": min(walls), "walls": walls, "steps": B * n,
+            "rate": B * n / min(walls), "devices": len(jax.devices()), "freq": sim.freq,
+            "integrator": str(sim.integrator), "dynamics": str(sim.dynamics),
+            "z_mean": float(jnp.mean(sim.data.states.pos[..., 2])),
+            "versions": {"crazyflow": getattr(crazyflow, "__version__", "?"),
+                         "jax": jax.__version__}}
+
+
 def worker(spec: str) -> int:
     a = json.loads(spec)
     if a.get("before"):
         sys.path.insert(0, a["before"])
     fn = {"jax": _work_jax, "numpy": _work_numpy, "numpy-loop": _work_numpy,
-          "grad": _work_grad}[a["impl"]]
+          "grad": _work_grad, "plain": _work_plain, "crazyflow": _work_crazyflow}[a["impl"]]
     res = fn(a)
     res["maxrss_mib"] = _rss_mib()
-    import qbjax
+    if a["impl"] != "crazyflow":
+        import qbjax
 
-    res["qbjax"] = str(Path(qbjax.__file__).parent)
+        res["qbjax"] = str(Path(qbjax.__file__).parent)
     print("RESULT " + json.dumps(res), flush=True)
     return 0
+
+
+def crazyflow_python(args) -> tuple[str | None, str]:
+    """The crazyflow virtual environment's python (made here if missing), or None and why."""
+    if args.crazyflow_python:
+        return args.crazyflow_python, "given"
+    venv = Path(args.crazyflow_venv)
+    py = venv / "bin" / "python"
+    if not py.is_file():
+        try:
+            subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True,
+                           capture_output=True, text=True, timeout=600)
+            subprocess.run([str(py), "-m", "pip", "install", "-q", f"crazyflow=={CRAZYFLOW}"],
+                           check=True, capture_output=True, text=True, timeout=1800)
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired, OSError) as exc:
+            err = getattr(exc, "stderr", "") or str(exc)
+            return None, f"could not create {venv} with crazyflow {CRAZYFLOW}: {err[-500:]}"
+    return str(py), f"{venv} (pip install crazyflow=={CRAZYFLOW})"
+
+
+CRAZYFLOW = "0.4.0"
 
 
 # --- driver ----------------------------------------------------------------------------------
@@ -175,9 +318,13 @@ def measure(spec: dict, timeout: float) -> dict:
     env["JAX_PLATFORMS"] = "cpu"
     if spec.get("before"):
         env["PYTHONPATH"] = spec["before"]
+    python = sys.executable
+    if spec["impl"] == "crazyflow":  # its own environment and JAX; nothing of qbjax
+        python = spec["python"]
+        env.pop("PYTHONPATH", None)
     t0 = time.perf_counter()
     try:
-        p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], env=env,
+        p = subprocess.run([python, __file__, "--worker", json.dumps(spec)], env=env,
                            capture_output=True, text=True, timeout=timeout)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
         res = json.loads(lines[-1][7:]) if lines else {"error": p.stderr[-2000:]}
@@ -207,7 +354,7 @@ def report(res: list[dict], args) -> str:
          f"NumPy per-rollout loop {args.loop_rollouts} rollouts x {args.loop_duration:g} s, "
          "rates extrapolated (cost per step is constant).", ""]
     dv = args.devices
-    for noise in (True, False):
+    for noise in args.noise_modes:
         L += [f"## Sensor noise {'on' if noise else 'off'}", "",
               f"| batch | JAX ({dv} dev) | compile | peak | JAX (1 dev) | NumPy vectorised | "
               "NumPy loop | JAX / NumPy-vec | JAX / NumPy-loop |", "|" + "---|" * 9]
@@ -236,6 +383,31 @@ def report(res: list[dict], args) -> str:
             rel = f"{r['rate'] / s['rate']:.2f}" if s else "—"
             L.append(f"| {r['controller']} | {r['batch']} | {_fmt_rate(r['rate'])} | {rel} | "
                      f"{r['compile_s']:.1f} s | {r['maxrss_mib']:.0f} MiB |")
+        L.append("")
+    if getattr(args, "peers", False):
+        L += ["## Peers (same run, each in its own process, 1 device each)", "",
+              f"qbjax: SMC rollout as above (noise, faults machinery, crash detection and "
+              f"metrics on; RK4 at 400 Hz). Plain JAX: the same plant, RK4 at 400 Hz, a PD law "
+              f"(no sensors, crash detection or metrics). crazyflow {CRAZYFLOW}: "
+              f"{args.crazyflow_note}; Euler at 500 Hz. Flights of {args.peer_duration:g} s "
+              "for the peers (their cost per step is constant).", "",
+              "| batch | qbjax (1 dev) | qbjax (2 dev) | plain JAX PD | crazyflow | "
+              "qbjax / plain (1 dev) | qbjax / crazyflow (1 dev) | qbjax (2 dev) / crazyflow |",
+              "|" + "---|" * 8]
+        for B in args.peer_batches:
+            q1 = _row(res, ("impl", "jax"), ("batch", B), ("noise", True), ("devices", 1),
+                      ("controller", "smc"), ("tag", "main"))
+            q2 = _row(res, ("impl", "jax"), ("batch", B), ("noise", True),
+                      ("devices", args.devices), ("controller", "smc"), ("tag", "main"))
+            pl = _row(res, ("impl", "plain"), ("batch", B))
+            cf = _row(res, ("impl", "crazyflow"), ("batch", B))
+
+            def ratio(x, y):
+                return f"{x['rate'] / y['rate']:.2f}x" if x and y else "—"
+
+            L.append(f"| {B} | {_fmt_rate(q1 and q1['rate'])} | {_fmt_rate(q2 and q2['rate'])} | "
+                     f"{_fmt_rate(pl and pl['rate'])} | {_fmt_rate(cf and cf['rate'])} | "
+                     f"{ratio(q1, pl)} | {ratio(q1, cf)} | {ratio(q2, cf)} |")
         L.append("")
     var = [r for r in res if r.get("tag") == "variant" and "rate" in r]
     if var:
@@ -270,16 +442,18 @@ def plan(args) -> list[dict]:
 
     base = {"duration": args.duration, "reps": args.reps, "xla_flags_all": args.xla_flags}
     specs = []
-    for noise in (True, False):
+    for noise in args.noise_modes:
         for B in args.batches:
             reps = 1 if B * args.duration > 2e5 else args.reps
             for dv in sorted({1, args.devices}):
                 specs.append({**base, "impl": "jax", "tag": "main", "controller": "smc",
                               "batch": B, "noise": noise, "devices": dv, "reps": reps})
-            specs.append({"impl": "numpy", "batch": B, "noise": noise,
-                          "duration": args.numpy_duration})
-        specs.append({"impl": "numpy-loop", "batch": args.loop_rollouts, "noise": noise,
-                      "duration": args.loop_duration})
+            if not args.no_numpy:
+                specs.append({"impl": "numpy", "batch": B, "noise": noise,
+                              "duration": args.numpy_duration})
+        if not args.no_numpy:
+            specs.append({"impl": "numpy-loop", "batch": args.loop_rollouts, "noise": noise,
+                          "duration": args.loop_duration})
     for name in REGISTRY:
         for B in args.controller_batches:
             specs.append({**base, "impl": "jax", "tag": "controllers", "controller": name,
@@ -313,6 +487,15 @@ def plan(args) -> list[dict]:
                        "devices": 1, "before": args.before},
                       {**v, "name": "before, noise off", "devices": 1, "noise": False,
                        "before": args.before}]
+    if args.peers:
+        for B in args.peer_batches:
+            reps = 1 if B * args.peer_duration > 2e5 else args.reps
+            specs.append({"impl": "plain", "batch": B, "duration": args.peer_duration,
+                          "reps": reps, "devices": 1, "xla_flags_all": args.xla_flags})
+            if args.crazyflow_py:
+                specs.append({"impl": "crazyflow", "batch": B, "duration": args.peer_duration,
+                              "reps": reps, "devices": 1, "python": args.crazyflow_py,
+                              "xla_flags_all": args.xla_flags})
     if args.grad:
         for remat in (False, True):
             specs.append({"impl": "grad", "batch": args.grad_batch, "remat": remat,
@@ -341,6 +524,15 @@ def main(argv=None) -> int:
                     help="XLA flags for every JAX measurement, e.g. "
                          "--xla_cpu_multi_thread_eigen=false")
     ap.add_argument("--timeout", type=float, default=1800.0)
+    ap.add_argument("--no-numpy", action="store_true", help="skip the NumPy baselines")
+    ap.add_argument("--noise", default="on,off", help="sensor noise settings to measure")
+    ap.add_argument("--peers", action="store_true", help="also plain JAX and crazyflow")
+    ap.add_argument("--peer-batches", default="1,100,10000")
+    ap.add_argument("--peer-duration", type=float, default=10.0, help="peer flights [s]")
+    ap.add_argument("--crazyflow-python", default=None,
+                    help="python of an environment with crazyflow (default: made by the script)")
+    ap.add_argument("--crazyflow-venv", default=str(ROOT / "results" / "scratch"
+                                                    / "crazyflow-venv"))
     ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "bench.md"))
     args = ap.parse_args(argv)
     if args.worker:
@@ -350,7 +542,13 @@ def main(argv=None) -> int:
         args.variant_duration = 4.0
     args.xla_flags = args.xla_flags.split()
     args.batches = [int(b) for b in args.batches.split(",")]
-    args.controller_batches = [int(b) for b in args.controller_batches.split(",")]
+    args.controller_batches = [int(b) for b in args.controller_batches.split(",") if b]
+    args.peer_batches = [int(b) for b in args.peer_batches.split(",")]
+    args.noise_modes = [m.strip() == "on" for m in args.noise.split(",")]
+    args.crazyflow_py, args.crazyflow_note = None, ""
+    if args.peers:
+        args.crazyflow_py, args.crazyflow_note = crazyflow_python(args)
+        print(f"crazyflow: {args.crazyflow_note}", flush=True)
     args.load_start = " ".join(f"{x:.1f}" for x in os.getloadavg())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

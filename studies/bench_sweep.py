@@ -10,6 +10,15 @@ rollout's in the same process, on the same machine, at the same batch size.
 
 Prints a table and writes ``bench.json`` beside the sweep's results. Peak memory is the
 process' maximum resident set (it includes JAX, the compiled programs and the merge).
+
+``--quickstart`` times the quick start instead, ``qbjax sweep configs/fault15.yaml`` as a new
+user runs it, each run a fresh process on both cores (two JAX CPU devices) from start to
+exit: cold (empty compile cache), then warm (the same study with another seed, and with
+another ``--n``), for this checkout and, with ``--before DIR``, for another checkout of
+qbjax (e.g. ``git archive <commit> | tar -x -C DIR``) in the same run, the two alternating,
+so that a loaded machine skews both alike; the ratios are what to read::
+
+    python studies/bench_sweep.py --quickstart --before /tmp/qbjax-before
 """
 
 from __future__ import annotations
@@ -47,10 +56,105 @@ def hardware() -> dict:
     return info
 
 
+# --- the quick start, cold and warm, against another checkout -------------------------------
+
+_WORKER = r"""
+import json, os, sys, time
+t0 = time.perf_counter()
+import jax
+jax.config.update("jax_num_cpu_devices", min(os.cpu_count() or 1, 8))
+import inspect
+from qbjax.config import load_study
+from qbjax.sweep import sweep
+a = json.loads(sys.argv[1])
+study = load_study(a["config"], rollouts=a["n"], output=a["out"]).replace(seed=a["seed"])
+kw = {}
+if "compile_cache" in inspect.signature(sweep).parameters:
+    kw["compile_cache"] = a["cache"] or False
+r = sweep(study, force=True, **kw)
+run = r.manifest["runs"][-1]
+print("RESULT " + json.dumps({"wall_in_process_s": time.perf_counter() - t0,
+      "compile_s": run["compile_s"], "fly_s": run["fly_s"], "traces_s": run["traces_s"],
+      "merge_s": r.manifest["merge_s"], "batch": run["batch"],
+      "compile_cache": run.get("compile_cache"), "peak_rss_mib": r.manifest["peak_rss_mib"],
+      "success": {c: float(r.summary.query("group == 'all' and controller == @c")
+                           ["success_rate"].iloc[0]) for c in r.summary["controller"].unique()}}))
+"""
+
+
+def _quick_run(code: str, spec: dict) -> dict:
+    """One quick-start run in a fresh process; the wall time from start to exit."""
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": code, "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    if spec.get("jax_cache"):  # JAX's own persistent cache (all the code before had)
+        env["JAX_COMPILATION_CACHE_DIR"] = spec["jax_cache"]
+    else:
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", _WORKER, json.dumps(spec)], env=env, cwd=code,
+                       capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+    res = json.loads(lines[-1][7:]) if lines else {"error": p.stderr[-1500:]}
+    return {**spec, **res, "wall_s": wall, "load_before": load, "load_after": os.getloadavg()[0]}
+
+
+def quickstart(args) -> int:
+    """Cold and warm quick starts of this checkout and of `args.before`, alternating."""
+    import shutil
+
+    scratch = Path(args.out) / "quickstart"
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir(parents=True)
+    codes = {"this": str(ROOT)}
+    if args.before:
+        codes["before"] = str(Path(args.before).resolve())
+    n, seed = args.n, 2011
+    steps = [("cold", n, seed), ("warm, another seed", n, seed + 1),
+             ("warm, another --n", max(2, (7 * n) // 10), seed + 2)]
+    res = []
+    out = Path(args.record) if args.record else None
+    for step, nn, sd in steps:
+        for name, code in codes.items():
+            if name == "before" and step == "warm, another --n" and not args.before_all:
+                continue  # the code before cached nothing by default: as another seed
+            cache = scratch / f"cache-{name}"
+            spec = {"code": name, "step": step, "config": str(Path(code) / "configs"
+                                                              / "fault15.yaml"),
+                    "n": nn, "seed": sd, "out": str(scratch / f"out-{name}"),
+                    "cache": str(cache) if name == "this" else None,
+                    "jax_cache": str(cache) if name == "before" and args.before_jax_cache
+                    else None}
+            r = _quick_run(code, spec)
+            res.append(r)
+            nan = float("nan")
+            print(f"{name:6s} {step:20s} n={nn:5d}: wall {r['wall_s']:.1f} s, compile "
+                  f"{r.get('compile_s', nan):.1f} s, fly {r.get('fly_s', nan):.1f} s, "
+                  f"merge {r.get('merge_s', nan):.1f} s "
+                  f"{r.get('compile_cache') or ''} {r.get('error', '')[-400:]}", flush=True)
+            if out:
+                with out.open("a") as fh:
+                    fh.write(json.dumps(r) + "\n")
+    if "before" in codes:
+        print("\nratios this / before (wall):")
+        for step, _, _ in steps:
+            a = next(r for r in res if r["code"] == "this" and r["step"] == step)
+            b = next((r for r in res if r["code"] == "before" and r["step"] == step), None)
+            if b is None:
+                continue
+            print(f"  {step:20s} {a['wall_s'] / b['wall_s']:.2f}  (this {a['wall_s']:.1f} s, "
+                  f"before {b['wall_s']:.1f} s)")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "fault15.yaml"))
-    ap.add_argument("--n", type=int, default=10000, help="rollouts per controller")
+    ap.add_argument("--n", type=int, default=None,
+                    help="rollouts per controller (default 10000; --quickstart 1000)")
     ap.add_argument("--chunk", type=int, default=None, help="rollouts per compiled call")
     ap.add_argument("--controllers", default=None, help="comma-separated subset (labels)")
     ap.add_argument("--out", default=str(ROOT / "results" / "scratch" / "bench_sweep"))
@@ -58,7 +162,19 @@ def main(argv=None) -> int:
                     help="split the CPU into this many JAX devices")
     ap.add_argument("--no-bare", action="store_true", help="skip the bare-rollout comparison")
     ap.add_argument("--repeats", type=int, default=3, help="timed bare calls per controller")
+    ap.add_argument("--quickstart", action="store_true",
+                    help="time the quick start cold and warm instead (see the docstring)")
+    ap.add_argument("--before", default=None, help="--quickstart: another checkout to compare")
+    ap.add_argument("--before-jax-cache", action="store_true",
+                    help="--quickstart: give the other checkout JAX's persistent cache")
+    ap.add_argument("--record", default=None, help="--quickstart: append results to this JSONL")
+    ap.add_argument("--before-all", action="store_true",
+                    help="--quickstart: the other checkout also for the run with another --n")
     args = ap.parse_args(argv)
+    if args.quickstart:
+        args.n = args.n or 1000
+        return quickstart(args)
+    args.n = args.n or 10000
 
     import jax
 
