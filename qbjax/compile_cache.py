@@ -15,6 +15,9 @@ compiles for the host's CPU) and ``XLA_FLAGS``. Entries are written atomically (
 leaves no half-written entry); a corrupt or unreadable entry, or a folder that cannot be
 written, costs a warning and a fresh compile, never a failure.
 
+Like JAX's own persistent cache, the folder is trusted: an entry is loaded as executable
+code, so it must not be writable by anyone you would not let run code on your machine.
+
 `on_device` moves a compiled single-device program to another device without compiling it
 again: the executable's code does not depend on which CPU device runs it, only its device
 assignment does. (JAX's own persistent cache keys CPU programs by device, so every device

@@ -32,11 +32,15 @@ share on its local devices and writes its own parts into the shared results fold
     for i in 0 1 2 3; do qbjax sweep STUDY --shard $i/4 & done; wait; qbjax sweep STUDY
 
 Compilation. Each controller's rollout is compiled once per run (plus once more when
-trajectories are recorded), all programs concurrently; ``--compile-cache DIR`` (or JAX's
-``JAX_COMPILATION_CACHE_DIR``) keeps them on disk so that a rerun, a resumed sweep or
-another study with the same settings loads instead of compiling (on the 2-core CPU, a tiny
-study's compile went from 8.7 s to 2.7 s). ``--host-devices K`` splits a CPU into K JAX
-devices, each flying its share of the chunk.
+trajectories are recorded), all programs concurrently, for the first device only: the other
+devices load the same executable (`qbjax.compile_cache.on_device`). Compiled programs are
+kept on disk (`qbjax.compile_cache`: ``~/.cache/qbjax/jax`` by default, ``--compile-cache
+DIR`` or ``$QBJAX_COMPILE_CACHE`` to choose, ``--no-compile-cache`` to opt out), so that a
+rerun, a resumed sweep or another study with the same settings loads them instead of
+compiling. Neither the seed nor the number of rollouts is part of a program: the seed is an
+input of the sampler, every chunk has the same shape (the last one padded), and a study
+smaller than one chunk is padded to a power of two per device. ``--host-devices K`` splits
+a CPU into K JAX devices, each flying its share of the chunk.
 
 Results folder layout (``<output>/``)::
 
