@@ -22,7 +22,8 @@ from qbjax.config import parse_study
 from qbjax.sampling import sample_scenarios
 from qbjax.sweep import _sampler, sweep
 
-STUDY1 = {**copy.deepcopy(STUDY), "rollouts": 6, "execution": {"chunk": 1000}}
+STUDY1 = {**copy.deepcopy(STUDY), "rollouts": 6, "execution": {"chunk": 1000},
+          "record": {"rollouts": 0}}  # two programs: the sampler and the SMC rollout
 
 
 def entries(folder):
