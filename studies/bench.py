@@ -37,6 +37,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -318,13 +319,15 @@ def measure(spec: dict, timeout: float) -> dict:
     env["JAX_PLATFORMS"] = "cpu"
     if spec.get("before"):
         env["PYTHONPATH"] = spec["before"]
-    python = sys.executable
+    python, cwd = sys.executable, None
     if spec["impl"] == "crazyflow":  # its own environment and JAX; nothing of qbjax
         python = spec["python"]
         env.pop("PYTHONPATH", None)
+        cwd = tempfile.gettempdir()  # MuJoCo writes MUJOCO_LOG.TXT where it runs
     t0 = time.perf_counter()
     try:
-        p = subprocess.run([python, __file__, "--worker", json.dumps(spec)], env=env,
+        p = subprocess.run([python, str(Path(__file__).resolve()), "--worker",
+                            json.dumps(spec)], env=env, cwd=cwd,
                            capture_output=True, text=True, timeout=timeout)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
         res = json.loads(lines[-1][7:]) if lines else {"error": p.stderr[-2000:]}
