@@ -90,8 +90,11 @@ def _arguments(p) -> None:
                         "JAX has already started)")
     p.add_argument("--devices", type=int, default=None, help="use the first K local devices")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
-                   help="keep compiled programs in DIR, so that a rerun skips compiling "
-                   "(as JAX_COMPILATION_CACHE_DIR does)")
+                   help="keep compiled programs in DIR, so that a rerun (another seed or --n "
+                   "too) skips compiling (default: $QBJAX_COMPILE_CACHE, else "
+                   "~/.cache/qbjax/jax)")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="neither read nor write the compile cache")
     p.add_argument("--shard", type=_shard, default=None, metavar="I/N",
                    help="fly only chunk c with c %% N == I, 0 <= I < N (independent "
                    "processes, e.g. a job array; the last to finish, or any rerun, merges)")
@@ -168,6 +171,8 @@ def resume_command(args) -> str:
             words += [flag, str(value)]
     if args.shard is not None:
         words += ["--shard", f"{args.shard[0]}/{args.shard[1]}"]
+    if args.no_compile_cache:
+        words.append("--no-compile-cache")
     if args.distributed and args.coordinator is None:
         words.append("--distributed")
     if args.group != "all":
@@ -222,10 +227,8 @@ def _setup_backend(args) -> None:
 def run(args) -> int:
     _check_process_flags(args)
     _setup_backend(args)
-    if args.compile_cache:
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+    if args.no_compile_cache and args.compile_cache:
+        raise ConfigError("--compile-cache and --no-compile-cache: choose one")
     from qbjax.config import load_study
 
     if args.n is not None and args.n < 1:
@@ -257,7 +260,8 @@ def run(args) -> int:
     try:
         result = sweep(study, chunk=args.chunk, force=args.force,
                        progress=not args.quiet, shard=args.shard, devices=args.devices,
-                       stop_after=args.stop_after)
+                       stop_after=args.stop_after,
+                       compile_cache=False if args.no_compile_cache else args.compile_cache)
     except SweepInterrupted as exc:
         left = "" if exc.remaining is None else f", {exc.remaining} still to fly"
         print(f"qbjax sweep: stopped by {exc.name}: {exc.written} part(s) written by this run"
