@@ -1015,7 +1015,9 @@ def _parse_stats(raw, ctx: _Ctx, controllers) -> StatsSpec:
 
 def _parse_record(raw, ctx: _Ctx, sim: SimSpec, n: int) -> RecordSpec:
     d = _mapping(raw, ctx, ("rollouts", "every"))
-    r = _number(d.get("rollouts", 0), ctx["rollouts"], integer=True, lo=0, hi=1000)
+    # By default every rollout up to 1,000 is recorded: error envelopes drawn from a few
+    # tens of traces put their 5-95 % band on two or three flights.
+    r = _number(d.get("rollouts", 1000), ctx["rollouts"], integer=True, lo=0, hi=1000)
     every = _number(d.get("every", 0.1), ctx["every"], lo=0.0, lo_open=True)
     k = every / sim.dt_control
     if abs(k - round(k)) > 1e-6:

@@ -63,7 +63,10 @@ same scenario for every controller); the sampled scenario: ``p_<param>`` (true p
 |pitch| or |roll| [rad]), ``rate_rms`` (RMS pitch and roll rate [rad/s]), ``effort``,
 ``sat_time``, ``flight_time``, ``crashed``, ``crash_time``, ``crash_cause`` (none, tilt,
 touchdown, flyaway, nonfinite), ``has_fault``, ``pf_rmse``, ``pf_z_rmse``, ``pf_max_err``,
-``recovery_time``; ``ctrl_<name>`` for every controller diagnostic (vectors get _1.. or
+``recovery_time`` [s] with its censoring flag ``recovered`` (False: the error was still
+above ``sim.recovery_tol`` when the flight ended, and recovery_time is then the censoring
+time, end of flight - onset, not a recovery; `qbjax.stats.recovered_flags`);
+``ctrl_<name>`` for every controller diagnostic (vectors get _1.. or
 _x/_y/_z suffixes); and ``success`` (the study's success criteria).
 
 Traces columns (float32): controller, rollout, t, crashed (t at or after the crash: the
@@ -106,7 +109,7 @@ from qbjax.errors import ConfigError
 from qbjax.reference import WINDOW_NAMES, Square
 from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
 from qbjax.sampling import factor_table, make_sampler, sample_scenarios
-from qbjax.stats import paired_table, summarize
+from qbjax.stats import paired_table, recovered_flags, summarize
 
 FORMAT = 1
 OUTPUT_FILES = ("rollouts.parquet", "summary.parquet", "summary.csv", "paired.parquet",
@@ -172,7 +175,12 @@ class SweepResult:
 
 
 def format_summary(summary: pd.DataFrame, group: str = "all") -> str:
-    """A compact text table of the summary rows of `group`."""
+    """A compact text table of the summary rows of `group`.
+
+    Headers say what a figure is conditional on: ``| no crash`` over the crash-free
+    rollouts, ``| all`` over every rollout with a crash counted as the summary's
+    ``crash_loss``.
+    """
     s = summary[summary["group"] == group]
     if s.empty:
         return "(no rows)"
@@ -182,6 +190,12 @@ def format_summary(summary: pd.DataFrame, group: str = "all") -> str:
 
     def num(v, d=4):
         return "-" if v != v else f"{v:.{d}g}"
+
+    def get(r, *names):  # summaries written before the _nocrash names
+        for k in names:
+            if k in r.index:
+                return r[k]
+        return math.nan
 
     rows = []
     for _, r in s.iterrows():
@@ -193,17 +207,24 @@ def format_summary(summary: pd.DataFrame, group: str = "all") -> str:
             "success %": f"{pct(r['success_rate'])} [{pct(r['success_lo'])}, "
                          f"{pct(r['success_hi'])}]",
             "crash %": pct(r["crash_rate"]),
-            "RMSE mean [m]": f"{num(r['rmse_mean'])} [{num(r['rmse_mean_lo'])}, "
-                             f"{num(r['rmse_mean_hi'])}]",
-            "RMSE p95": num(r["rmse_p95"]),
-            "CVaR95": num(r["rmse_cvar95"]),
-            "max err p95": num(r["max_err_p95"]),
-            "recovery [s]": num(r["recovery_time_median"], 3),
-            "effort [N^2]": num(r["effort_mean"]),
+            "RMSE mean | no crash [m]": (
+                f"{num(get(r, 'rmse_mean_nocrash', 'rmse_mean'))} "
+                f"[{num(get(r, 'rmse_mean_nocrash_lo', 'rmse_mean_lo'))}, "
+                f"{num(get(r, 'rmse_mean_nocrash_hi', 'rmse_mean_hi'))}]"),
+            "RMSE p95 | no crash": num(get(r, "rmse_p95_nocrash", "rmse_p95")),
+            "RMSE CVaR95 | all": num(get(r, "rmse_cvar95_all")),
+            "max err p95 | no crash": num(get(r, "max_err_p95_nocrash", "max_err_p95")),
+            "recovered": (f"{int(r['n_recovered'])}/"
+                          f"{int(r['n_recovered'] + r['n_not_recovered'])}"
+                          if get(r, "n_recovered") == get(r, "n_recovered") else "-"),
+            "recovery KM median [s]": num(get(r, "recovery_km_median"), 3),
+            "effort | no crash [N^2]": num(get(r, "effort_mean_nocrash", "effort_mean")),
         })
         if r["controller"] != r["baseline"]:
-            row["dRMSE vs " + str(r["baseline"])] = (
-                f"{num(r['d_rmse'], 3)} [{num(r['d_rmse_lo'], 3)}, {num(r['d_rmse_hi'], 3)}]"
+            row["dRMSE | both no crash, vs " + str(r["baseline"])] = (
+                f"{num(get(r, 'd_rmse_nocrash', 'd_rmse'), 3)} "
+                f"[{num(get(r, 'd_rmse_nocrash_lo', 'd_rmse_lo'), 3)}, "
+                f"{num(get(r, 'd_rmse_nocrash_hi', 'd_rmse_hi'), 3)}]"
             )
         rows.append(row)
     return pd.DataFrame(rows).fillna("").to_string(index=False)
@@ -317,6 +338,11 @@ def success_column(df: pd.DataFrame, study: Study) -> np.ndarray:
         bound = getattr(s, name)
         if bound is not None:
             ok &= ~(df[name].to_numpy(float) > bound)
+    if s.recovery_time is not None and "recovered" in df:
+        # A faulty flight that never recovered has a censoring time, not a recovery time,
+        # in recovery_time: it fails a recovery bound whatever that time is.
+        ok &= ~(df["has_fault"].to_numpy(bool) & ~df["crashed"].to_numpy(bool)
+                & ~df["recovered"].to_numpy(bool))
     return ok
 
 
@@ -713,12 +739,17 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
                 df[col] = df[col].astype("boolean")
             except (TypeError, ValueError):
                 pass
+    if "recovery_time" in df:  # the censoring flag of recovery_time
+        df.insert(df.columns.get_loc("recovery_time") + 1, "recovered",
+                  recovered_flags(df, study.sim.dt_control))
     df["success"] = success_column(df, study)
     st = study.stats
     summary = summarize(df, labels, groups=study.groups, confidence=st.confidence,
-                        n_resamples=st.bootstrap, seed=study.seed, baseline=st.baseline)
+                        n_resamples=st.bootstrap, seed=study.seed, baseline=st.baseline,
+                        crash_loss=study.sim.flyaway)
     paired = paired_table(df, labels, groups=study.groups, confidence=st.confidence,
-                          n_resamples=st.bootstrap, seed=study.seed)
+                          n_resamples=st.bootstrap, seed=study.seed,
+                          crash_loss=study.sim.flyaway)
     if study.record.rollouts:
         traces = pd.concat([io.read_parquet(parts / lab / _traces_name(study))
                             for lab in labels], ignore_index=True)

@@ -156,6 +156,13 @@ def fmt_num(value, sig: int = 3) -> str:
     return fmt_fixed(value, decimals_for([value], sig))
 
 
+def fmt_p(p) -> str:
+    """A p-value: three decimals, ``< 0.001`` below that."""
+    if _isnan(p):
+        return "–"
+    return "< 0.001" if float(p) < 0.001 else f"{float(p):.3f}"
+
+
 def fmt_ci(value, lo, hi, sig: int = 3, scale: float = 1.0,
            decimals: int | None = None) -> str:
     """An estimate and its interval: ``"0.0123 [0.0119, 0.0127]"``.
@@ -201,21 +208,33 @@ def parse_ci(text: str) -> tuple[float, float, float]:
 
 ROBUSTNESS_COLUMNS: tuple[tuple[str, str, tuple[str, ...], float, int | None], ...] = (
     # (header, kind, summary columns, scale, fixed decimals or None for significant figures)
+    # "| no crash": over the crash-free rollouts; "| all": every rollout, a crash counted
+    # as the summary's crash_loss (the worst outcome).
     ("n", "int", ("n",), 1.0, 0),
     ("success [%]", "ci", ("success_rate", "success_lo", "success_hi"), 100.0, 1),
-    ("crash [%]", "num", ("crash_rate",), 100.0, 1),
-    ("RMSE mean [m]", "ci", ("rmse_mean", "rmse_mean_lo", "rmse_mean_hi"), 1.0, None),
-    ("RMSE p95 [m]", "num", ("rmse_p95",), 1.0, None),
-    ("RMSE CVaR95 [m]", "num", ("rmse_cvar95",), 1.0, None),
-    ("max err p95 [m]", "num", ("max_err_p95",), 1.0, None),
-    ("post-fault RMSE [m]", "num", ("pf_rmse_mean",), 1.0, None),
-    ("recovery median [s]", "num", ("recovery_time_median",), 1.0, None),
-    ("effort [N²]", "num", ("effort_mean",), 1.0, None),
-    ("ΔRMSE vs base [m]", "ci", ("d_rmse", "d_rmse_lo", "d_rmse_hi"), 1.0, None),
+    ("crash [%]", "ci", ("crash_rate", "crash_lo", "crash_hi"), 100.0, 1),
+    ("RMSE mean | no crash [m]", "ci", ("rmse_mean_nocrash", "rmse_mean_nocrash_lo",
+                                        "rmse_mean_nocrash_hi"), 1.0, None),
+    ("RMSE p95 | no crash [m]", "num", ("rmse_p95_nocrash",), 1.0, None),
+    ("RMSE CVaR95 | no crash [m]", "num", ("rmse_cvar95_nocrash",), 1.0, None),
+    ("RMSE CVaR95 | all [m]", "num", ("rmse_cvar95_all",), 1.0, None),
+    ("max err p95 | no crash [m]", "num", ("max_err_p95_nocrash",), 1.0, None),
+    ("post-fault RMSE | no crash [m]", "num", ("pf_rmse_mean_nocrash",), 1.0, None),
+    ("recovered | no crash", "count", ("n_recovered", "n_not_recovered"), 1.0, 0),
+    ("recovery KM median [s]", "ci", ("recovery_km_median", "recovery_km_median_lo",
+                                      "recovery_km_median_hi"), 1.0, None),
+    ("effort | no crash [N²]", "num", ("effort_mean_nocrash",), 1.0, None),
+    ("ΔRMSE vs base | both no crash [m]", "ci", ("d_rmse_nocrash", "d_rmse_nocrash_lo",
+                                                 "d_rmse_nocrash_hi"), 1.0, None),
+    ("ΔRMSE vs base | all [m]", "ci", ("d_rmse_all", "d_rmse_all_lo", "d_rmse_all_hi"),
+     1.0, None),
     ("Δsuccess vs base [pp]", "ci", ("d_success", "d_success_lo", "d_success_hi"), 100.0, 1),
+    ("McNemar p vs base", "p", ("d_success_p",), 1.0, None),
 )
 """The robustness summary's columns: header, cell kind, `summarize` columns, scale and
-decimals (None: `sig` significant figures). A printed cell is ``scale * value``."""
+decimals (None: `sig` significant figures). A printed cell is ``scale * value``; a
+"count" cell prints ``k / N`` with N the sum of its two columns, a "p" cell a p-value
+(`fmt_p`); "inf" in a Kaplan-Meier interval prints as ∞ (not reached)."""
 
 
 def robustness_table(summary: pd.DataFrame, labels: Sequence[str] | None = None,
@@ -249,20 +268,25 @@ def robustness_table(summary: pd.DataFrame, labels: Sequence[str] | None = None,
     for header, kind, cols, scale, dec in ROBUSTNESS_COLUMNS:
         if any(c not in s.columns for c in cols) or not s[cols[0]].notna().any():
             continue
-        if header.startswith("Δ"):
+        if "vs base" in header:
             if len(labels) < 2:
                 continue
-            header = header.replace("base", str(names.get(base, base)))
+            header = header.replace("vs base", f"vs {names.get(base, base)}")
         specs.append((header, kind, cols, scale, dec))
     disp_rows, num_rows, index = [], [], []
     for _, r in s.iterrows():
         drow, nrow = {}, {}
         for header, kind, cols, scale, dec in specs:
             vals = [r[c] for c in cols]
-            if header.startswith("Δ") and r["controller"] == base:
+            if f"vs {names.get(base, base)}" in header and r["controller"] == base:
                 drow[header] = "—"
+            elif kind == "p":
+                drow[header] = fmt_p(vals[0])
             elif kind == "int":
                 drow[header] = str(int(vals[0]))
+            elif kind == "count":
+                drow[header] = ("–" if _isnan(vals[0]) else
+                                f"{int(vals[0])} / {int(vals[0]) + int(vals[1])}")
             elif kind == "ci":
                 drow[header] = fmt_ci(*vals, sig=sig, scale=scale, decimals=dec)
             else:
@@ -292,16 +316,21 @@ def paired_display(paired: pd.DataFrame, group: str = "all",
     """Paired differences a − b of every two controllers (one group), for print and CSV.
 
     Returns:
-        ``(display, numeric)``: one row per (a, b) pair; per metric the mean difference
-        over the scenarios both flew with its bootstrap interval (success in percentage
-        points, with McNemar's discordant counts "a only / b only"), and the numeric
-        rows of the paired table.
+        ``(display, numeric)``: one row per (a, b) pair; success in percentage points with
+        Newcombe's interval, the exact McNemar p-value and the discordant counts "a only /
+        b only" (over every scenario); the tracking metrics with BCa bootstrap intervals
+        over the scenarios both flew crash-free ("| both no crash"), and the RMSE over
+        every scenario with a crash as the worst outcome ("| all"); and the numeric rows
+        of the paired table.
     """
     names = names or {}
     p = paired[paired["group"] == group]
-    units = {"success": ("Δsuccess [pp]", 100.0), "rmse": ("ΔRMSE [m]", 1.0),
-             "max_err": ("Δmax err [m]", 1.0), "pf_rmse": ("Δpost-fault RMSE [m]", 1.0),
-             "effort": ("Δeffort [N²]", 1.0)}
+    units = {"success": ("Δsuccess [pp]", 100.0),
+             "rmse": ("ΔRMSE | both no crash [m]", 1.0),
+             "max_err": ("Δmax err | both no crash [m]", 1.0),
+             "pf_rmse": ("Δpost-fault RMSE | both no crash [m]", 1.0),
+             "effort": ("Δeffort | both no crash [N²]", 1.0),
+             "rmse_all": ("ΔRMSE | all [m]", 1.0)}
     rows, index = {}, []
     for _, r in p.iterrows():
         key = f"{names.get(r['a'], r['a'])} − {names.get(r['b'], r['b'])}"
@@ -312,9 +341,10 @@ def paired_display(paired: pd.DataFrame, group: str = "all",
         rows[key][head] = fmt_ci(r["diff"], r["diff_lo"], r["diff_hi"], sig=sig, scale=scale,
                                  decimals=1 if r["metric"] == "success" else None)
         if r["metric"] == "success":
+            rows[key]["McNemar p"] = fmt_p(r.get("p_value", math.nan))
             rows[key]["a only / b only"] = f"{r['a_only']} / {r['b_only']}"
         if r["metric"] == "rmse":
-            rows[key]["pairs (RMSE)"] = str(int(r["n_pairs"]))
+            rows[key]["pairs both no crash"] = str(int(r["n_pairs"]))
     disp = pd.DataFrame([rows[k] for k in index], index=pd.Index(index, name="a − b"))
     return disp, p.reset_index(drop=True)
 
@@ -357,14 +387,16 @@ def to_markdown(df: pd.DataFrame, sig: int = 4, title: str | None = None,
             avoids e-notation).
     """
     idx_names = [n or "" for n in (df.index.names or [""])]
-    header = idx_names + [str(c) for c in df.columns]
+    # A header such as "RMSE mean | no crash" keeps its bar escaped (GitHub prints "|").
+    header = [h.replace("|", "\\|") for h in idx_names + [str(c) for c in df.columns]]
     lines = []
     if title:
         lines += [f"**{title}**", ""]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "|".join(["---"] * len(idx_names) + ["---:"] * len(df.columns)) + "|")
     for keys, (_, row) in zip(_index_cells(df, sparse), df.iterrows(), strict=True):
-        cells = keys + [_cell(v, sig, number).replace("|", "\\|") for v in row.to_numpy()]
+        cells = ([k.replace("|", "\\|") for k in keys]
+                 + [_cell(v, sig, number).replace("|", "\\|") for v in row.to_numpy()])
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -408,7 +440,8 @@ _LATEX_UNICODE = (
     ("–", "--"), ("—", "---"), ("−", "$-$"), ("²", "\\textsuperscript{2}"),
     ("±", "$\\pm$"), ("Δ", "$\\Delta$"), ("Ω", "$\\Omega$"), ("ω", "$\\omega$"),
     ("θ", "$\\theta$"), ("φ", "$\\phi$"), ("ψ", "$\\psi$"), ("∞", "$\\infty$"),
-    ("ρ", "$\\rho$"), ("×", "$\\times$"),
+    ("ρ", "$\\rho$"), ("×", "$\\times$"), ("|", "$\\mid$"), ("₁", "$_1$"),
+    ("<", "$<$"),
 )
 
 

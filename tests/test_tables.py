@@ -15,7 +15,8 @@ from qbjax.stats import paired_table, summarize
 def parse_markdown(text: str) -> tuple[list[str], list[list[str]]]:
     """Header and body cells of the first Markdown table in `text`."""
     lines = [ln for ln in text.splitlines() if ln.startswith("|")]
-    cells = [[c.strip() for c in re.split(r"(?<!\\)\|", ln)[1:-1]] for ln in lines]
+    cells = [[c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", ln)[1:-1]]
+             for ln in lines]
     return cells[0], cells[2:]
 
 
@@ -147,7 +148,9 @@ def test_robustness_table_prints_the_summary_at_its_precision(summary):
     s, _ = summary
     disp, num = T.robustness_table(s, ["smc", "bsc"], names={"smc": "SMC", "bsc": "BSC"})
     assert list(disp.index) == ["SMC", "BSC"]
-    assert "ΔRMSE vs SMC [m]" in disp.columns and disp.loc["SMC", "ΔRMSE vs SMC [m]"] == "—"
+    h = "ΔRMSE vs SMC | both no crash [m]"
+    assert h in disp.columns and disp.loc["SMC", h] == "—"
+    assert "RMSE mean | no crash [m]" in disp.columns and "RMSE CVaR95 | all [m]" in disp.columns
     scales = T.robustness_scales()
     header, body = parse_markdown(T.to_markdown(disp))
     spec = {h: cols for h, _, cols, _, _ in T.ROBUSTNESS_COLUMNS}
@@ -160,6 +163,13 @@ def test_robustness_table_prints_the_summary_at_its_precision(summary):
             if text == "—":
                 continue
             cols = spec[h.replace("vs SMC", "vs base")]
+            if h.startswith("McNemar"):  # a p-value cell: three decimals or "< 0.001"
+                p = r[cols[0]]
+                assert text == ("< 0.001" if p < 0.001 else f"{p:.3f}")
+                continue
+            if h.startswith("recovered"):  # k / N
+                assert text == f"{int(r[cols[0]])} / {int(r[cols[0]] + r[cols[1]])}"
+                continue
             parsed = T.parse_ci(text)
             scale, dec = scales[cols[0]]
             d = dec if dec is not None else T.decimals_for(
@@ -176,9 +186,10 @@ def test_robustness_table_prints_the_summary_at_its_precision(summary):
 def test_robustness_table_drops_undefined_columns(summary):
     s, _ = summary
     s = s.copy()
-    s["pf_rmse_mean"] = np.nan
+    s["pf_rmse_mean_nocrash"] = np.nan
     disp, num = T.robustness_table(s, ["smc"])
-    assert "post-fault RMSE [m]" not in disp.columns and "pf_rmse_mean" not in num.columns
+    assert "post-fault RMSE | no crash [m]" not in disp.columns
+    assert "pf_rmse_mean_nocrash" not in num.columns
     assert not any(c.startswith("Δ") for c in disp.columns)  # one controller: no baseline
 
 
@@ -188,7 +199,7 @@ def test_paired_display_matches_the_paired_table(summary):
     disp, num = T.paired_display(p, names={"smc": "SMC", "bsc": "BSC"})
     assert list(disp.index) == ["SMC − BSC"]
     r = p[(p["group"] == "all") & (p["metric"] == "rmse")].iloc[0]
-    v, lo, hi = T.parse_ci(disp.loc["SMC − BSC", "ΔRMSE [m]"])
+    v, lo, hi = T.parse_ci(disp.loc["SMC − BSC", "ΔRMSE | both no crash [m]"])
     d = T.decimals_for([r["diff"], r["diff_lo"], r["diff_hi"]], 3)
     assert abs(v - r["diff"]) <= 0.5 * 10.0**-d and abs(hi - r["diff_hi"]) <= 0.5 * 10.0**-d
     sr = p[(p["group"] == "all") & (p["metric"] == "success")].iloc[0]
