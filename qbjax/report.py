@@ -97,6 +97,10 @@ FACTOR_NAMES = {
 }
 """Rollouts factor column -> the name a figure prints (others print the column name)."""
 
+MIN_CELL_N = 20
+"""Fewest rollouts a heat-map cell needs to be coloured as a rate (a Wilson interval on
+fewer spans tens of percentage points)."""
+
 SENSITIVITY_EXCLUDE = ("fault_rotor", "fault_shape")
 """Categorical factors: a rank correlation with them means nothing."""
 
@@ -428,28 +432,92 @@ def varied_factors(rollouts: pd.DataFrame, study) -> list[str]:
     return out
 
 
+def spearman_p(rho: float, n: int) -> float:
+    """Two-sided p-value of a rank correlation against 0: the t approximation
+    ``t = rho sqrt((n - 2) / (1 - rho^2))`` on n - 2 degrees of freedom (as
+    `scipy.stats.spearmanr`)."""
+    from scipy import stats as sps
+
+    if not math.isfinite(rho) or n < 4:
+        return math.nan
+    if abs(rho) >= 1.0:
+        return 0.0
+    t = rho * math.sqrt((n - 2) / (1.0 - rho * rho))
+    return float(2.0 * sps.t.sf(abs(t), n - 2))
+
+
+CIRCULAR_SUFFIX = "_phase"
+"""Factors whose name ends so are angles [rad] (gust and gyroscopic phases): a rank
+correlation with the angle itself means nothing (0 and 2 pi are the same phase), so they
+enter the rank correlation as their sine and cosine."""
+
+
+def sensitivity_terms(factors: Sequence[str]) -> list[tuple[str, str, Any]]:
+    """``(term, factor, transform)`` per rank-correlation term: a circular factor gives
+    ``<f> sin`` and ``<f> cos``, any other itself."""
+    out = []
+    for f in factors:
+        if f.endswith(CIRCULAR_SUFFIX):
+            out += [(f"{f} sin", f, np.sin), (f"{f} cos", f, np.cos)]
+        else:
+            out.append((f, f, None))
+    return out
+
+
+def _outcome(d: pd.DataFrame, metric: str) -> np.ndarray:
+    """`metric` with a crash (or a missing value) as +inf: worse than any flight."""
+    y = d[metric].to_numpy(float).copy()
+    y[d["crashed"].to_numpy(bool) | np.isnan(y)] = np.inf
+    return y
+
+
 def sensitivity_table(rollouts: pd.DataFrame, labels: Sequence[str], factors: Sequence[str],
-                      confidence: float = 0.95, metric: str = "rmse") -> pd.DataFrame:
-    """Spearman correlation of `metric` with each factor, per controller.
+                      confidence: float = 0.95, metric: str = "rmse", alpha: float = 0.05,
+                      n_resamples: int = 300, seed: int = 0) -> pd.DataFrame:
+    """Rank correlation of `metric` with each factor, per controller, with Holm's
+    multiplicity control, and first-order Sobol indices beside it.
 
     A crashed rollout's metric ranks above every crash-free one (its outcome is worse than
-    any flight that stayed up), so the correlation speaks of crashes too.
+    any flight that stayed up), so both measures speak of crashes too. Circular factors
+    (`CIRCULAR_SUFFIX`) enter the rank correlation as sine and cosine (two terms); the
+    Sobol index needs no such care (it bins the factor). The p-values of every term of
+    every controller form one family: ``p_holm`` is Holm-adjusted over all of them, and
+    ``significant`` is ``p_holm < alpha`` (family-wise error rate alpha). The Sobol index
+    is that of the rank of the metric (crash = worst rank): the share of its variance
+    explained by the factor alone (`qbjax.stats.sobol_first_order`, bootstrap interval).
 
     Returns:
-        Columns controller, factor, rho, rho_lo, rho_hi, n, crashed.
+        Columns controller, factor, term, rho, rho_lo, rho_hi, p, p_holm, significant,
+        sobol, sobol_lo, sobol_hi (the same for both terms of a circular factor), n,
+        crashed.
     """
+    from qbjax.stats import _seed, holm, sobol_first_order
+
+    terms = sensitivity_terms(factors)
     rows = []
     for lab in labels:
         d = rollouts[rollouts["controller"] == lab]
-        y = d[metric].to_numpy(float).copy()
-        crashed = d["crashed"].to_numpy(bool)
-        y[crashed | np.isnan(y)] = np.inf
+        y = _outcome(d, metric)
+        yr = _ranks(y) / max(len(y), 1)
+        crashed = int(d["crashed"].to_numpy(bool).sum())
+        sob = {}
         for f in factors:
-            rho, lo, hi = spearman(d[f].to_numpy(float), y, confidence)
-            rows.append({"controller": lab, "factor": f, "rho": rho, "rho_lo": lo,
-                         "rho_hi": hi, "n": len(d), "crashed": int(crashed.sum())})
-    return pd.DataFrame(rows, columns=["controller", "factor", "rho", "rho_lo", "rho_hi", "n",
-                                       "crashed"])
+            sob[f] = sobol_first_order(d[f].to_numpy(float), yr, confidence=confidence,
+                                       n_resamples=n_resamples, rng=_seed(seed, lab, f))
+        for term, f, tf in terms:
+            x = d[f].to_numpy(float)
+            x = tf(x) if tf is not None else x
+            rho, lo, hi = spearman(x, y, confidence)
+            rows.append({"controller": lab, "factor": f, "term": term, "rho": rho,
+                         "rho_lo": lo, "rho_hi": hi, "p": spearman_p(rho, len(d)),
+                         "sobol": sob[f][0], "sobol_lo": sob[f][1], "sobol_hi": sob[f][2],
+                         "n": len(d), "crashed": crashed})
+    cols = ["controller", "factor", "term", "rho", "rho_lo", "rho_hi", "p", "p_holm",
+            "significant", "sobol", "sobol_lo", "sobol_hi", "n", "crashed"]
+    df = pd.DataFrame(rows, columns=[c for c in cols if c not in ("p_holm", "significant")])
+    df["p_holm"] = holm(df["p"].to_numpy(float)) if len(df) else []
+    df["significant"] = df["p_holm"].to_numpy(float) < alpha
+    return df[cols]
 
 
 FDD_TIME = "ctrl_fdd_time"
@@ -467,11 +535,14 @@ def fdd_tables(rollouts: pd.DataFrame, labels: Sequence[str], confidence: float 
 
     Returns:
         ``(summary, delays)``: per controller n_fault, detected (count, rate, Wilson
-        interval), delay median / p95 [s], n_no_fault, false alarms (count, rate, Wilson
-        interval), correct isolation rate; and one row per detected faulty rollout
-        (controller, rollout, delay, fault_k, fault_onset).
+        interval), never_detected (faulty flights without a detection before they stopped
+        flying, censored there), the Kaplan-Meier median delay with its Brookmeyer-Crowley
+        interval (``delay_km_median``; inf: not reached), the median and p95 of the
+        detected delays alone (``_detected``: conditional on a detection), n_no_fault,
+        false alarms (count, rate, Wilson interval), correct isolation rate; and one row
+        per detected faulty rollout (controller, rollout, delay, fault_k, fault_onset).
     """
-    from qbjax.stats import wilson_interval
+    from qbjax.stats import detection_sample, kaplan_meier, km_median, wilson_interval
 
     rows, delays = [], []
     if FDD_TIME not in rollouts.columns:
@@ -493,13 +564,20 @@ def fdd_tables(rollouts: pd.DataFrame, labels: Sequence[str], confidence: float 
         if FDD_ROTOR in d.columns and after.any():
             iso = float(np.mean(d[FDD_ROTOR].to_numpy()[after] == d["fault_rotor"].to_numpy()
                                 [after]))
+        tt, ev, _ = detection_sample(d)
+        med, mlo, mhi = km_median(kaplan_meier(tt, ev, confidence))
         dl, dh = wilson_interval(int(after.sum()), nf, confidence)
         fl, fh = wilson_interval(int(false.sum()), len(d), confidence)
         rows.append({"controller": lab, "n": len(d), "n_fault": nf, "detected": int(after.sum()),
                      "detection_rate": after.sum() / nf if nf else math.nan,
                      "detection_lo": dl, "detection_hi": dh,
-                     "delay_median": float(np.median(delay)) if delay.size else math.nan,
-                     "delay_p95": float(np.quantile(delay, 0.95)) if delay.size else math.nan,
+                     "never_detected": int((~ev).sum()),
+                     "delay_km_median": med, "delay_km_median_lo": mlo,
+                     "delay_km_median_hi": mhi,
+                     "delay_median_detected": float(np.median(delay)) if delay.size
+                     else math.nan,
+                     "delay_p95_detected": float(np.quantile(delay, 0.95)) if delay.size
+                     else math.nan,
                      "n_no_fault": nn, "false_alarms": int(false.sum()),
                      "false_alarm_rate": false.sum() / len(d), "false_alarm_lo": fl,
                      "false_alarm_hi": fh, "isolation_rate": iso})
@@ -518,14 +596,69 @@ def fdd_display(fdd: pd.DataFrame, names: Mapping[str, str]) -> pd.DataFrame:
             "faulty flights": str(int(r["n_fault"])),
             "detected [%]": T.fmt_ci(r["detection_rate"], r["detection_lo"], r["detection_hi"],
                                      scale=100, decimals=1),
-            "delay median [s]": T.fmt_num(r["delay_median"]),
-            "delay p95 [s]": T.fmt_num(r["delay_p95"]),
+            "never detected": str(int(r["never_detected"])),
+            "delay KM median [s]": T.fmt_ci(r["delay_km_median"], r["delay_km_median_lo"],
+                                            r["delay_km_median_hi"]),
+            "delay p95 | detected [s]": T.fmt_num(r["delay_p95_detected"]),
             "false alarms [%]": T.fmt_ci(r["false_alarm_rate"], r["false_alarm_lo"],
                                          r["false_alarm_hi"], scale=100, decimals=1),
             "correct rotor [%]": T.fmt_fixed(100 * r["isolation_rate"], 1),
         })
     return pd.DataFrame(rows, index=pd.Index([names.get(c, c) for c in fdd["controller"]],
                                              name="controller"))
+
+
+def time_to_event_table(summary: pd.DataFrame, labels: Sequence[str],
+                        names: Mapping[str, str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Recovery, crash and detection as times to an event (the "all" summary rows).
+
+    Returns:
+        ``(display, numeric)``: per controller the faulty crash-free flights, how many
+        recovered and how many did not (censored at the end of the flight), the
+        Kaplan-Meier median recovery time with its Brookmeyer-Crowley interval and the
+        fraction recovered by each of `qbjax.stats.RECOVERY_BY` (pointwise log-log
+        intervals), the crashes and the median time to crash, and the detection counts
+        where there is an FDD. Empty when the summary has no such columns.
+    """
+    from qbjax.stats import RECOVERY_BY
+
+    s = summary[(summary["group"] == "all") & summary["controller"].isin(labels)]
+    if s.empty or "n_recovered" not in s.columns:
+        return pd.DataFrame(), pd.DataFrame()
+    s = s.set_index("controller").loc[[lab for lab in labels if lab in set(s["controller"])]]
+    disp, num = [], []
+    for _lab, r in s.iterrows():
+        nf = int(r["n_recovered"] + r["n_not_recovered"])
+        row = {"faulty, no crash": str(nf), "recovered": str(int(r["n_recovered"])),
+               "not recovered": str(int(r["n_not_recovered"])),
+               "recovery KM median [s]": T.fmt_ci(r["recovery_km_median"],
+                                                  r["recovery_km_median_lo"],
+                                                  r["recovery_km_median_hi"])}
+        cols = ["n_recovered", "n_not_recovered", "recovery_km_median",
+                "recovery_km_median_lo", "recovery_km_median_hi"]
+        for t in RECOVERY_BY:
+            k = f"recovery_by_{t:g}s"
+            if k in r.index:
+                row[f"recovered by {t:g} s [%]"] = T.fmt_ci(r[k], r[k + "_lo"], r[k + "_hi"],
+                                                           scale=100, decimals=1)
+                cols += [k, k + "_lo", k + "_hi"]
+        row["crashed"] = str(int(r["n_crash"]))
+        row["time to crash KM median [s]"] = T.fmt_ci(r["crash_km_median"],
+                                                      r["crash_km_median_lo"],
+                                                      r["crash_km_median_hi"])
+        cols += ["n_crash", "crash_km_median", "crash_km_median_lo", "crash_km_median_hi"]
+        if "n_detected" in r.index and r["n_detected"] == r["n_detected"]:
+            row["detected"] = str(int(r["n_detected"]))
+            row["never detected"] = str(int(r["n_never_detected"]))
+            row["detection KM median [s]"] = T.fmt_ci(r["detect_km_median"],
+                                                      r["detect_km_median_lo"],
+                                                      r["detect_km_median_hi"])
+            cols += ["n_detected", "n_never_detected", "detect_km_median",
+                     "detect_km_median_lo", "detect_km_median_hi"]
+        disp.append(row)
+        num.append({c: r[c] for c in cols})
+    idx = pd.Index([names.get(lab, lab) for lab in s.index], name="controller")
+    return pd.DataFrame(disp, index=idx).fillna("–"), pd.DataFrame(num, index=idx)
 
 
 def _auto_edges(values: np.ndarray, support: tuple[float, float] | None, n_bins: int
@@ -656,13 +789,14 @@ def _check_out(out: Path, results: Path) -> None:
 
 
 def build_report(results: str | os.PathLike, out: str | os.PathLike | None = None,
-                 formats: Sequence[str] = FIGURE_FORMATS) -> Report:
+                 formats: Sequence[str] = FIGURE_FORMATS, min_n: int = MIN_CELL_N) -> Report:
     """Write the report of a sweep or tuning results folder.
 
     Args:
         results: the results folder.
         out: the report folder (default `default_out`); an older report there is replaced.
         formats: figure formats, of "png" and "pdf".
+        min_n: heat-map cells with fewer rollouts are greyed out, not coloured as a rate.
 
     Returns:
         The `Report`.
@@ -677,6 +811,8 @@ def build_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
     if bad or not formats:
         raise ConfigError(f"--formats: expected some of {', '.join(FIGURE_FORMATS)}, got "
                           f"{','.join(formats) or 'nothing'}")
+    if int(min_n) < 1:
+        raise ConfigError(f"--min-n: must be >= 1, got {min_n}")
     kind = result_kind(results)
     data = load_sweep(results) if kind == "sweep" else load_tuning(results)
     out = Path(out) if out is not None else default_out(results)
@@ -686,7 +822,7 @@ def build_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
     try:
         w = _Writer(tmp, formats)
         if kind == "sweep":
-            meta = _sweep_report(data, w)
+            meta = _sweep_report(data, w, int(min_n))
         else:
             meta = _tuning_report(data, w)
         _write_pages(w, meta, kind)
@@ -701,7 +837,7 @@ def build_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
 # --- The sweep report --------------------------------------------------------------------
 
 
-def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
+def _sweep_report(s: SweepData, w: _Writer, min_n: int = 20) -> dict[str, Any]:
     from qbjax.rollout import reference_rows
     from qbjax.sweep import sim_config
 
@@ -737,7 +873,8 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
                 "recorded rollouts (the figure aligned on each rollout's onset follows).")
         w.figure("error_envelope",
                  f"Norm of the position error against time for the first {n_rec} rollouts of each "
-                 "controller (the same scenarios for each): median and 5–95 % band over the "
+                 f"controller (n = {n_rec}, the same scenarios for each; of {n_per} flown): "
+                 "median and 5–95 % band over the "
                  "rollouts still flying (a crashed rollout leaves the envelope at its crash "
                  "time; times at which under a quarter of them fly are not drawn), or each "
                  f"rollout when there are under 10.{mark}",
@@ -766,8 +903,9 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
              lambda: rf.rmse_figure(r, labels, names))
     w.figure("success_overall",
              f"Left: success rate per controller with its Wilson {cl} interval (success: "
-             f"{_success_text(study)}). Right: mean RMSE over the crash-free rollouts with "
-             f"its bootstrap {cl} interval.",
+             f"{_success_text(study)}). Right: mean RMSE conditional on no crash (over the "
+             f"crash-free rollouts) with its BCa bootstrap {cl} interval; the crash rate "
+             "is printed beside it.",
              lambda: rf.overall_figure(s.summary, labels, names, conf))
 
     # Fault envelope: success against magnitude, and over magnitude x onset.
@@ -807,10 +945,12 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
         w.data("success_grid", cells)
         w.figure("success_heatmap",
                  "Success rate [%] in each cell of fault magnitude k × fault onset time, per "
-                 "controller (the number in a cell is its rate; the cell counts and Wilson "
-                 "intervals are in tables/success_grid.csv).",
+                 "controller: each cell prints its rate and its number of rollouts n; cells "
+                 f"with n < {min_n} are grey and print n only (too few flights for a rate); "
+                 "hatched: no rollouts. Cell counts and Wilson intervals are in "
+                 "tables/success_grid.csv.",
                  lambda: rf.heatmap_figure(grids, labels, names, "loss of effectiveness k [%]",
-                                           "fault onset [s]", 100.0))
+                                           "fault onset [s]", 100.0, min_n=min_n))
 
     # Sensitivity.
     factors = varied_factors(r, study)
@@ -820,25 +960,50 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
         w.note("sensitivity", f"{n_per} rollouts per controller; a rank correlation needs 10 "
                "or more")
     else:
-        sens = sensitivity_table(r, labels, factors, conf)
+        sens = sensitivity_table(r, labels, factors, conf, seed=study.seed)
         fn = {f: FACTOR_NAMES.get(f, f) for f in factors}
+        tn = {t: (fn[f] + t[len(f):]) for t, f, _ in sensitivity_terms(factors)}
+        m_tests = int(sens["p"].notna().sum())
         w.figure("sensitivity",
-                 "Spearman rank correlation of each controller's RMSE with every factor that "
-                 f"varies in the study, with {cl} Fisher-z intervals; a crashed rollout ranks "
-                 "as the worst RMSE. Positive: the larger the factor, the worse the tracking. "
-                 "The ten factors with the largest |ρ| are shown; all are in the table.",
-                 lambda: rf.tornado_figure(sens, labels, names, fn))
-        disp = sens.pivot(index="factor", columns="controller", values="rho")
+                 "Left of each pair: Spearman rank correlation of each controller's RMSE with "
+                 f"every factor that varies in the study, with {cl} Fisher-z intervals; a "
+                 "crashed rollout ranks as the worst RMSE; circular factors (phases) enter as "
+                 "their sine and cosine. Solid bars: significant at a family-wise 5 % after "
+                 f"Holm's correction over all {m_tests} correlations of the table; pale bars: "
+                 "not. Right: first-order Sobol index of the RMSE's rank (the share of its "
+                 "variance the factor explains alone, estimated from the sampled design by "
+                 f"binning) with bootstrap {cl} intervals. The ten factors with the largest "
+                 "effect are shown; all are in the tables.",
+                 lambda: rf.tornado_figure(sens, labels, names, tn))
+        disp = sens.pivot(index="term", columns="controller", values="rho")
         disp = disp.loc[(disp.abs().max(axis=1)).sort_values(ascending=False).index]
         disp = disp[[lab for lab in labels if lab in disp.columns]]
-        lo = sens.pivot(index="factor", columns="controller", values="rho_lo")
-        hi = sens.pivot(index="factor", columns="controller", values="rho_hi")
+        lo = sens.pivot(index="term", columns="controller", values="rho_lo")
+        hi = sens.pivot(index="term", columns="controller", values="rho_hi")
+        sig = sens.pivot(index="term", columns="controller", values="significant")
         cells = pd.DataFrame({names[lab]: [T.fmt_ci(disp.loc[f, lab], lo.loc[f, lab],
-                                                    hi.loc[f, lab], sig=2) for f in disp.index]
+                                                    hi.loc[f, lab], sig=2)
+                                           + (" *" if bool(sig.loc[f, lab]) else "")
+                                           for f in disp.index]
                               for lab in disp.columns},
-                             index=pd.Index([fn[f] for f in disp.index], name="factor"))
-        w.table("sensitivity", f"Spearman ρ of RMSE with each factor [{cl} interval]", cells,
-                sens)
+                             index=pd.Index([tn[f] for f in disp.index], name="factor"))
+        w.table("sensitivity", f"Spearman ρ of RMSE with each factor [{cl} interval]; "
+                f"*: significant after Holm's correction over all {m_tests} tests "
+                "(family-wise 5 %); phases as sine and cosine", cells, sens)
+        sob = sens.drop_duplicates(["controller", "factor"])
+        sd = sob.pivot(index="factor", columns="controller", values="sobol")
+        sd = sd.loc[sd.max(axis=1).sort_values(ascending=False).index]
+        sd = sd[[lab for lab in labels if lab in sd.columns]]
+        slo = sob.pivot(index="factor", columns="controller", values="sobol_lo")
+        shi = sob.pivot(index="factor", columns="controller", values="sobol_hi")
+        scells = pd.DataFrame({names[lab]: [T.fmt_ci(sd.loc[f, lab], slo.loc[f, lab],
+                                                     shi.loc[f, lab], sig=2)
+                                            for f in sd.index] for lab in sd.columns},
+                              index=pd.Index([fn[f] for f in sd.index], name="factor"))
+        w.table("sobol", "First-order Sobol index of the RMSE's rank (crash = worst) for each "
+                f"factor, from the sampled design (binned given-data estimator) [bootstrap "
+                f"{cl} interval]", scells,
+                sob[["controller", "factor", "sobol", "sobol_lo", "sobol_hi", "n"]])
 
     # Fault detection.
     fdd, delays = fdd_tables(r, labels, conf)
@@ -855,6 +1020,18 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
         w.table("fdd", f"Fault detection and isolation (Wilson {cl} intervals)",
                 fdd_display(fdd, names), fdd)
         w.data("fdd_delays", delays)
+
+    # Censored times.
+    disp, num = time_to_event_table(s.summary, labels, names)
+    if len(disp):
+        w.table("time_to_event",
+                "Times to an event that may not happen before the flight ends (Kaplan-Meier "
+                f"medians with Brookmeyer-Crowley {cl} intervals, ∞: not reached; fractions "
+                f"with pointwise {cl} intervals): recovery after the fault (the error back "
+                f"under {study.sim.recovery_tol:g} m for the rest of the flight) over the "
+                "faulty flights that did not crash, a flight still above the tolerance at "
+                "its end counted as not recovered (censored); time to crash over every "
+                "flight; fault detection over the faulty flights of an FDD", disp, num)
 
     # Thesis tables.
     ref_mean, _ = reference_rows(sim_config(study))
@@ -877,9 +1054,13 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
     disp, num = T.robustness_table(s.summary, labels, "all", names)
     w.table("robustness",
             f"Robustness summary over {n_per} rollouts per controller: success ("
-            f"{_success_text(study)}) with Wilson {cl} intervals, mean RMSE and differences to "
-            f"the baseline with bootstrap {cl} intervals; tracking figures over crash-free "
-            "rollouts", disp, num)
+            f"{_success_text(study)}) and crash rates with Wilson {cl} intervals; '| no "
+            "crash': over the crash-free rollouts only (conditional on no crash); '| all': "
+            f"over every rollout, a crash counted as an RMSE of {study.sim.flyaway:g} m (the "
+            "fly-away distance, worse than any flight that stays up); means and differences "
+            f"to the baseline with BCa bootstrap {cl} intervals, Δsuccess with Newcombe's "
+            f"{cl} interval and the exact McNemar test; recovery: recovered / faulty "
+            "crash-free flights and the Kaplan-Meier median (∞: not reached)", disp, num)
     for g in study.groups:
         disp, num = T.robustness_table(s.summary, labels, g.name, names)
         if len(disp):
@@ -890,9 +1071,12 @@ def _sweep_report(s: SweepData, w: _Writer) -> dict[str, Any]:
         disp, num = T.paired_display(s.paired, "all", names)
         if len(disp):
             w.table("paired",
-                    f"Paired differences a − b over the same scenarios, bootstrap {cl} "
-                    "intervals (RMSE, maximum error and effort over scenarios both flew "
-                    "crash-free; 'a only / b only': scenarios only one of the two passed)",
+                    f"Paired differences a − b over the same scenarios: success with "
+                    f"Newcombe's hybrid score {cl} interval and the exact McNemar p-value "
+                    "('a only / b only': scenarios only one of the two passed); tracking "
+                    f"figures with BCa bootstrap {cl} intervals, '| both no crash' over the "
+                    "scenarios both flew crash-free, '| all' over every scenario with a "
+                    f"crash counted as an RMSE of {study.sim.flyaway:g} m",
                     disp, num)
 
     return {

@@ -286,13 +286,17 @@ def rmse_figure(rollouts: pd.DataFrame, labels: Sequence[str], names: Mapping[st
 
 def overall_figure(summary: pd.DataFrame, labels: Sequence[str], names: Mapping[str, str],
                    confidence: float):
-    """Success rate (Wilson interval) and mean RMSE (bootstrap interval) per controller."""
+    """Success rate (Wilson interval) and mean RMSE conditional on no crash (bootstrap
+    interval, the crash rate printed beside it) per controller."""
     s = summary[(summary["group"] == "all") & summary["controller"].isin(labels)]
     if s.empty:
         raise NothingToDraw("no summary rows")
     if int(s["n"].max()) < 5:
         raise NothingToDraw("under 5 rollouts per controller (the intervals would say little)")
     s = s.set_index("controller").loc[[lab for lab in labels if lab in set(s["controller"])]]
+    cols = (("rmse_mean_nocrash", "rmse_mean_nocrash_lo", "rmse_mean_nocrash_hi")
+            if "rmse_mean_nocrash" in s.columns else ("rmse_mean", "rmse_mean_lo",
+                                                       "rmse_mean_hi"))
     y = np.arange(len(s))[::-1]
     cl = f"{100 * confidence:.0f} %"
     with plt.rc_context(REPORT_STYLE):
@@ -301,11 +305,14 @@ def overall_figure(summary: pd.DataFrame, labels: Sequence[str], names: Mapping[
             c = controller_color(lab, labels)
             p, lo, hi = 100 * r["success_rate"], 100 * r["success_lo"], 100 * r["success_hi"]
             a1.errorbar(p, yi, xerr=_err(p, lo, hi), fmt="o", color=c, capsize=3)
-            m, mlo, mhi = r["rmse_mean"], r["rmse_mean_lo"], r["rmse_mean_hi"]
+            m, mlo, mhi = r[cols[0]], r[cols[1]], r[cols[2]]
             if np.isfinite(m):
                 a2.errorbar(m, yi, xerr=_err(m, mlo, mhi) if np.isfinite(mlo) else None,
                             fmt="o", color=c, capsize=3)
-        rm = s[["rmse_mean", "rmse_mean_lo", "rmse_mean_hi"]].to_numpy(float)
+                a2.annotate(f"crash {100 * r['crash_rate']:.1f} %", (m, yi),
+                            xytext=(0, 5), textcoords="offset points", ha="center",
+                            va="bottom", fontsize=6.5, color="0.35")
+        rm = s[list(cols)].to_numpy(float)
         rm = rm[np.isfinite(rm) & (rm > 0)]
         if rm.size and rm.max() / rm.min() > 30:
             a2.set_xscale("log")
@@ -313,7 +320,7 @@ def overall_figure(summary: pd.DataFrame, labels: Sequence[str], names: Mapping[
         a1.set_ylim(-0.6, len(s) - 0.4)
         a1.set_xlim(-3, 103)
         a1.set_xlabel(f"success rate [%]\n(Wilson {cl} interval)")
-        a2.set_xlabel(f"mean RMSE over crash-free rollouts [m]\n(bootstrap {cl} interval)")
+        a2.set_xlabel(f"mean RMSE | no crash [m]\n(BCa bootstrap {cl} interval)")
         a1.set_title("Success", loc="left")
         a2.set_title("Tracking error", loc="left")
         fig.tight_layout()
@@ -367,12 +374,13 @@ def success_curve_figure(table: pd.DataFrame, labels: Sequence[str], names: Mapp
 
 def heatmap_figure(grids: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
                    labels: Sequence[str], names: Mapping[str, str], x_label: str,
-                   y_label: str, x_scale: float = 1.0):
+                   y_label: str, x_scale: float = 1.0, min_n: int = 20):
     """Success rate over two factors (fault magnitude x onset), one panel per controller.
 
     Args:
-        grids: label -> (x_edges (a+1,), y_edges (b+1,), rate (a, b), n (a, b)); empty cells
-            (n = 0) are hatched.
+        grids: label -> (x_edges (a+1,), y_edges (b+1,), rate (a, b), n (a, b)).
+        min_n: cells with fewer rollouts are grey and print their n only (not coloured as
+            a rate); empty cells (n = 0) are hatched. Every other cell prints its rate and n.
     """
     keep = [lab for lab in labels if lab in grids]
     if not keep:
@@ -394,28 +402,39 @@ def heatmap_figure(grids: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray,
             ax.add_patch(plt.Rectangle((xe[0], ye[0]), xe[-1] - xe[0], ye[-1] - ye[0],
                                        fill=False, hatch="////", edgecolor="0.8",
                                        linewidth=0, zorder=0))
-            im = ax.pcolormesh(xe, ye, np.ma.masked_where(n.T == 0, 100 * rate.T),
+            few = (n.T > 0) & (n.T < min_n)
+            ax.pcolormesh(xe, ye, np.ma.masked_where(~few, np.ones_like(rate.T)),
+                          cmap=LinearSegmentedColormap.from_list("few", ["0.85", "0.85"]),
+                          vmin=0, vmax=1, edgecolors="white", linewidth=0.6)
+            im = ax.pcolormesh(xe, ye, np.ma.masked_where(n.T < min_n, 100 * rate.T),
                                cmap=SUCCESS_CMAP, vmin=0, vmax=100, edgecolors="white",
                                linewidth=0.6)
+            small = len(xe) > 5 or len(ye) > 5 or len(keep) > 3
+            fs = 5.0 if small else 6.5
             for i in range(len(xe) - 1):
                 for j in range(len(ye) - 1):
-                    if n[i, j]:
-                        v = 100 * rate[i, j]
-                        small = len(xe) > 6 or len(ye) > 6
-                        ax.text(0.5 * (xe[i] + xe[i + 1]), 0.5 * (ye[j] + ye[j + 1]),
-                                f"{v:.0f}" if small else f"{v:.0f}\nn={n[i, j]}",
-                                ha="center", va="center", fontsize=6.5,
-                                color="white" if v < 20 or v > 80 else "black")
+                    if not n[i, j]:
+                        continue
+                    cx, cy = 0.5 * (xe[i] + xe[i + 1]), 0.5 * (ye[j] + ye[j + 1])
+                    if n[i, j] < min_n:
+                        ax.text(cx, cy, f"n={n[i, j]}", ha="center", va="center",
+                                fontsize=fs, color="0.35")
+                        continue
+                    v = 100 * rate[i, j]
+                    ax.text(cx, cy, f"{v:.0f}\nn={n[i, j]}", ha="center", va="center",
+                            fontsize=fs, linespacing=0.95,
+                            color="white" if v < 20 or v > 80 else "black")
             ax.set_title(names.get(lab, lab), loc="left")
             if k % cols == 0:
                 ax.set_ylabel(y_label)
             if k >= len(keep) - cols:
                 ax.set_xlabel(x_label)
-        fig.suptitle("Success rate [%] over fault magnitude × onset (hatched: no rollouts)",
-                     x=0.01, ha="left", fontweight="bold")
+        fig.suptitle(f"Success rate [%] over fault magnitude × onset (grey: n < {min_n}, "
+                     "hatched: no rollouts)", x=0.01, ha="left", fontweight="bold")
         fig.tight_layout()
-        fig.colorbar(im, ax=axs.ravel().tolist(), label="success rate [%]", shrink=0.9,
-                     pad=0.02)
+        if im is not None:
+            fig.colorbar(im, ax=axs.ravel().tolist(), label="success rate [%]", shrink=0.9,
+                         pad=0.02)
     return fig
 
 
@@ -424,34 +443,48 @@ def heatmap_figure(grids: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray,
 
 def tornado_figure(sens: pd.DataFrame, labels: Sequence[str], names: Mapping[str, str],
                    factor_names: Mapping[str, str], top: int = 10):
-    """Spearman rank correlation of RMSE with each uncertain factor, one panel per
-    controller, factors ordered by their largest |rho| (the same order in every panel).
+    """Rank correlation and first-order Sobol index of RMSE for each uncertain factor: a
+    pair of panels per controller (rank correlation per term, solid where significant
+    after the multiplicity correction; Sobol index per factor), factors ordered by their
+    largest effect (the same order in every panel).
 
     Args:
-        sens: columns controller, factor, rho, rho_lo, rho_hi, n.
-        top: the most influential factors shown.
+        sens: `qbjax.report.sensitivity_table` (columns controller, factor, term, rho,
+            rho_lo, rho_hi, significant, sobol, sobol_lo, sobol_hi, n).
+        factor_names: term or factor -> printed name.
+        top: the most influential terms shown.
     """
     s = sens[sens["controller"].isin(labels) & np.isfinite(sens["rho"])]
     if s.empty:
         raise NothingToDraw("no factor varies across the rollouts")
-    order = (s.assign(a=s["rho"].abs()).groupby("factor")["a"].max()
+    if "term" not in s.columns:
+        s = s.assign(term=s["factor"])
+    if "significant" not in s.columns:
+        s = s.assign(significant=True)
+    order = (s.assign(a=s["rho"].abs()).groupby("term")["a"].max()
              .sort_values(ascending=False).index[:top].tolist())
+    has_sobol = "sobol" in s.columns and np.isfinite(s["sobol"]).any()
     keep = [lab for lab in labels if (s["controller"] == lab).any()]
-    cols = min(len(keep), 3)
-    rows = math.ceil(len(keep) / cols)
+    per_row = 1 if len(keep) == 1 else 2  # controllers per row, each a pair of panels
+    pcols = per_row * (2 if has_sobol else 1)
+    rows = math.ceil(len(keep) / per_row)
     with plt.rc_context(REPORT_STYLE):
-        fig, axs = plt.subplots(rows, cols, figsize=(WIDTH, (0.22 * len(order) + 0.9) * rows),
-                                sharex=True, sharey=True, squeeze=False)
+        fig, axs = plt.subplots(rows, pcols, figsize=(WIDTH, (0.2 * len(order) + 0.95) * rows),
+                                sharey=True, squeeze=False)
         y = np.arange(len(order))[::-1]
-        for k, ax in enumerate(axs.flat):
-            if k >= len(keep):
-                ax.set_visible(False)
-                continue
-            lab = keep[k]
-            d = s[s["controller"] == lab].set_index("factor").reindex(order)
+        for ax in axs.flat:
+            ax.set_visible(False)
+        for k, lab in enumerate(keep):
+            r, c0 = divmod(k, per_row)
+            c0 *= 2 if has_sobol else 1
+            ax = axs[r, c0]
+            ax.set_visible(True)
+            d = s[s["controller"] == lab].set_index("term").reindex(order)
             rho = d["rho"].to_numpy(float)
-            c = controller_color(lab, labels)
-            ax.barh(y, rho, color=c, alpha=0.8, height=0.65)
+            sig = d["significant"].fillna(False).to_numpy(bool)
+            col = controller_color(lab, labels)
+            ax.barh(y[sig], rho[sig], color=col, alpha=0.85, height=0.65)
+            ax.barh(y[~sig], rho[~sig], color=col, alpha=0.25, height=0.65)
             err = np.clip(np.vstack([rho - d["rho_lo"].to_numpy(float),
                                      d["rho_hi"].to_numpy(float) - rho]), 0, None)
             ax.errorbar(rho, y, xerr=err, fmt="none", ecolor="0.2", capsize=1.5,
@@ -461,10 +494,25 @@ def tornado_figure(sens: pd.DataFrame, labels: Sequence[str], names: Mapping[str
             ax.set_yticks(y, [factor_names.get(f, f) for f in order])
             n = int(d["n"].max())
             ax.set_title(f"{names.get(lab, lab)}  (n = {n})", loc="left")
-            if k >= len(keep) - cols:
-                ax.set_xlabel("Spearman ρ with RMSE")
-        fig.suptitle("Sensitivity of RMSE to the uncertain factors (Spearman ρ, 95 % "
-                     "intervals)", x=0.01, ha="left", fontweight="bold")
+            if r == rows - 1 or k + per_row >= len(keep):
+                ax.set_xlabel("Spearman ρ")
+            if has_sobol:
+                a2 = axs[r, c0 + 1]
+                a2.set_visible(True)
+                so = d["sobol"].to_numpy(float)
+                a2.barh(y, np.clip(so, 0, None), color=col, alpha=0.6, height=0.65)
+                e2 = np.clip(np.vstack([so - d["sobol_lo"].to_numpy(float),
+                                        d["sobol_hi"].to_numpy(float) - so]), 0, None)
+                a2.errorbar(so, y, xerr=e2, fmt="none", ecolor="0.2", capsize=1.5,
+                            linewidth=0.8)
+                a2.axvline(0, color="0.3", linewidth=0.8)
+                a2.set_xlim(-0.05, 1.0)
+                a2.tick_params(labelleft=False)
+                if r == rows - 1 or k + per_row >= len(keep):
+                    a2.set_xlabel("Sobol S₁")
+        fig.suptitle("Sensitivity of RMSE (crash = worst): Spearman ρ (solid: Holm-"
+                     "significant) and first-order Sobol index, 95 % intervals", x=0.01,
+                     ha="left", fontweight="bold")
         fig.tight_layout()
     return fig
 

@@ -35,7 +35,7 @@ TINY = {
 FIGURES = ("error_envelope", "error_envelope_onset", "rmse_distribution", "success_overall",
            "success_vs_magnitude", "success_heatmap", "sensitivity")
 TABLES = ("windows_x", "windows_y", "windows_z", "robustness", "robustness_fault_k", "paired",
-          "sensitivity")
+          "sensitivity", "sobol", "time_to_event")
 DATA = ("envelope", "envelope_onset", "success_by_fault_k", "success_grid", "windows")
 
 
@@ -56,7 +56,8 @@ def report(results, tmp_path_factory):
 
 def parse_markdown(path):
     lines = [ln for ln in path.read_text().splitlines() if ln.startswith("|")]
-    cells = [[c.strip() for c in re.split(r"(?<!\\)\|", ln)[1:-1]] for ln in lines]
+    cells = [[c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", ln)[1:-1]]
+             for ln in lines]
     return cells[0], cells[2:]
 
 
@@ -119,18 +120,24 @@ def test_tables_read_back_the_dataframes(results, report):
     # Robustness: the CSV equals the summary exactly; every printed interval reads back.
     rob = pd.read_csv(report / "tables" / "robustness.csv", index_col=0)
     alls = s[s["group"] == "all"].set_index("controller")
-    for c in ("success_rate", "success_lo", "rmse_mean", "rmse_mean_hi", "rmse_cvar95"):
+    for c in ("success_rate", "success_lo", "rmse_mean_nocrash", "rmse_mean_nocrash_hi",
+              "rmse_cvar95_nocrash", "rmse_cvar95_all", "n_recovered"):
         for lab in ("smc", "bsc"):
             assert rob.loc[lab.upper(), c] == alls.loc[lab, c], c
     header, body = parse_markdown(report / "tables" / "robustness.md")
-    col = header.index("RMSE mean [m]")
+    col = header.index("RMSE mean | no crash [m]")
     k_succ = header.index("success [%]")
+    k_rec = header.index("recovered | no crash")
     for cells in body:
         row = alls.loc[cells[0].lower()]
+        m = ("rmse_mean_nocrash", "rmse_mean_nocrash_lo", "rmse_mean_nocrash_hi")
         v, lo, hi = T.parse_ci(cells[col])
-        d = T.decimals_for([row["rmse_mean"], row["rmse_mean_lo"], row["rmse_mean_hi"]], 3)
-        for a, b in ((v, row["rmse_mean"]), (lo, row["rmse_mean_lo"]), (hi, row["rmse_mean_hi"])):
-            assert abs(a - b) <= 0.5 * 10.0**-d + 1e-15
+        d = T.decimals_for([row[c] for c in m], 3)
+        for a, c in zip((v, lo, hi), m, strict=True):
+            assert abs(a - row[c]) <= 0.5 * 10.0**-d + 1e-15
+        # Recovered / faulty crash-free flights, counted from the rollouts' censoring flag.
+        rr = r[(r["controller"] == cells[0].lower()) & r["has_fault"] & ~r["crashed"]]
+        assert cells[k_rec] == f"{int(rr['recovered'].sum())} / {len(rr)}"
         v, lo, hi = T.parse_ci(cells[k_succ])
         assert abs(v - 100 * row["success_rate"]) <= 0.05 + 1e-9
         assert abs(lo - 100 * row["success_lo"]) <= 0.05 + 1e-9
@@ -221,7 +228,11 @@ def test_fdd_columns_give_the_delay_figure_and_table(results, tmp_path):
     assert row["n_fault"] == len(faulty) and row["false_alarms"] == 1
     assert row["detected"] == len(faulty) - 1 and row["isolation_rate"] == 1.0
     want = np.median((0.1 + faulty["fault_k"])[faulty["rollout"] != 0])
-    assert row["delay_median"] == pytest.approx(want, rel=1e-9)
+    assert row["delay_median_detected"] == pytest.approx(want, rel=1e-9)
+    # Every faulty flight but the false alarm is detected: no censoring, so the
+    # Kaplan-Meier median is the sample median (an even count: midway, as np.median).
+    assert row["never_detected"] == 0
+    assert row["delay_km_median"] == pytest.approx(want, rel=1e-9)
 
 
 def test_a_study_without_faults_or_traces_leaves_those_figures_out(results, tmp_path):
@@ -298,3 +309,52 @@ def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
     save_gains("bsc", type(g)(**{f: 2 * getattr(g, f) for f in g.__dataclass_fields__}),
                res / "gains" / "bsc.yaml")
     assert gains_flown(load_sweep(res))["bsc"] != "default"
+
+
+def test_sensitivity_enters_phases_as_sine_and_cosine_and_corrects_for_many_tests():
+    from qbjax.report import sensitivity_table
+
+    rng = np.random.default_rng(3)
+    n = 400
+    phase = rng.uniform(0, 2 * np.pi, n)
+    noise = rng.random((8, n))  # factors that do nothing
+    df = pd.DataFrame({"controller": "smc", "rollout": np.arange(n), "dist_gyro_phase": phase,
+                       **{f"p_f{i}": noise[i] for i in range(8)},
+                       "rmse": 0.05 + 0.01 * np.cos(phase) + 0.001 * rng.random(n),
+                       "crashed": False})
+    factors = ["dist_gyro_phase"] + [f"p_f{i}" for i in range(8)]
+    s = sensitivity_table(df, ["smc"], factors, n_resamples=100).set_index("term")
+    assert {"dist_gyro_phase sin", "dist_gyro_phase cos"} <= set(s.index)
+    assert "dist_gyro_phase" not in s.index  # never the raw angle
+    assert s.loc["dist_gyro_phase cos", "rho"] > 0.9
+    assert bool(s.loc["dist_gyro_phase cos", "significant"])
+    # Holm over the 10 terms: each adjusted p is at least the raw one, and the order of
+    # the p-values is kept.
+    assert np.all(s["p_holm"] >= s["p"] - 1e-15) and len(s) == 10
+    order = np.argsort(s["p"].to_numpy())
+    assert np.all(np.diff(s["p_holm"].to_numpy()[order]) >= -1e-15)
+    assert not s.drop(index=["dist_gyro_phase cos", "dist_gyro_phase sin"])["significant"].any()
+    # The Sobol index bins the phase itself: high for it, about 0 for the others.
+    assert s.loc["dist_gyro_phase cos", "sobol"] > 0.9
+    assert s.loc["dist_gyro_phase sin", "sobol"] == s.loc["dist_gyro_phase cos", "sobol"]
+    assert s.drop(index=["dist_gyro_phase cos", "dist_gyro_phase sin"])["sobol"].abs().max() \
+        < 0.1
+
+
+def test_heatmap_prints_n_in_every_cell_and_greys_small_cells():
+    from qbjax import report_figures as rf
+
+    xe, ye = np.array([0.0, 0.3, 0.6]), np.array([10.0, 40.0, 70.0])
+    n = np.array([[25, 5], [0, 40]])
+    rate = np.array([[0.8, 1.0], [np.nan, 0.5]])
+    fig = rf.heatmap_figure({"smc": (xe, ye, rate, n)}, ["smc"], {"smc": "SMC"}, "k", "onset",
+                            min_n=20)
+    texts = sorted(t.get_text() for t in fig.axes[0].texts)
+    # Rate and n where n >= 20, n only where fewer, nothing in the empty cell.
+    assert texts == sorted(["80\nn=25", "n=5", "50\nn=40"])
+    # The coloured mesh leaves the small and empty cells out (masked).
+    mesh = fig.axes[0].collections[-1]
+    assert int(np.ma.count(mesh.get_array())) == 2
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

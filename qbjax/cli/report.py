@@ -22,6 +22,9 @@ def add_parser(sub) -> None:
                    "results/reports/fault15); an older report there is replaced")
     p.add_argument("--formats", default="png,pdf",
                    help="figure formats, comma-separated, of png and pdf (default: png,pdf)")
+    p.add_argument("--min-n", type=int, default=20,
+                   help="heat-map cells with fewer rollouts are greyed out and print their n "
+                   "only, not a rate (default: 20)")
     p.set_defaults(func=run)
 
 
@@ -29,7 +32,7 @@ def run(args) -> int:
     from qbjax.report import build_report
 
     formats = [f for f in args.formats.split(",")]
-    rep = build_report(args.results, args.out, formats)
+    rep = build_report(args.results, args.out, formats, min_n=args.min_n)
     out = rep.folder
     try:
         shown = Path(os.path.relpath(out))
