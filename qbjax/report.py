@@ -20,19 +20,27 @@ report says why in its place):
                            marked; a crashed rollout leaves the envelope at its crash
     error_envelope_onset   the same against time since the fault onset (onsets that vary)
     rmse_distribution      RMSE per controller over the crash-free rollouts (box and dots)
-    success_overall        success rate (Wilson) and mean RMSE (bootstrap) per controller
-    success_vs_magnitude   success rate per fault-magnitude bin, Wilson intervals
-    success_heatmap        success rate over fault magnitude x onset, per controller
+    success_overall        success rate (Wilson) and mean RMSE conditional on no crash
+                           (BCa bootstrap), the crash rate beside it, per controller
+    success_vs_magnitude   success rate per fault-magnitude bin, Wilson intervals, n per bin
+    success_heatmap        success rate over fault magnitude x onset, per controller; every
+                           cell prints its n, cells under ``min_n`` rollouts are grey
     sensitivity            Spearman rank correlation of RMSE with every factor that varies
-                           (tornado chart; a crash ranks as the worst RMSE)
+                           (a crash ranks as the worst RMSE; phases as sine and cosine;
+                           Holm-corrected over the table) beside the first-order Sobol
+                           index of the RMSE's rank
     fdd_delay              detection delays of the FDD (the AFTC's ``ctrl_fdd_*`` columns)
 
 Tables: ``windows_x/y/z`` (the thesis' layout of Tables 4-1..4-3 and 5-1..5-3: per-window
 mean and variance of one axis, the reference and each controller), ``robustness`` (per
-controller: success and crash rates, RMSE with intervals, tail figures, differences to the
-baseline) and one per summary group (``robustness_<group>``), ``paired`` (differences of
-every two controllers on the same scenarios), ``sensitivity``, ``success_by_fault_k``,
-``success_grid``, ``fdd`` and ``envelope`` (the quantiles drawn).
+controller: success and crash rates, RMSE conditional on no crash and the unconditional
+RMSE risk with a crash as the worst outcome, recovery counts and Kaplan-Meier median,
+differences to the baseline) and one per summary group (``robustness_<group>``, with n in
+every row), ``paired`` (differences of every two controllers on the same scenarios:
+Newcombe / McNemar for success, BCa for metrics), ``time_to_event`` (recovery, crash and
+detection as censored times), ``sensitivity``, ``sobol``, ``success_by_fault_k``,
+``success_grid``, ``fdd`` and ``envelope`` (the quantiles drawn). The statistical
+conventions are those of `qbjax.stats`.
 
 A tuning folder (what `qbjax tune` writes: ``history.parquet``, and with ``--baseline`` and
 ``--test`` also ``baseline_history.parquet``, ``heldout.parquet`` and
