@@ -388,6 +388,7 @@ class KaplanMeier(NamedTuple):
         n: units.
         events: units with an event (the rest are censored).
         confidence: the intervals' level.
+        obs_time, obs_event: (n,) every unit's time (ascending) and event flag.
     """
 
     time: np.ndarray
@@ -399,6 +400,8 @@ class KaplanMeier(NamedTuple):
     n: int
     events: int
     confidence: float
+    obs_time: np.ndarray
+    obs_event: np.ndarray
 
 
 def kaplan_meier(time, event, confidence: float = 0.95) -> KaplanMeier:
@@ -437,18 +440,33 @@ def kaplan_meier(time, event, confidence: float = 0.95) -> KaplanMeier:
         hi = np.where(s > 0, s ** np.exp(-z * se), 0.0)
     lo = np.where(np.isfinite(lo), lo, 0.0)
     hi = np.where(np.isfinite(hi), hi, np.where(s > 0, 1.0, 0.0))
+    order = np.argsort(t, kind="stable")
     return KaplanMeier(ut, n_risk.astype(np.int64), d.astype(np.int64), s, lo, hi,
-                       int(t.size), int(e.sum()), confidence)
+                       int(t.size), int(e.sum()), confidence, t[order], e[order])
 
 
 def km_at(km: KaplanMeier, t: float) -> tuple[float, float, float]:
-    """S(t) with its pointwise interval (S = 1 before the first event)."""
+    """S(t) with its pointwise interval.
+
+    Where S(t) is 1 (no event yet) or 0 (no unit left), Greenwood's variance is 0 and the
+    log-log interval a point; there the interval is Wilson's for the units whose state at
+    t is known (events by t, and units still observed after t): ``[l(m, m), 1]`` or
+    ``[0, u(0, m)]``, so that "none recovered by 1 s" of 30 flights reads 0 [0, 11.4] %,
+    not 0 [0, 0].
+    """
     if km.n == 0:
         return math.nan, math.nan, math.nan
     j = int(np.searchsorted(km.time, t, side="right")) - 1
-    if j < 0:
-        return 1.0, 1.0, 1.0
-    return float(km.surv[j]), float(km.lo[j]), float(km.hi[j])
+    s = 1.0 if j < 0 else float(km.surv[j])
+    if 0.0 < s < 1.0:
+        return s, float(km.lo[j]), float(km.hi[j])
+    tt, ee = km.obs_time, km.obs_event
+    known = int(np.sum(tt > t) + np.sum(ee & (tt <= t)))
+    if known == 0:
+        return s, math.nan, math.nan
+    if s >= 1.0:
+        return 1.0, wilson_interval(known, known, km.confidence)[0], 1.0
+    return 0.0, 0.0, wilson_interval(0, known, km.confidence)[1]
 
 
 def km_median(km: KaplanMeier) -> tuple[float, float, float]:

@@ -346,7 +346,12 @@ def test_kaplan_meier_by_hand():
     # Median: S first <= 0.5 at t = 6. Brookmeyer-Crowley: the interval's lower bound falls
     # to 0.5 at t = 2 (0.387); its upper bound (0.60 at t = 8) never does: not reached.
     assert km_median(km) == (6.0, 2.0, math.inf)
-    assert km_at(km, 1.0) == (1.0, 1.0, 1.0)
+    # Before the first event S = 1: the interval is Wilson's for the 8 units, not a point.
+    assert km_at(km, 1.0) == pytest.approx((1.0, wilson_interval(8, 8)[0], 1.0))
+    # After the last unit leaves with an event, S = 0 with Wilson's upper bound of 0/5
+    # (the units whose state at t = 20 is known: 5 events; 3 were censored earlier).
+    km0 = kaplan_meier([1, 2, 2, 3, 4, 5, 6, 7], [1, 0, 1, 0, 1, 0, 1, 1])
+    assert km_at(km0, 20.0) == pytest.approx((0.0, 0.0, wilson_interval(0, 5)[1]))
     assert km_at(km, 4.0)[0] == pytest.approx(0.75)
     # S exactly 0.5 on a stretch: the median lies midway to the next event time.
     assert km_median(kaplan_meier([1, 2, 3, 4], [1, 1, 1, 1]))[0] == 2.5
