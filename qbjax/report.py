@@ -932,10 +932,12 @@ def _sweep_report(s: SweepData, w: _Writer, min_n: int = 20) -> dict[str, Any]:
         w.data("success_by_fault_k", curve)
         w.figure("success_vs_magnitude",
                  f"Success rate against the loss of effectiveness k of the faulty rotor, per "
-                 f"bin of k (grey lines: bin edges), with Wilson {cl} intervals; points are "
+                 f"bin of k (grey lines: bin edges), with Wilson {cl} intervals and the "
+                 f"number of rollouts n of each bin (open markers: n < {min_n}); points are "
                  "dodged sideways so that the intervals stay apart.",
                  lambda: rf.success_curve_figure(curve, labels, names,
-                                                 "loss of effectiveness k [%]", conf, 100.0))
+                                                 "loss of effectiveness k [%]", conf, 100.0,
+                                                 min_n=min_n))
     if faults.empty:
         w.note("success_heatmap", "the study has no fault")
     elif np.unique(k_vals).size < 2 or np.unique(onset_vals).size < 2:

@@ -331,13 +331,16 @@ def overall_figure(summary: pd.DataFrame, labels: Sequence[str], names: Mapping[
 
 
 def success_curve_figure(table: pd.DataFrame, labels: Sequence[str], names: Mapping[str, str],
-                         x_label: str, confidence: float, scale: float = 1.0):
+                         x_label: str, confidence: float, scale: float = 1.0,
+                         min_n: int = 20):
     """Success rate against the bins of one factor, with Wilson intervals.
 
     Args:
         table: columns controller, lo, hi, n, k, rate, rate_lo, rate_hi (one row per bin).
         x_label: the factor and its unit, as printed under the axis.
         scale: multiplies the bin edges for printing (100: fractions as %).
+        min_n: bins with fewer rollouts are drawn as open markers (n is printed above
+            every bin).
     """
     t = table[table["controller"].isin(labels) & (table["n"] > 0)]
     if t[["lo", "hi"]].drop_duplicates().shape[0] < 2:
@@ -352,8 +355,13 @@ def success_curve_figure(table: pd.DataFrame, labels: Sequence[str], names: Mapp
             x = x + (j - (len(keep) - 1) / 2) * 0.06 * width  # dodge: intervals stay apart
             p = 100 * d["rate"].to_numpy()
             err = _err(p, 100 * d["rate_lo"].to_numpy(), 100 * d["rate_hi"].to_numpy())
-            ax.errorbar(x, p, yerr=err, fmt="o-", color=controller_color(lab, labels),
-                        capsize=2.5, markersize=4, linewidth=1.2, label=names.get(lab, lab))
+            col = controller_color(lab, labels)
+            ax.errorbar(x, p, yerr=err, fmt="o-", color=col, capsize=2.5, markersize=4,
+                        linewidth=1.2, label=names.get(lab, lab))
+            few = d["n"].to_numpy() < min_n
+            if few.any():  # too few flights for a rate: hollow
+                ax.plot(x[few], p[few], "o", color=col, markerfacecolor="white",
+                        markersize=4, zorder=3)
         edges = np.unique(np.concatenate([t["lo"], t["hi"]])) * scale
         for e in edges:
             ax.axvline(e, color="0.85", linewidth=0.6, zorder=0)
