@@ -537,6 +537,9 @@ def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
         "pf_z_rmse": jnp.where(has_fault, jnp.sqrt(acc.pf_z_sq / pfn), jnp.nan),
         "pf_max_err": jnp.where(has_fault, acc.pf_err_max, jnp.nan),
         "recovery_time": jnp.where(has_fault & ~acc.crashed, recovery, jnp.nan),
+        # Error still above recovery_tol at the last sample after the onset: recovery_time
+        # is then a censoring time (the flight ended first), not a recovery.
+        "recovery_censored": ~acc.crashed & (acc.last_above + 1.5 * dtc >= acc.n * dtc),
     }
 
 

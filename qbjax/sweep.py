@@ -63,9 +63,9 @@ same scenario for every controller); the sampled scenario: ``p_<param>`` (true p
 |pitch| or |roll| [rad]), ``rate_rms`` (RMS pitch and roll rate [rad/s]), ``effort``,
 ``sat_time``, ``flight_time``, ``crashed``, ``crash_time``, ``crash_cause`` (none, tilt,
 touchdown, flyaway, nonfinite), ``has_fault``, ``pf_rmse``, ``pf_z_rmse``, ``pf_max_err``,
-``recovery_time`` [s] with its censoring flag ``recovered`` (False: the error was still
-above ``sim.recovery_tol`` when the flight ended, and recovery_time is then the censoring
-time, end of flight - onset, not a recovery; `qbjax.stats.recovered_flags`);
+``recovery_time`` [s] with its censoring flag ``recovered`` (False for a faulty crash-free
+flight whose error was still above ``sim.recovery_tol`` when it ended: its recovery_time
+is then the censoring time, end of flight - onset, not a recovery);
 ``ctrl_<name>`` for every controller diagnostic (vectors get _1.. or
 _x/_y/_z suffixes); and ``success`` (the study's success criteria).
 
@@ -109,7 +109,7 @@ from qbjax.errors import ConfigError
 from qbjax.reference import WINDOW_NAMES, Square
 from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
 from qbjax.sampling import factor_table, make_sampler, sample_scenarios
-from qbjax.stats import paired_table, recovered_flags, summarize
+from qbjax.stats import paired_table, summarize
 
 FORMAT = 1
 OUTPUT_FILES = ("rollouts.parquet", "summary.parquet", "summary.csv", "paired.parquet",
@@ -292,6 +292,17 @@ def metric_table(out: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
         cols.update(_columns(f"ctrl_{kk}", np.asarray(vv)[:n]))
     if "crash_cause" in cols:
         cols["crash_cause"] = np.asarray(CRASH_CAUSES, dtype=object)[cols["crash_cause"]]
+    if "recovery_censored" in cols:
+        # The censoring flag of recovery_time, beside it: a faulty crash-free flight whose
+        # error was back under the tolerance for good before the flight ended.
+        cens = cols.pop("recovery_censored")
+        rec = cols["has_fault"] & ~cols["crashed"] & ~cens
+        ordered = {}
+        for k, v in cols.items():
+            ordered[k] = v
+            if k == "recovery_time":
+                ordered["recovered"] = rec
+        cols = ordered
     return cols
 
 
@@ -739,9 +750,6 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
                 df[col] = df[col].astype("boolean")
             except (TypeError, ValueError):
                 pass
-    if "recovery_time" in df:  # the censoring flag of recovery_time
-        df.insert(df.columns.get_loc("recovery_time") + 1, "recovered",
-                  recovered_flags(df, study.sim.dt_control))
     df["success"] = success_column(df, study)
     st = study.stats
     summary = summarize(df, labels, groups=study.groups, confidence=st.confidence,
