@@ -518,9 +518,9 @@ def tornado_figure(sens: pd.DataFrame, labels: Sequence[str], names: Mapping[str
                 a2.tick_params(labelleft=False)
                 if r == rows - 1 or k + per_row >= len(keep):
                     a2.set_xlabel("Sobol S₁")
-        fig.suptitle("Sensitivity of RMSE (crash = worst): Spearman ρ (solid: Holm-"
-                     "significant) and first-order Sobol index, 95 % intervals", x=0.01,
-                     ha="left", fontweight="bold")
+        fig.suptitle("Sensitivity of RMSE (crash = worst)\nSpearman ρ (solid: significant "
+                     "after Holm) and first-order Sobol index, 95 % intervals", x=0.01,
+                     ha="left", fontweight="bold", fontsize=9)
         fig.tight_layout()
     return fig
 
