@@ -39,6 +39,7 @@ STUDY = {
     "success": {"max_err": 0.3},
     "groups": [{"by": "fault_k", "bins": [0.0, 0.3, 0.6]}],
     "stats": {"bootstrap": 200},
+    "record": {"rollouts": 0},
     "execution": {"chunk": 7},
 }
 

@@ -51,6 +51,7 @@ STUDY = {  # test_sweep.STUDY
     "success": {"max_err": 0.3},
     "groups": [{"by": "fault_k", "bins": [0.0, 0.3, 0.6]}],
     "stats": {"bootstrap": 200},
+    "record": {"rollouts": 0},
     "execution": {"chunk": 7},
 }
 CHUNKS = ["c000000.parquet", "c000001.parquet", "c000002.parquet"]

@@ -26,6 +26,9 @@ def add_parser(sub) -> None:
     p.add_argument("--format", default="png,pdf", dest="format",
                    help="figure formats, comma-separated, of png and pdf")
     p.add_argument("--formats", dest="format", help=argparse.SUPPRESS)  # the old spelling
+    p.add_argument("--min-n", type=int, default=20,
+                   help="heat-map cells with fewer rollouts are greyed out and print their n "
+                   "only, not a rate")
     p.set_defaults(func=run)
 
 
@@ -36,7 +39,9 @@ def run(args) -> int:
     bad = sorted(set(formats) - {"png", "pdf"})
     if bad or not formats:
         raise ConfigError(f"--format (--formats): choose from png, pdf; got {args.format!r}")
-    rep = build_report(args.results, args.out, formats)
+    if args.min_n < 1:
+        raise ConfigError(f"--min-n: must be >= 1, got {args.min_n}")
+    rep = build_report(args.results, args.out, formats, min_n=args.min_n)
     out = rep.folder
     try:
         shown = Path(os.path.relpath(out))
