@@ -41,6 +41,21 @@ Schema (every section optional except ``controllers``)::
     disturbance:                   # qbjax.scenario.Disturbance fields, each a distribution
       gyro_mean: {dist: uniform, low: -50, high: 50}    # Omega [rad/s]
       wind_x: 0.0                  # wind_x/y/z, gust_x/y/z [m/s^2]; gust_freq [Hz] ...
+      # A real indoor flight (qbjax.scenario.Rough); each term exists only when its
+      # intensity is given and not fixed at 0 (then the study flies exactly the calm model):
+      turb_force_sigma_x: 0.05     # turbulent force (acceleration), stationary std per axis
+      turb_force_sigma_y: 0.05     #   x, y, z, earth frame [m/s^2], in [0, 10]
+      turb_force_sigma_z: 0.02
+      turb_force_tau: 0.5          #   its correlation time [s], in [0.01, 10] (default 0.5)
+      turb_torque_sigma_theta: 0.5 # turbulent torque (angular acceleration) on pitch,
+      turb_torque_sigma_phi: 0.5   #   roll, yaw [rad/s^2], in [0, 100]
+      turb_torque_sigma_psi: 0.1
+      turb_torque_tau: 0.1         #   [s], in [0.01, 10] (default 0.1)
+      rotor_noise_sigma: 0.03      # thrust noise per rotor, relative std [-], in [0, 1]
+      rotor_noise_tau: 0.05        #   [s], in [0.01, 10] (default 0.05)
+      rotor_gain_std: 0.02         # per-rotor thrust-gain error 1 + N(0, std^2) [-], [0, 0.5]
+      ground_effect_radius: 0.127  # rotor radius R of the ground effect [m] (0: off), [0, 1]
+      ground_effect_height: 0.15   # rotor-plane height when landed [m], [0, 2] (default 0.15)
     initial: {x: {dist: uniform, low: -0.1, high: 0.1}} # initial state per channel
     fault:                         # loss of effectiveness of one rotor
       rotor: 4                     # 1..4, `random` (uniform), or a list to draw from
@@ -79,6 +94,15 @@ twelve runs of the gain that contains the field sets a log-normal factor with th
 ~ l / Jy), Jz and c <- p10 (yaw gain ~ c / Jz). The factor is symmetric in log, so it serves
 a numerator (l, c) and a denominator (J) alike. The identified spreads are large (cv 0.92,
 0.65, 0.30 for p2, p6, p10): they include the run-to-run scatter of the identification.
+
+The disturbances of a real indoor flight (``turb_*``, ``rotor_*``, ``ground_effect_*``;
+`qbjax.scenario.Rough`): the turbulent force and torque and each rotor's thrust noise are
+Ornstein-Uhlenbeck processes with the stated stationary std and correlation time, sampled
+exactly at the control rate and held over its physics steps; the thrust-gain errors are
+fixed per rollout; the ground effect is Cheeseman-Bennett's, capped at 4/3
+(`qbjax.plant.ground_effect`). A term whose intensity is absent or fixed at 0 does not
+exist in the rollout (the same compiled program as without it); a present one takes its
+intensities as data, so they are swept (and differentiated) under one compiled rollout.
 
 Paths: a controller's ``gains`` and ``gains_dir`` are relative to the study file; the
 output folder is relative to the working directory.
@@ -121,11 +145,34 @@ DRAG_FIELDS: tuple[str, ...] = ("dx", "dy", "dz", "dtheta", "dphi", "dpsi")
 IDENTIFIED_MAP: dict[str, str] = {"Jx": "p2", "l": "p2", "Jy": "p6", "Jz": "p10", "c": "p10"}
 """Params field -> identified parameter whose spread `identified` uses (module docstring)."""
 
+ROUGH_FIELDS: dict[str, tuple[float, float, float]] = {
+    # field: (default, low, high) of every draw; units in the module docstring.
+    "turb_force_sigma_x": (0.0, 0.0, 10.0),
+    "turb_force_sigma_y": (0.0, 0.0, 10.0),
+    "turb_force_sigma_z": (0.0, 0.0, 10.0),
+    "turb_force_tau": (0.5, 0.01, 10.0),
+    "turb_torque_sigma_theta": (0.0, 0.0, 100.0),
+    "turb_torque_sigma_phi": (0.0, 0.0, 100.0),
+    "turb_torque_sigma_psi": (0.0, 0.0, 100.0),
+    "turb_torque_tau": (0.1, 0.01, 10.0),
+    "rotor_noise_sigma": (0.0, 0.0, 1.0),
+    "rotor_noise_tau": (0.05, 0.01, 10.0),
+    "rotor_gain_std": (0.0, 0.0, 0.5),
+    "ground_effect_radius": (0.0, 0.0, 1.0),
+    "ground_effect_height": (0.15, 0.0, 2.0),
+}
+"""Disturbance factors of a real indoor flight (`qbjax.scenario.Rough`): default when not
+given, and the interval every draw must lie in (intensities >= 0, correlation times in
+0.01..10 s). The defaults of the correlation times and the rotor height are those of
+`qbjax.scenario.ROUGH_DEFAULTS`."""
+
 DISTURBANCE_FIELDS: tuple[str, ...] = (
     "gyro_mean", "gyro_amp", "gyro_freq", "gyro_phase",
     "wind_x", "wind_y", "wind_z", "gust_x", "gust_y", "gust_z", "gust_freq", "gust_phase",
+    *ROUGH_FIELDS,
 )
-"""Scalar disturbance factors (`qbjax.scenario.Disturbance`, wind and gust split by axis)."""
+"""Scalar disturbance factors (`qbjax.scenario.Disturbance`, wind and gust split by axis,
+then `ROUGH_FIELDS`)."""
 
 DISCRETE_COLUMNS: tuple[str, ...] = ("fault_rotor", "fault_shape", "noise_delay")
 """Rollouts columns a group may split by value (others need bin edges)."""
@@ -781,6 +828,12 @@ def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path |
         disturbance[k] = parse_dist(v, ctx["disturbance"][k])
         if k in ("gyro_amp", "gyro_freq", "gust_freq"):
             _within(disturbance[k], ctx["disturbance"][k], 0.0, math.inf, k)
+        if k in ROUGH_FIELDS:
+            _, lo, hi = ROUGH_FIELDS[k]
+            what = ("the correlation time [s]" if k.endswith("_tau") else
+                    "the rotor height [m]" if k == "ground_effect_height" else
+                    f"{k} (an intensity, >= 0)")
+            _within(disturbance[k], ctx["disturbance"][k], lo, hi, what)
     initial = {k: parse_dist(v, ctx["initial"][k])
                for k, v in _mapping(d.get("initial"), ctx["initial"], CHANNELS).items()}
     fault = _parse_fault(d.get("fault"), ctx["fault"], sim)

@@ -124,6 +124,32 @@ def computed_once(*arrays):
     return tuple(out)
 
 
+GROUND_RHO_MAX = 0.5
+"""Cap of R / (4 z_r) in `ground_effect`: z_r >= R / 2, so the factor stays <= 4/3."""
+GROUND_Z_MIN = 1e-3  # m: floor of the rotor height (finite even for a zero offset)
+
+
+def ground_effect(z: jnp.ndarray, radius: jnp.ndarray, height: jnp.ndarray) -> jnp.ndarray:
+    """Thrust in ground effect over thrust out of it (Cheeseman and Bennett, 1955).
+
+    T_IGE / T_OGE = 1 / (1 - (R / (4 z_r))^2), with z_r = z + height the height of the
+    rotor plane above the ground (z = 0 is the vehicle resting on its landing gear, so
+    `height` is the rotor plane's height when landed). The formula diverges at
+    z_r = R / 4; ``R / (4 z_r)`` is capped at `GROUND_RHO_MAX` = 1/2 (z_r >= R / 2, where
+    the image-rotor model stops applying), so the factor lies in [1, 4/3] and stays finite
+    at touchdown. One factor for all four rotors: the tilt's effect on each rotor's height
+    (l sin(theta) <= 4 cm at the square's tilts) is left out. ``radius = 0`` gives exactly 1.
+
+    Args:
+        z: height of the vehicle [m] (any shape, broadcast against the others).
+        radius: rotor radius R [m].
+        height: rotor-plane height above the ground when landed [m].
+    """
+    zr = jnp.maximum(z + height, GROUND_Z_MIN)
+    rho = jnp.minimum(radius / (4.0 * zr), GROUND_RHO_MAX)
+    return 1.0 / (1.0 - rho * rho)
+
+
 def vector_field(
     state: jnp.ndarray,
     F_cmd: jnp.ndarray,
@@ -131,6 +157,8 @@ def vector_field(
     eff: jnp.ndarray,
     Omega: jnp.ndarray | float = 0.0,
     wind: jnp.ndarray | float = 0.0,
+    torque: jnp.ndarray | None = None,
+    ground: tuple[jnp.ndarray, jnp.ndarray] | None = None,
 ) -> jnp.ndarray:
     """Time derivative of the 16-state plant (thesis eq. 4-13 with eq. 3-7 actuators).
 
@@ -147,6 +175,9 @@ def vector_field(
         eff: (4, ...) effectiveness of each rotor, 1 - k_i (1 healthy, 0 lost).
         Omega: net rotor speed Omega1 + Omega2 - Omega3 - Omega4 of the gyroscopic term [rad/s].
         wind: (3, ...) external acceleration from wind [m/s^2], earth frame.
+        torque: (3, ...) external angular acceleration on pitch, roll and yaw [rad/s^2]
+            (turbulence), or None for none (the same program as before the term existed).
+        ground: ``(radius, height)`` of `ground_effect` [m], or None for no ground effect.
 
     Returns:
         (16, ...) d state / dt.
@@ -161,6 +192,8 @@ def vector_field(
     F_cmd = _columns(F_cmd, batch)
 
     F = eff * F_lag  # forces actually delivered
+    if ground is not None:
+        F = F * ground_effect(state[Z], *ground)
     u1 = (F[0] + F[1] + F[2] + F[3]) / p.m
     s, c = sincos(jnp.stack([th, ph, ps]))
     # XLA counts the sin/cos polynomials as cheap and re-derives them inside the kernel of
@@ -190,6 +223,9 @@ def vector_field(
         + p.c * (F[0] + F[1] - F[2] - F[3]) / p.Jz
         - p.dpsi * psd
     )
+    if torque is not None:
+        torque = jnp.broadcast_to(_columns(jnp.asarray(torque, state.dtype), batch), (3, *batch))
+        thdd, phdd, psdd = thdd + torque[0], phdd + torque[1], psdd + torque[2]
     F_dot = p.omega_act * (F_cmd - F_lag)  # eq. 3-7: F = Ka w/(s + w) W
 
     return jnp.concatenate(

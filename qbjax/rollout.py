@@ -42,7 +42,7 @@ from qbjax.errors import ConfigError
 from qbjax.integrators import INTEGRATORS
 from qbjax.params import Params
 from qbjax.reference import Square, reference, reference_window_stats, window_masks
-from qbjax.scenario import Scenario, effectiveness, gyro_speed, wind_accel
+from qbjax.scenario import Rough, Scenario, effectiveness, gyro_speed, ou_coefficients, wind_accel
 
 NOISE_RNGS = ("threefry",)
 
@@ -190,6 +190,7 @@ class Carry(NamedTuple):
     cstate: Any  # controller state
     acc: Acc
     buf: jnp.ndarray  # (max_delay + 1, 12) measurement history (newest first)
+    ou: Any = None  # unit OU states of the present `Rough` terms at this period, by term
 
 
 def _init_acc(dtype) -> Acc:
@@ -265,6 +266,60 @@ def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarr
     else:
         raise ConfigError(f"noise_rng: unknown {rng!r}")
     return _bits_to_normal(bits, dtype)
+
+
+ROUGH_SLOTS: dict[str, tuple[int, ...]] = {
+    "force": (0, 1, 2), "torque": (3, 4, 5), "rotor": (6, 7, 8, 9),
+}
+"""Which normals of `rough_noise` drive each OU term of `qbjax.scenario.Rough`: a term's
+draws do not depend on which other terms exist."""
+_ROUGH_STREAM = 1  # first counter word of the OU noise's per-period fold (sensors: 0)
+_GAIN_STREAM = 2  # first counter word of the per-rotor gain errors
+
+
+def _hashed_normals(key: jnp.ndarray, stream: int, k: jnp.ndarray, slots, dtype):
+    """Standard normals (len(slots), ...) from the words of hash(hash(key, (stream, k)), j).
+
+    Slot s is word s % 2 of the hash with counter (0, s // 2); only the hashes the slots
+    need are computed. The sensor noise uses counters (0, k) and one word per hash
+    (`sensor_noise`), so a stream >= 1 never meets its counters: these draws are
+    independent of the sensor noise, and turning them on leaves it unchanged.
+    """
+    k0, k1 = key[0], key[1]
+    shape = k0.shape
+    ku = jnp.broadcast_to(jnp.asarray(k).astype(jnp.uint32), shape)
+    f1, f2 = _threefry2x32(k0, k1, jnp.full(shape, stream, jnp.uint32), ku)
+    pairs = sorted({s // 2 for s in slots})
+    j = jnp.asarray(pairs, jnp.uint32).reshape((-1,) + (1,) * len(shape))
+    b1, b2 = _threefry2x32(f1[None], f2[None], jnp.zeros_like(j), j)
+    words = [(b1, b2)[s % 2][pairs.index(s // 2)] for s in slots]
+    return _bits_to_normal(jnp.stack(words), dtype)
+
+
+def rough_noise(key: jnp.ndarray, k: jnp.ndarray, slots, dtype) -> jnp.ndarray:
+    """Standard normals (len(slots), ...) driving the OU terms at control period k.
+
+    Args:
+        key: (2, ...) uint32 key data of each rollout (`Scenario.key`, batch last).
+        k: control-period index.
+        slots: which normals (see `ROUGH_SLOTS`).
+        dtype: float dtype of the result.
+    """
+    return _hashed_normals(key, _ROUGH_STREAM, k, tuple(slots), dtype)
+
+
+def rotor_gains(rough: Rough, key: jnp.ndarray, dtype) -> jnp.ndarray:
+    """(4, ...) per-rotor thrust gains ``max(1 + rotor_gain_std n_i, 0)`` of each rollout.
+
+    n_i are standard normals of the rollout's own stream (its key), fixed for the flight.
+
+    Args:
+        rough: the (batch-last) terms; `rough.rotor_gain_std` must be present.
+        key: (2, ...) uint32 key data (batch last).
+        dtype: float dtype.
+    """
+    n = _hashed_normals(key, _GAIN_STREAM, jnp.zeros((), jnp.uint32), (0, 1, 2, 3), dtype)
+    return jnp.maximum(1.0 + rough.rotor_gain_std * n, 0.0)
 
 
 def _finite_or_no_gradient(f, batch_last: bool = False, checked=lambda out: out):
@@ -365,13 +420,35 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     x0 = jnp.concatenate([init, jnp.zeros((4, B), dtype)])
     buf0 = jnp.broadcast_to(init, (cfg.max_delay + 1, plant.N_RIGID, B))
     acc0 = jax.tree.map(lambda v: jnp.broadcast_to(v[..., None], (*v.shape, B)), _init_acc(dtype))
-    carry0 = Carry(x0, cstate0, acc0, buf0)
+    # The terms of `Scenario.rough` that exist (decided by the pytree's structure, so when
+    # the rollout is traced): absent ones add no code. The OU states are unit processes
+    # started from their stationary law (x_0 = n_0); `rough_setup` scales them.
+    rough = sc.rough if sc.rough is not None else Rough()
+    ou_terms = tuple(n for n in ROUGH_SLOTS if getattr(rough, n) is not None)
+    ou_slots = sum((ROUGH_SLOTS[n] for n in ou_terms), ())
+    ou_coef = {n: ou_coefficients(getattr(rough, n).tau.astype(dtype), dtc) for n in ou_terms}
+    gain = None if rough.rotor_gain_std is None else rotor_gains(rough, sc.key, dtype)
+    ground = None if rough.ground is None else (rough.ground.radius.astype(dtype),
+                                                rough.ground.height.astype(dtype))
+
+    def split_ou(n):  # (len(ou_slots), B) normals -> {term: (n_axes, B)}
+        out, i = {}, 0
+        for t in ou_terms:
+            out[t] = n[i: i + len(ROUGH_SLOTS[t])]
+            i += len(ROUGH_SLOTS[t])
+        return out
+
+    ou0 = split_ou(rough_noise(sc.key, jnp.zeros((), jnp.int32), ou_slots, dtype)) \
+        if ou_terms else None
+    carry0 = Carry(x0, cstate0, acc0, buf0, ou0)
     delay = jnp.clip(sc.noise.delay, 0, cfg.max_delay)
 
     @functools.partial(_finite_or_no_gradient, batch_last=True)
-    def physics(x, F_cmd, p, eff, Omega, wind):
+    def physics(x, F_cmd, p, eff, Omega, wind, extra):
+        torque, gr = extra.get("torque"), extra.get("ground")
+
         def sub(x, hit):
-            x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind)
+            x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind, torque, gr)
             hard = (x_new[plant.Z] < 0.0) & (x_new[plant.ZD] < -cfg.touchdown_crash)
             return plant.ground_contact(x_new), hit | hard
 
@@ -385,8 +462,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         return x, hard
 
     def control_step(carry: Carry, kw):
-        k, w, (eff, Omega, wind) = kw
-        x, cstate, acc, buf = carry
+        k, w, (eff, Omega, wind), w_ou = kw
+        x, cstate, acc, buf, ou = carry
         t = k.astype(dtype) * dtc
         alive = ~acc.crashed
 
@@ -437,9 +514,27 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             last_above=jnp.where(after & (en > cfg.recovery_tol), t, acc.last_above),
         )
 
-        # Advance the plant over one control period with the command held.
-        held = plant.computed_once(F_sat, eff, Omega, wind)
-        x_new, hard = physics(x, held[0], p, *held[1:])
+        # Advance the plant over one control period with the command held. The rough
+        # terms (`Scenario.rough`) are held over it too: turbulence joins the wind and the
+        # torque input, rotor noise and gain errors scale each rotor's effectiveness.
+        torque = None
+        if ou is not None:
+            if "force" in ou:
+                wind = wind + rough.force.sigma * ou["force"]
+            if "torque" in ou:
+                torque = rough.torque.sigma * ou["torque"]
+            if "rotor" in ou:
+                eff = eff * jnp.maximum(1.0 + rough.rotor.sigma * ou["rotor"], 0.0)
+            # The next period's unit states, by the exact OU step (`qbjax.scenario.OU`).
+            nxt = split_ou(w_ou)
+            ou = {t: ou_coef[t][0] * ou[t] + ou_coef[t][1] * nxt[t] for t in ou}
+        if gain is not None:
+            eff = eff * gain
+        held = plant.computed_once(F_sat, eff, Omega, wind, *(() if torque is None else (torque,)))
+        extra = {} if torque is None else {"torque": held[4]}
+        if ground is not None:
+            extra["ground"] = ground
+        x_new, hard = physics(x, held[0], p, held[1], held[2], held[3], extra)
         tilt = jnp.maximum(jnp.abs(x_new[plant.TH]), jnp.abs(x_new[plant.PH])) > cfg.tilt_crash
         away = en > cfg.flyaway
         bad = ~jnp.all(jnp.isfinite(x_new), axis=0)
@@ -463,7 +558,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
                 "ref": jnp.broadcast_to(ref.pos[:, None], (3, B)), "meas": meas,
                 "U": U, "F_cmd": F_sat, "F": eff * x[plant.F_SLICE],
             }
-        return Carry(x_next, cstate_next, acc, buf), sample
+        return Carry(x_next, cstate_next, acc, buf, ou), sample
 
     # Time advances in blocks of L control periods: the sensor noise of a whole block is
     # drawn at its start (one fused kernel instead of the hash being re-derived inside every
@@ -482,7 +577,11 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         # kernel of every RK4 stage that reads them (24 libm sin per vehicle and period).
         held = jax.vmap(lambda t: (effectiveness(sc.fault, t), gyro_speed(sc.dist, t),
                                    wind_accel(sc.dist, t)))(kb.astype(dtype) * dtc)
-        carry, samples = jax.lax.scan(control_step, carry, (kb, W, held),
+        # The OU terms' normals of the next period (k + 1), drawn for the block as the
+        # sensor noise is.
+        W_ou = (jax.vmap(lambda k: rough_noise(sc.key, k + 1, ou_slots, dtype))(kb)
+                if ou_terms else None)
+        carry, samples = jax.lax.scan(control_step, carry, (kb, W, held, W_ou),
                                       unroll=min(_UNROLL_SCAN, L))
         return carry, (jax.tree.map(lambda s: s[0], samples) if cfg.record_every else None)
 

@@ -28,13 +28,43 @@ from qbjax.config import (
     CHANNELS,
     DISTURBANCE_FIELDS,
     FAULT_SHAPE_NAMES,
+    ROUGH_FIELDS,
     SCENARIO_KEYS,
     Dist,
     Study,
     study_to_dict,
 )
 from qbjax.params import PARAM_NAMES, Params
-from qbjax.scenario import FAULT_SHAPES, Disturbance, Fault, Noise, Scenario
+from qbjax.scenario import (
+    FAULT_SHAPES,
+    OU,
+    Disturbance,
+    Fault,
+    GroundEffect,
+    Noise,
+    Rough,
+    Scenario,
+)
+
+ROUGH_TERMS: dict[str, tuple[str, ...]] = {
+    "force": ("turb_force_sigma_x", "turb_force_sigma_y", "turb_force_sigma_z"),
+    "torque": ("turb_torque_sigma_theta", "turb_torque_sigma_phi", "turb_torque_sigma_psi"),
+    "rotor": ("rotor_noise_sigma",),
+    "rotor_gain_std": ("rotor_gain_std",),
+    "ground": ("ground_effect_radius",),
+}
+"""Each `qbjax.scenario.Rough` term and the intensity factors that bring it into being."""
+
+
+def rough_terms(study: Study) -> tuple[str, ...]:
+    """The `Rough` terms a study's rollouts have: those with an intensity not fixed at 0.
+
+    This is the static switch: a study without any flies the program it flew before the
+    terms existed, bit for bit; with one, the term's leaves are traced data.
+    """
+    d = study.disturbance
+    return tuple(t for t, keys in ROUGH_TERMS.items()
+                 if any(k in d and not d[k].is_fixed_zero() for k in keys))
 
 
 def factor_id(name: str) -> int:
@@ -194,6 +224,25 @@ def _sample_one(study: Study, dtype, i: jax.Array) -> tuple[Scenario, dict[str, 
         gust_freq=dv["gust_freq"], gust_phase=dv["gust_phase"],
     )
 
+    # A real flight's disturbances (config `turb_*`, `rotor_*`, `ground_effect_*`): the
+    # terms the study has (`rough_terms`), each factor from its distribution, at its
+    # `ROUGH_FIELDS` default if not given. Their random sequences (OU noise, per-rotor
+    # gain errors) come from the rollout's key, in the rollout.
+    terms = rough_terms(study)
+    rough = None
+    if terms:
+        rv = {f: value(f"dist.{f}", ROUGH_FIELDS[f][0]) for f in ROUGH_FIELDS}
+        rough = Rough(
+            force=OU(jnp.stack([rv[k] for k in ROUGH_TERMS["force"]]), rv["turb_force_tau"])
+            if "force" in terms else None,
+            torque=OU(jnp.stack([rv[k] for k in ROUGH_TERMS["torque"]]), rv["turb_torque_tau"])
+            if "torque" in terms else None,
+            rotor=OU(rv["rotor_noise_sigma"], rv["rotor_noise_tau"]) if "rotor" in terms else None,
+            rotor_gain_std=rv["rotor_gain_std"] if "rotor_gain_std" in terms else None,
+            ground=GroundEffect(rv["ground_effect_radius"], rv["ground_effect_height"])
+            if "ground" in terms else None,
+        )
+
     # Initial state: per channel (config `initial`), at rest on the ground otherwise.
     init = jnp.stack([value(f"init.{c}") for c in CHANNELS])
 
@@ -219,7 +268,8 @@ def _sample_one(study: Study, dtype, i: jax.Array) -> tuple[Scenario, dict[str, 
 
     # Sensor noise sequence of the flight: its own stream, shared by every controller.
     sensor = jax.random.key_data(jax.random.fold_in(key_i, factor_id("sensor")))
-    sc = Scenario(params=params, fault=fault, noise=noise, dist=dist, init=init, key=sensor)
+    sc = Scenario(params=params, fault=fault, noise=noise, dist=dist, init=init, key=sensor,
+                  rough=rough)
     return sc, {"fault_rotor": rotor, "fault_k": k}
 
 
@@ -284,6 +334,7 @@ def factor_table(scenarios: Scenario, extra: dict[str, Any], dt_control: float,
     for j, ax in enumerate("xyz"):
         dcols[f"wind_{ax}"] = np.asarray(d.wind_mean)[:, j]
         dcols[f"gust_{ax}"] = np.asarray(d.gust_amp)[:, j]
+    dcols.update(_rough_columns(scenarios.rough, len(np.asarray(d.gyro_mean))))
     for f in DISTURBANCE_FIELDS:
         cols[f"dist_{f}"] = a(dcols[f]).astype(np.float64)
     init = a(scenarios.init)
@@ -299,4 +350,26 @@ def factor_table(scenarios: Scenario, extra: dict[str, Any], dt_control: float,
     cols["fault_ramp"] = a(fa.ramp).astype(np.float64)
     cols["fault_period"] = a(fa.period).astype(np.float64)
     cols["fault_duty"] = a(fa.duty).astype(np.float64)
+    return cols
+
+
+def _rough_columns(rough: Rough | None, B: int) -> dict[str, np.ndarray]:
+    """The `ROUGH_FIELDS` columns of a batch: a term's values, or its defaults if absent."""
+    cols = {f: np.full(B, default) for f, (default, _, _) in ROUGH_FIELDS.items()}
+    if rough is None:
+        return cols
+    for term, sigma_keys, tau_key in (("force", ROUGH_TERMS["force"], "turb_force_tau"),
+                                      ("torque", ROUGH_TERMS["torque"], "turb_torque_tau"),
+                                      ("rotor", ROUGH_TERMS["rotor"], "rotor_noise_tau")):
+        ou = getattr(rough, term)
+        if ou is not None:
+            sig = np.broadcast_to(np.asarray(ou.sigma).reshape(B, -1), (B, len(sigma_keys)))
+            for j, k in enumerate(sigma_keys):
+                cols[k] = sig[:, j]
+            cols[tau_key] = np.asarray(ou.tau)
+    if rough.rotor_gain_std is not None:
+        cols["rotor_gain_std"] = np.asarray(rough.rotor_gain_std)
+    if rough.ground is not None:
+        cols["ground_effect_radius"] = np.asarray(rough.ground.radius)
+        cols["ground_effect_height"] = np.asarray(rough.ground.height)
     return cols

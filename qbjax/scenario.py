@@ -223,6 +223,137 @@ def wind_accel(d: Disturbance, t: jnp.ndarray) -> jnp.ndarray:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class OU:
+    """A stationary Ornstein-Uhlenbeck process per axis (coloured noise).
+
+    The rollout samples it at the control instants t_k = k dt_c, exactly (no Euler-Maruyama
+    drift): x_0 = sigma n_0 and x_{k+1} = a x_k + sigma sqrt(1 - a^2) n_{k+1}, with
+    a = exp(-dt_c / tau) and n_k independent standard normals, so that every x_k has
+    variance sigma^2 and corr(x_k, x_{k+j}) = a^|j| = exp(-|j| dt_c / tau). The value is
+    held over the physics substeps of the control period (zero-order hold, as the rotor
+    commands are).
+
+    Attributes:
+        sigma: (n,) stationary standard deviation of each axis (units of the quantity), or
+            () for one shared by every axis.
+        tau: correlation time [s], one for every axis.
+    """
+
+    sigma: jax.Array
+    tau: jax.Array
+
+
+def ou_coefficients(tau, dt) -> tuple[jax.Array, jax.Array]:
+    """(a, sqrt(1 - a^2)) of the exact OU step over dt: a = exp(-dt / tau).
+
+    ``1 - a^2`` is ``-expm1(-2 dt / tau)``: accurate for tau >> dt, where a is within a few
+    float32 steps of 1.
+    """
+    r = jnp.asarray(dt) / tau
+    return jnp.exp(-r), jnp.sqrt(-jnp.expm1(-2.0 * r))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class GroundEffect:
+    """Cheeseman-Bennett ground effect (`qbjax.plant.ground_effect`).
+
+    Attributes:
+        radius: rotor radius R [m]; 0 gives no effect.
+        height: height of the rotor plane above the ground when the vehicle has landed
+            (z = 0) [m].
+    """
+
+    radius: jax.Array
+    height: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Rough:
+    """The disturbances of a real indoor flight that the calm model lacks.
+
+    Each term is optional: None means the term does not exist, and the rollout is then
+    built without it (the program of a study without the term is exactly the one it had
+    before the term existed). A present term with zero intensity flies the same numbers
+    as an absent one, but its leaves are traced, so they can be swept, or differentiated
+    (calibration), under one compiled rollout.
+
+    Attributes:
+        force: turbulent force as an acceleration on x, y, z, earth frame [m/s^2]; sigma
+            (3,) [m/s^2], tau [s].
+        torque: turbulent torque as an angular acceleration on pitch, roll, yaw (theta,
+            phi, psi) [rad/s^2]; sigma (3,) [rad/s^2], tau [s].
+        rotor: multiplicative thrust noise, independent per rotor: rotor i delivers
+            ``max(1 + sigma x_i(t), 0)`` times its force, x_i a unit OU process; sigma ()
+            relative [-], tau [s].
+        rotor_gain_std: () standard deviation of the per-rotor thrust-gain error: rotor i
+            delivers ``max(1 + rotor_gain_std n_i, 0)`` times its force over the whole
+            flight, n_i standard normal, drawn per rollout from the scenario's key.
+        ground: ground effect on every rotor's thrust.
+    """
+
+    force: OU | None = None
+    torque: OU | None = None
+    rotor: OU | None = None
+    rotor_gain_std: jax.Array | None = None
+    ground: GroundEffect | None = None
+
+    def replace(self, **changes) -> Rough:
+        return dataclasses.replace(self, **changes)
+
+
+ROUGH_DEFAULTS: dict[str, float] = {
+    "force_tau": 0.5, "torque_tau": 0.1, "rotor_tau": 0.05, "ground_height": 0.15,
+}
+"""Defaults of `make_rough`'s correlation times [s] and rotor height [m] (not in the thesis).
+
+0.5 s is the order of the slow room-air and wall-reflected downwash a hovering vehicle
+meets indoors; 0.1 s that of wake interaction torques; 0.05 s that of motor and blade
+thrust fluctuations, faster than the rotor lag (1/15 s). 0.15 m is the order of the rotor
+plane's height in the Qball-X4's cage when it sits on the ground."""
+
+
+def make_rough(*, force_sigma=None, force_tau=None, torque_sigma=None, torque_tau=None,
+               rotor_sigma=None, rotor_tau=None, rotor_gain_std=None, ground_radius=None,
+               ground_height=None, dtype=jnp.float32) -> Rough:
+    """A `Rough` with the terms whose intensity is given (None: the term is absent).
+
+    Args:
+        force_sigma: (3,) or scalar stationary std of the turbulent force [m/s^2].
+        force_tau: its correlation time [s] (default `ROUGH_DEFAULTS`).
+        torque_sigma: (3,) or scalar std of the turbulent angular acceleration on pitch,
+            roll and yaw [rad/s^2].
+        torque_tau: its correlation time [s].
+        rotor_sigma: relative std of each rotor's thrust noise [-].
+        rotor_tau: its correlation time [s].
+        rotor_gain_std: std of the per-rotor thrust-gain error [-].
+        ground_radius: rotor radius of the ground effect [m].
+        ground_height: rotor-plane height when landed [m].
+        dtype: float dtype of the leaves.
+
+    Example:
+        >>> r = make_rough(force_sigma=[0.05, 0.05, 0.02], rotor_sigma=0.03, ground_radius=0.127)
+    """
+    a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    tau = lambda v, name: a(ROUGH_DEFAULTS[name] if v is None else v)  # noqa: E731
+
+    def vec(v, n):
+        return jnp.broadcast_to(a(v), (n,)) if jnp.ndim(v) == 0 else a(v)
+
+    return Rough(
+        force=None if force_sigma is None else OU(vec(force_sigma, 3), tau(force_tau, "force_tau")),
+        torque=None if torque_sigma is None else OU(vec(torque_sigma, 3),
+                                                    tau(torque_tau, "torque_tau")),
+        rotor=None if rotor_sigma is None else OU(a(rotor_sigma), tau(rotor_tau, "rotor_tau")),
+        rotor_gain_std=None if rotor_gain_std is None else a(rotor_gain_std),
+        ground=None if ground_radius is None else GroundEffect(
+            a(ground_radius), tau(ground_height, "ground_height")),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class Scenario:
     """Everything one rollout flies.
 
@@ -232,7 +363,10 @@ class Scenario:
         noise: sensor model.
         dist: gyroscopic and wind disturbances.
         init: (12,) initial rigid-body state; zeros = resting on the ground at the origin.
-        key: PRNG key of the sensor noise.
+        key: PRNG key data (2,) uint32 of the sensor noise; the rollout derives the
+            streams of `rough` from it too (separate streams, see `qbjax.rollout`).
+        rough: turbulence, rotor noise and gain errors, ground effect; None (or None
+            terms) for none.
     """
 
     params: Params
@@ -241,6 +375,7 @@ class Scenario:
     dist: Disturbance
     init: jax.Array
     key: jax.Array
+    rough: Rough | None = None
 
     def replace(self, **changes) -> Scenario:
         return dataclasses.replace(self, **changes)
@@ -248,7 +383,8 @@ class Scenario:
 
 def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
                   noise: Noise | None = None, dist: Disturbance | None = None,
-                  init=None, seed: int = 0, dtype=jnp.float32) -> Scenario:
+                  init=None, seed: int = 0, rough: Rough | None = None,
+                  dtype=jnp.float32) -> Scenario:
     """One scenario, healthy, noiseless and undisturbed unless told otherwise."""
     params = (params if params is not None else Params()).astype(dtype)
     return Scenario(
@@ -258,6 +394,7 @@ def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
         dist=dist if dist is not None else no_disturbance(dtype),
         init=jnp.zeros(N_RIGID, dtype) if init is None else jnp.asarray(init, dtype),
         key=jax.random.key_data(jax.random.key(seed)),
+        rough=rough,
     )
 
 
