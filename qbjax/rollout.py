@@ -405,7 +405,10 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     sc = _batch_last(scenarios)
     p = sc.params
     shift_np, _ = reference_window_stats(cfg.square, dtc)
-    shift = jnp.asarray(shift_np, dtype)  # centre window sums on the reference (precision)
+    # Centre window sums on the reference (precision). A window the flight never reaches
+    # has a NaN reference mean; its sums are masked to 0, but 0 * NaN would still poison
+    # the reverse pass through the squared sums, so it is centred on 0 instead.
+    shift = jnp.asarray(np.nan_to_num(shift_np), dtype)
     smooth_kw = {"smooth": cfg.smooth} if cfg.smooth else {}
 
     def control(gains, nominal, meas, ref, cstate, t):

@@ -159,6 +159,9 @@ class Noise:
     bias: jax.Array
     delay: jax.Array
 
+    def replace(self, **changes) -> Noise:
+        return dataclasses.replace(self, **changes)
+
 
 DEFAULT_SENSOR_SIGMA: tuple[float, ...] = (
     2e-3, 1e-2, 2e-3, 1e-2, 2e-3, 1e-2, 5e-3, 2e-2, 5e-3, 2e-2, 5e-3, 2e-2,
@@ -242,6 +245,9 @@ class OU:
     sigma: jax.Array
     tau: jax.Array
 
+    def replace(self, **changes) -> OU:
+        return dataclasses.replace(self, **changes)
+
 
 def ou_coefficients(tau, dt) -> tuple[jax.Array, jax.Array]:
     """(a, sqrt(1 - a^2)) of the exact OU step over dt: a = exp(-dt / tau).
@@ -266,6 +272,9 @@ class GroundEffect:
 
     radius: jax.Array
     height: jax.Array
+
+    def replace(self, **changes) -> GroundEffect:
+        return dataclasses.replace(self, **changes)
 
 
 @jax.tree_util.register_dataclass
