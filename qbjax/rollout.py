@@ -42,7 +42,16 @@ from qbjax.errors import ConfigError
 from qbjax.integrators import INTEGRATORS
 from qbjax.params import Params
 from qbjax.reference import Square, reference, reference_window_stats, window_masks
-from qbjax.scenario import Rough, Scenario, effectiveness, gyro_speed, ou_coefficients, wind_accel
+from qbjax.scenario import (
+    Rough,
+    Scenario,
+    effectiveness,
+    gyro_speed,
+    ou_coefficients,
+    ou_step,
+    thrust_factor,
+    wind_accel,
+)
 
 NOISE_RNGS = ("threefry",)
 
@@ -527,10 +536,10 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             if "torque" in ou:
                 torque = rough.torque.sigma * ou["torque"]
             if "rotor" in ou:
-                eff = eff * jnp.maximum(1.0 + rough.rotor.sigma * ou["rotor"], 0.0)
+                eff = eff * thrust_factor(rough.rotor.sigma, ou["rotor"])
             # The next period's unit states, by the exact OU step (`qbjax.scenario.OU`).
             nxt = split_ou(w_ou)
-            ou = {t: ou_coef[t][0] * ou[t] + ou_coef[t][1] * nxt[t] for t in ou}
+            ou = {t: ou_step(ou[t], nxt[t], ou_coef[t]) for t in ou}
         if gain is not None:
             eff = eff * gain
         held = plant.computed_once(F_sat, eff, Omega, wind, *(() if torque is None else (torque,)))

@@ -259,6 +259,17 @@ def ou_coefficients(tau, dt) -> tuple[jax.Array, jax.Array]:
     return jnp.exp(-r), jnp.sqrt(-jnp.expm1(-2.0 * r))
 
 
+def ou_step(x, n, coef):
+    """The exact OU step of a unit process: ``a x + sqrt(1 - a^2) n`` (coef from
+    `ou_coefficients`)."""
+    return coef[0] * x + coef[1] * n
+
+
+def thrust_factor(sigma, x):
+    """Multiplicative rotor thrust noise ``max(1 + sigma x, 0)`` (a rotor cannot pull)."""
+    return jnp.maximum(1.0 + sigma * x, 0.0)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class GroundEffect:

@@ -147,12 +147,86 @@ def _work_grad(a: dict) -> dict:
             "rate": a["batch"] * cfg.n_physics / wall}
 
 
+ROUGH_ALL = {"force_sigma": [0.05, 0.05, 0.02], "torque_sigma": [0.5, 0.5, 0.1],
+             "rotor_sigma": 0.03, "rotor_gain_std": 0.02, "ground_radius": 0.127}
+"""The whole `qbjax.scenario.Rough` set, at intensities of the order a calibration finds."""
+
+
+def _work_rough(a: dict) -> dict:
+    """The same study without and with every `Rough` term, compiled and flown in one process.
+
+    The two are flown alternately, `reps` times each, and the best of each is kept: on a
+    loaded machine the ratio of the two is then measured under the same load.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from qbjax.controllers import get_controller
+    from qbjax.params import nominal_params
+    from qbjax.reference import Square
+    from qbjax.rollout import SimConfig, make_rollout
+    from qbjax.scenario import make_rough
+
+    cfg = SimConfig(square=Square(duration=a["duration"]), noise=True)
+    gains, nominal = get_controller("smc").default_gains(), nominal_params().astype(jnp.float32)
+    calm = _scenarios(a["batch"], True)
+    r = jax.tree.map(lambda v: jnp.broadcast_to(v, (a["batch"], *jnp.shape(v))),
+                     make_rough(**ROUGH_ALL))
+    rough = calm.replace(rough=r)
+    f = make_rollout(cfg, "smc")
+    comp, walls, outs = {}, {"calm": [], "rough": []}, {}
+    compile_s = {}
+    for name, scs in (("calm", calm), ("rough", rough)):
+        t0 = time.perf_counter()
+        comp[name] = f.lower(gains, nominal, scs).compile()
+        compile_s[name] = time.perf_counter() - t0
+    for _ in range(a["reps"]):
+        for name, scs in (("calm", calm), ("rough", rough)):
+            t0 = time.perf_counter()
+            outs[name] = jax.block_until_ready(comp[name](gains, nominal, scs))
+            walls[name].append(time.perf_counter() - t0)
+    steps = a["batch"] * cfg.n_physics
+    best = {k: min(v) for k, v in walls.items()}
+    return {"compile_s": compile_s["calm"], "compile_rough_s": compile_s["rough"],
+            "wall_s": best["calm"], "wall_rough_s": best["rough"], "walls": walls,
+            "steps": steps, "rate": steps / best["calm"], "rate_rough": steps / best["rough"],
+            "cost": best["rough"] / best["calm"], "devices": len(jax.devices()),
+            "crashed": int(jnp.sum(outs["calm"]["crashed"])),
+            "crashed_rough": int(jnp.sum(outs["rough"]["crashed"]))}
+
+
+def disturbance_report(res: list[dict], args) -> str:
+    """results/bench/disturbance.md: the cost of the whole disturbance set."""
+    L = [f"# Cost of the disturbances of a real flight ({time.strftime('%Y-%m-%d %H:%M')})", "",
+         f"`python studies/bench.py --disturbance`: SMC, float32, sensor noise on, "
+         f"{args.duration:g} s flights, the same scenarios without and with every "
+         f"`qbjax.scenario.Rough` term ({json.dumps(ROUGH_ALL)}; OU force and torque "
+         "turbulence, rotor thrust noise, rotor gain errors, ground effect). Both flown in "
+         "one process, alternately, best of "
+         f"{args.reps} each, so the ratio is measured under the same load (load average at "
+         f"start {args.load_start}; the machine was shared: absolute rates are not "
+         "comparable with bench.md, the ratio is). Target: at most 1.3x.", "",
+         "| batch | devices | calm drone-steps/s | rough drone-steps/s | cost (rough / calm "
+         "wall time) | compile calm / rough | crashes calm / rough |",
+         "|---|---|---|---|---|---|---|"]
+    for r in res:
+        if "rate" not in r:
+            L.append(f"| {r['batch']} | {r['devices']} | failed: "
+                     f"{r.get('error', '?').strip().splitlines()[-1:]} | | | | |")
+            continue
+        L.append(f"| {r['batch']} | {r['devices']} | {_fmt_rate(r['rate'])} | "
+                 f"{_fmt_rate(r['rate_rough'])} | {r['cost']:.2f}x | "
+                 f"{r['compile_s']:.1f} s / {r['compile_rough_s']:.1f} s | "
+                 f"{r['crashed']} / {r['crashed_rough']} |")
+    return "\n".join(L) + "\n"
+
+
 def worker(spec: str) -> int:
     a = json.loads(spec)
     if a.get("before"):
         sys.path.insert(0, a["before"])
     fn = {"jax": _work_jax, "numpy": _work_numpy, "numpy-loop": _work_numpy,
-          "grad": _work_grad}[a["impl"]]
+          "grad": _work_grad, "rough": _work_rough}[a["impl"]]
     res = fn(a)
     res["maxrss_mib"] = _rss_mib()
     import qbjax
@@ -337,6 +411,9 @@ def main(argv=None) -> int:
     ap.add_argument("--grad", action="store_true", help="also reverse mode with/without remat")
     ap.add_argument("--grad-batch", type=int, default=8)
     ap.add_argument("--quick", action="store_true", help="short flights and few repeats")
+    ap.add_argument("--disturbance", action="store_true",
+                    help="only the cost of the disturbance set (SMC, batches 1,000 and "
+                         "10,000, 1 and --devices devices): results/bench/disturbance.md")
     ap.add_argument("--xla-flags", default="",
                     help="XLA flags for every JAX measurement, e.g. "
                          "--xla_cpu_multi_thread_eigen=false")
@@ -357,6 +434,12 @@ def main(argv=None) -> int:
     jsonl = out.with_suffix(".jsonl")
     res = []
     specs = plan(args)
+    if args.disturbance:
+        specs = [{"impl": "rough", "batch": B, "devices": dv, "duration": args.duration,
+                  "reps": args.reps, "xla_flags_all": args.xla_flags}
+                 for B in (1000, 10000) for dv in sorted({1, args.devices})]
+        out = out.with_name("disturbance.md")
+        jsonl = out.with_suffix(".jsonl")
     with jsonl.open("w") as fh:
         for i, spec in enumerate(specs):
             r = measure(spec, args.timeout)
@@ -367,8 +450,9 @@ def main(argv=None) -> int:
                      f"peak {r['maxrss_mib']:.0f} MiB" if "rate" in r else
                      f"FAILED {r.get('error', '')[-300:]}")
             print(f"[{i + 1}/{len(specs)}] {json.dumps(spec)}: {brief}", flush=True)
-            out.write_text(report(res, args))
-    print(report(res, args))
+            out.write_text(disturbance_report(res, args) if args.disturbance
+                           else report(res, args))
+    print(disturbance_report(res, args) if args.disturbance else report(res, args))
     return 0
 
 

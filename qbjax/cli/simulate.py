@@ -41,6 +41,10 @@ def add_parser(sub) -> None:
                    help="amplitude of the random gyroscopic speed Omega [rad/s]")
     p.add_argument("--fault", default=None, metavar="ROTOR:K:ONSET",
                    help="loss of effectiveness, e.g. 4:0.15:20 (rotor 4 loses 15%% at 20 s)")
+    p.add_argument("--disturbance", action="append", default=[], metavar="KEY=VALUE",
+                   help="a real flight's disturbance, as in a study's `disturbance:` "
+                   "(turb_force_sigma_x=0.05, rotor_noise_sigma=0.03, "
+                   "ground_effect_radius=0.127, ...); repeatable")
     p.add_argument("--gains", default=None, help="gains YAML file (default: tuned if present)")
     p.add_argument("--duration", type=float, default=84.0, help="flight duration [s]")
     p.add_argument("--format", default="png", help="figure formats, comma separated")
@@ -61,6 +65,44 @@ def _parse_fault(text: str):
     if not 0.0 <= k <= 1.0:
         raise ConfigError(f"--fault: k must be in [0, 1], got {k}")
     return rotor_fault(rotor, k, onset)
+
+
+def _parse_rough(items: list[str]):
+    """`qbjax.scenario.Rough` from ``--disturbance KEY=VALUE`` items (None: none given).
+
+    The keys and bounds are the study's (`qbjax.config.ROUGH_FIELDS`); as in a study, a
+    term exists only when its intensity is given and not 0.
+    """
+    from qbjax.config import ROUGH_FIELDS
+    from qbjax.scenario import make_rough
+
+    vals: dict[str, float] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in ROUGH_FIELDS:
+            raise ConfigError(f"--disturbance: expected KEY=VALUE with KEY one of "
+                              f"{', '.join(ROUGH_FIELDS)}; got {item!r}")
+        try:
+            v = float(text)
+        except ValueError:
+            raise ConfigError(f"--disturbance: {key}: expected a number, got {text!r}") from None
+        _, lo, hi = ROUGH_FIELDS[key]
+        if not lo <= v <= hi:
+            raise ConfigError(f"--disturbance: {key}: must lie in [{lo}, {hi}], got {v}")
+        vals[key] = v
+    if not any(v for k, v in vals.items() if not k.endswith(("_tau", "_height"))):
+        return None
+    d = {k: vals.get(k, default) for k, (default, _, _) in ROUGH_FIELDS.items()}
+    force = [d[f"turb_force_sigma_{a}"] for a in "xyz"]
+    torque = [d[f"turb_torque_sigma_{a}"] for a in ("theta", "phi", "psi")]
+    return make_rough(
+        force_sigma=force if any(force) else None, force_tau=d["turb_force_tau"],
+        torque_sigma=torque if any(torque) else None, torque_tau=d["turb_torque_tau"],
+        rotor_sigma=d["rotor_noise_sigma"] or None, rotor_tau=d["rotor_noise_tau"],
+        rotor_gain_std=d["rotor_gain_std"] or None,
+        ground_radius=d["ground_effect_radius"] or None,
+        ground_height=d["ground_effect_height"],
+    )
 
 
 def _load_gains(controller: str, path: str | None):
@@ -85,6 +127,7 @@ def run(args) -> int:
     if not set(formats) <= {"png", "pdf", "svg"}:
         raise ConfigError(f"--format: choose from png, pdf, svg; got {args.format!r}")
     fault = _parse_fault(args.fault) if args.fault else None
+    rough = _parse_rough(args.disturbance)
 
     square = Square(altitude=args.altitude, duration=args.duration)
     cfg = SimConfig(square=square, noise=args.noise > 0, record_every=2)
@@ -95,7 +138,7 @@ def run(args) -> int:
         dist = Disturbance(z, jnp.asarray(args.gyro), jnp.asarray(0.5), z, jnp.zeros(3),
                            jnp.zeros(3), z, z)
     sc = make_scenario(
-        p, fault=fault, dist=dist, seed=args.seed,
+        p, fault=fault, dist=dist, seed=args.seed, rough=rough,
         noise=default_noise(args.noise) if args.noise > 0 else no_noise(),
     )
     gains = _load_gains(args.controller, args.gains)
@@ -160,6 +203,7 @@ def _write(folder: Path, args, cfg, out, wall, formats, fault) -> None:
     meta = {
         "controller": args.controller, "altitude": args.altitude, "noise": args.noise,
         "seed": args.seed, "drag": args.drag, "gyro": args.gyro, "fault": args.fault,
+        "disturbance": args.disturbance,
         "duration": args.duration, "dt": cfg.dt, "substeps": cfg.substeps,
         "wall_time_s": wall,
     }
