@@ -18,6 +18,12 @@ is hashed at the block start, and large batches are split across local devices. 
 rollout's results do not depend on the batch it flies in. Gradients stay finite when a
 vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
 
+A scenario's `rough` terms (turbulence, rotor thrust noise and gain errors, ground effect;
+`qbjax.scenario.Rough`) exist in the compiled rollout only when the scenario pytree has
+them: a calm batch flies the program it flew before they existed. Their random sequences
+come from the scenario's key by streams that never meet the sensor noise's
+(`rough_noise`, `rotor_gains`).
+
 Physics step: 2.5 ms RK4, control at 200 Hz (2 substeps). `studies/convergence.py` halves the
 step: the airborne SMC square then moves by under 3e-7 m (float64), far below sensor noise;
 touchdown is resolved to first order only (the ground contact is not located within a step),
@@ -434,7 +440,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     acc0 = jax.tree.map(lambda v: jnp.broadcast_to(v[..., None], (*v.shape, B)), _init_acc(dtype))
     # The terms of `Scenario.rough` that exist (decided by the pytree's structure, so when
     # the rollout is traced): absent ones add no code. The OU states are unit processes
-    # started from their stationary law (x_0 = n_0); `rough_setup` scales them.
+    # started from their stationary law (x_0 = n_0), scaled by each term's sigma when used.
     rough = sc.rough if sc.rough is not None else Rough()
     ou_terms = tuple(n for n in ROUGH_SLOTS if getattr(rough, n) is not None)
     ou_slots = sum((ROUGH_SLOTS[n] for n in ou_terms), ())
