@@ -20,6 +20,6 @@ tune:
   bounds: {ratio: 10}
   validation: {rollouts: 32, every: 5, seed: 204}
   test: {rollouts: 200}
-  baseline: {method: cmaes, batch: 6, sigma0: 0.5, seed: 304, every: 2}
+  baseline: {method: cmaes, batch: 1, sigma0: 0.5, seed: 304}   # pycma defaults, 480 flights
   output: results/tuning/bsc
   gains: gains/bsc.yaml

@@ -42,6 +42,6 @@ tune:
               hi: [3.33333, 3.33333, 2.75906, 10.4624, 10.4624, 3.92339]}
   validation: {rollouts: 64, every: 5, seed: 2013}   # rare crash modes: a larger set
   test: {rollouts: 1000}   # rare crashes: the study's first 1000 flights, not 200
-  baseline: {method: cmaes, batch: 6, sigma0: 0.5, seed: 2014, every: 2}
+  baseline: {method: cmaes, batch: 1, sigma0: 0.5, seed: 2014}   # pycma defaults, 480 flights
   output: results/tuning/pftc
   gains: gains/pftc.yaml

@@ -1,4 +1,4 @@
-"""Gain tuning by differentiating through the batched rollout, and a gradient-free baseline.
+"""Gain tuning by differentiating through the batched rollout, and gradient-free baselines.
 
 The tuner minimises a robust tracking cost over batches of sampled scenarios:
 
@@ -49,7 +49,9 @@ import json
 import math
 import os
 import pickle
+import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
@@ -667,98 +669,106 @@ def config_hash(resolved: Mapping[str, Any]) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-# --- Gradient-free baseline --------------------------------------------------------------
+# --- Gradient-free baselines ------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
 class Baseline:
     """Gradient-free search on the same objective (true control laws, no smoothing).
 
+    Both methods search the gradient tuner's unconstrained space z from z = 0 (the starting
+    gains), fly the gradient tuner's training stream in the same order and count the same
+    unit: one flight of the tuning duration. They work in generations of `popsize`
+    candidates; every candidate of generation g flies the same `batch` scenarios, the
+    stream's rollouts ``g * batch .. g * batch + batch - 1`` (common random numbers: the
+    ranking within a generation is paired), so a generation costs ``popsize * batch``
+    flights.
+
     Attributes:
-        method: "cmaes" (Hansen's (mu/mu_w, lambda)-CMA-ES) or "random" (best-so-far random
-            search with a shrinking radius).
-        popsize: candidates per generation (0: CMA-ES default 4 + 3 ln n).
-        batch: scenarios each candidate flies per generation (all candidates of a generation
-            fly the same ones, so their ranking is paired).
-        sigma0: initial step size in z.
-        rollouts: total training rollouts (the gradient tuner's steps * batch for an equal
-            budget).
-        val_every: validate the current mean every this many generations (and at the end).
-        seed: seed of its search directions (its scenarios are the gradient tuner's
-            training stream, in the same order: generation g flies rollouts
-            ``g * batch .. g * batch + batch - 1``).
+        method: "cmaes": pycma's CMA-ES (Hansen), its default (mu/mu_w, lambda) weights,
+            step-size and covariance adaptation, started at z = 0 with step `sigma0`;
+            "random": a random-search floor, i.i.d. Gaussian samples z ~ N(0, sigma0^2 I)
+            around the starting gains (CMA-ES's first generation without adaptation),
+            keeping the one with the lowest training loss.
+        popsize: candidates per generation (0: pycma's default 4 + floor(3 ln n) for n
+            tuned gains; both methods use it).
+        batch: flights each candidate flies per generation.
+        sigma0: initial step size in z (CMA-ES) or the samples' spread (random).
+        rollouts: the training-flight budget (the gradient tuner's steps * batch for an
+            equal budget). It is spent exactly: when it is not a multiple of
+            ``popsize * batch``, the last generation flies only the first
+            ``(rollouts mod popsize * batch) / batch`` of its candidates (CMA-ES is told
+            those when they are at least its mu and at least 3, else they are flown and
+            not told).
+        val_every: validate the current point (CMA-ES: its mean; random: the best sample)
+            after each generation in which the training flights cross a multiple of this,
+            and after the last (the gradient tuner validates every ``val_every * batch``
+            of its flights). Validation flights are not counted in the budget, as for the
+            gradient tuner.
+        seed: seed of the search's own samples (its scenarios are the training stream).
     """
 
     method: str = "cmaes"
     popsize: int = 0
-    batch: int = 6
+    batch: int = 1
     sigma0: float = 0.5
-    rollouts: int = 1440
-    val_every: int = 2
+    rollouts: int = 480
+    val_every: int = 20
     seed: int = 1
 
     def __post_init__(self):
         if self.method not in ("cmaes", "random"):
             raise ConfigError(f"baseline.method: must be cmaes or random, got {self.method!r}")
-        if self.popsize < 0 or self.batch < 1 or self.rollouts < 1 or self.val_every < 1:
-            raise ConfigError("baseline: popsize >= 0, batch, rollouts, val_every >= 1")
-        if not self.sigma0 > 0:
-            raise ConfigError("baseline.sigma0: must be > 0")
+        if self.popsize != 0 and self.popsize < 3:
+            raise ConfigError(f"baseline.popsize: 0 (default) or >= 3, got {self.popsize}")
+        for f in ("batch", "rollouts", "val_every"):
+            if getattr(self, f) < 1:
+                raise ConfigError(f"baseline.{f}: must be >= 1, got {getattr(self, f)}")
+        if self.rollouts % self.batch:
+            raise ConfigError(f"baseline.rollouts: the budget {self.rollouts} is not a "
+                              f"multiple of the flights per candidate ({self.batch})")
+        if not (self.sigma0 > 0 and math.isfinite(self.sigma0)):
+            raise ConfigError(f"baseline.sigma0: must be > 0, got {self.sigma0}")
+
+    def population(self, n: int) -> int:
+        """Candidates per generation for `n` tuned gains (pycma's default unless set)."""
+        if self.popsize:
+            return self.popsize
+        cma = _import_cma()
+        return int(cma.CMAOptions().evalall({"N": n})["popsize"])
 
 
-class _CMA:
-    """Minimal CMA-ES (Hansen, "The CMA Evolution Strategy: A Tutorial", 2016, Fig. 7)."""
+def _import_cma():
+    """pycma, imported without its optional plotting: it imports matplotlib.pyplot when it
+    can (for ``cma.plot``, not used here), and the core stays free of matplotlib."""
+    if "cma" in sys.modules:
+        return sys.modules["cma"]
+    blocked = [m for m in ("matplotlib", "matplotlib.pyplot") if m not in sys.modules]
+    sys.modules.update(dict.fromkeys(blocked))  # None: "import" raises ImportError
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "Could not import matplotlib.pyplot"
+            import cma
+    finally:
+        for m in blocked:
+            if m in sys.modules and sys.modules[m] is None:
+                del sys.modules[m]
+    return cma
 
-    def __init__(self, n: int, sigma0: float, popsize: int = 0):
-        self.n = n
-        self.lam = popsize or 4 + int(3 * math.log(n))
-        self.mu = self.lam // 2
-        w = math.log(self.mu + 0.5) - np.log(np.arange(1, self.mu + 1))
-        self.w = w / w.sum()
-        self.mueff = 1.0 / np.sum(self.w**2)
-        mueff = self.mueff
-        self.cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
-        self.cs = (mueff + 2) / (n + mueff + 5)
-        self.c1 = 2 / ((n + 1.3) ** 2 + mueff)
-        self.cmu = min(1 - self.c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
-        self.damps = 1 + 2 * max(0.0, math.sqrt((mueff - 1) / (n + 1)) - 1) + self.cs
-        self.chin = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
-        self.mean = np.zeros(n)
-        self.sigma = sigma0
-        self.C = np.eye(n)
-        self.B = np.eye(n)
-        self.D = np.ones(n)
-        self.pc = np.zeros(n)
-        self.ps = np.zeros(n)
-        self.gen = 0
 
-    def ask(self, normals: np.ndarray) -> np.ndarray:
-        return self.mean + self.sigma * (normals * self.D) @ self.B.T
+def _cma(n: int, base: Baseline, lam: int):
+    """pycma's CMA-ES at z = 0 with its defaults, silent, seeded by its own generator."""
+    cma = _import_cma()
 
-    def tell(self, x: np.ndarray, f: np.ndarray) -> None:
-        order = np.argsort(f, kind="stable")
-        xs = x[order[: self.mu]]
-        old = self.mean
-        self.mean = self.w @ xs
-        yw = (self.mean - old) / self.sigma
-        inv_sqrt = self.B @ np.diag(1 / self.D) @ self.B.T
-        self.ps = (1 - self.cs) * self.ps + math.sqrt(self.cs * (2 - self.cs) * self.mueff) * (
-            inv_sqrt @ yw)
-        self.gen += 1
-        norm_ps = np.linalg.norm(self.ps)
-        hsig = norm_ps / math.sqrt(1 - (1 - self.cs) ** (2 * self.gen)) / self.chin < (
-            1.4 + 2 / (self.n + 1))
-        self.pc = (1 - self.cc) * self.pc + hsig * math.sqrt(
-            self.cc * (2 - self.cc) * self.mueff) * yw
-        art = (xs - old) / self.sigma
-        self.C = ((1 - self.c1 - self.cmu) * self.C
-                  + self.c1 * (np.outer(self.pc, self.pc)
-                               + (1 - hsig) * self.cc * (2 - self.cc) * self.C)
-                  + self.cmu * (art.T * self.w) @ art)
-        self.sigma *= math.exp((self.cs / self.damps) * (norm_ps / self.chin - 1))
-        self.C = (self.C + self.C.T) / 2
-        d2, self.B = np.linalg.eigh(self.C)
-        self.D = np.sqrt(np.maximum(d2, 1e-20))
+    rng = np.random.default_rng(base.seed)
+    opts = {"popsize": lam, "seed": math.nan, "verbose": -9, "verb_log": 0, "verb_disp": 0,
+            # Its samples come from this generator, not NumPy's global one: a run is a
+            # function of `seed` whatever else draws random numbers in the process.
+            "randn": lambda *shape: rng.standard_normal(shape),
+            # The budget ends the run; pycma's own termination criteria (tolfun, ...) are
+            # recorded in the history, not obeyed.
+            "maxiter": math.inf, "maxfevals": math.inf}
+    return cma.CMAEvolutionStrategy(np.zeros(n), base.sigma0, opts)
 
 
 @functools.lru_cache(maxsize=16)
@@ -768,63 +778,99 @@ def _population_loss(controller: str, space: GainSpace, obj: Objective, sim: Sim
     return jax.jit(jax.vmap(lambda z, nom, b: loss_fn(z, nom, b)[0], in_axes=(0, None, None)))
 
 
+def population_loss(problem: Problem, x: np.ndarray, batch: Scenario) -> np.ndarray:
+    """Training losses (float64, +inf where not finite) of the points `x` (k, n) of z's
+    free entries on the same scenarios `batch`, with the true laws on the tuning flight."""
+    dtype = jnp.dtype(problem.sim.dtype)
+    space = problem.space
+    fn = _population_loss(problem.controller, space, problem.objective,
+                          problem.sim.replace(smooth=0.0))
+    zs = jax.tree.map(lambda *a: jnp.stack(a), *[space.unflatten(xi, dtype) for xi in x])
+    f = np.asarray(fn(zs, problem.nominal, batch), np.float64)
+    return np.where(np.isfinite(f), f, np.inf)
+
+
 def run_baseline(problem: Problem, base: Baseline,
-                 callback: Callable[[dict[str, Any]], None] | None = None
+                 callback: Callable[[dict[str, Any]], None] | None = None,
+                 loss: Callable[[np.ndarray, int, int], np.ndarray] | None = None,
+                 validate_fn: Callable[[Any], tuple[float, Mapping[str, float]]] | None = None,
                  ) -> tuple[Any, list[dict[str, Any]]]:
-    """Gradient-free search with the same objective and rollout budget.
+    """CMA-ES or random search (`Baseline`) with the gradient tuner's objective and budget.
+
+    Args:
+        problem: the tuning problem (its sampler is the training stream).
+        base: the method and its settings.
+        callback: called with each history row.
+        loss: ``loss(x, start, n) -> f``: training losses of the points `x` (k, n_free) on
+            the training rollouts ``start .. start + n - 1`` (default: `population_loss` on
+            ``problem.sampler(start, n)``). Tests put a known function here.
+        validate_fn: ``validate_fn(z) -> (loss, aux)`` (default: `validate`).
 
     Returns:
-        ``(best_z, history)``: the best validated point and one row per generation
-        (``rollouts`` counts the training rollouts, as in the gradient tuner's history).
+        ``(best_z, history)``: the best validated point and one row per generation after
+        the starting point's (``rollouts`` counts the training flights, as in the gradient
+        tuner's history; ``flown`` the candidates of the generation, ``told`` how many of
+        them CMA-ES was told).
     """
     space = problem.space
     n = space.n_free()
     dtype = jnp.dtype(problem.sim.dtype)
-    cma = _CMA(n, base.sigma0, base.popsize)
-    lam = cma.lam
+    lam = base.population(n)
+    if loss is None:
+        def loss(x, start, k):
+            return population_loss(problem, x, problem.sampler(start, k))
+    if validate_fn is None:
+        def validate_fn(z):
+            return validate(problem, z)
     per_gen = lam * base.batch
-    gens = max(1, base.rollouts // per_gen)
-    key = jax.random.key(base.seed)
+    gens, rest = divmod(base.rollouts, per_gen)
+    sizes = [lam] * gens + ([rest // base.batch] if rest else [])
+    es = _cma(n, base, lam) if base.method == "cmaes" else None
+    rng = np.random.default_rng(base.seed)
+    # pycma needs at least mu and at least 3 solutions to update its distribution.
+    min_tell = max(es.sp.weights.mu, 3) if es is not None else 0
     t0 = time.perf_counter()
-    v0, vaux0 = validate(problem, space.zeros(dtype))
-    pop_loss = _population_loss(problem.controller, space, problem.objective,
-                                problem.sim.replace(smooth=0.0))
-    best_v, best_z, best_gen = v0, jax.device_get(space.zeros(dtype)), -1
-    rs_best_x, rs_best_f, rs_sigma = np.zeros(n), math.inf, base.sigma0
+    z0 = space.zeros(dtype)
+    v0, vaux0 = validate_fn(z0)
+    best_v, best_z, best_gen = v0, jax.device_get(z0), -1
+    rs_x, rs_f = np.zeros(n), math.inf
     row0 = _val_row(-1, 0, v0, vaux0)
-    row0.update(best_candidate=math.nan, sigma=base.sigma0, best_val=v0, best_step=-1,
-                wall=time.perf_counter() - t0)
+    row0.update(best_candidate=math.nan, sigma=base.sigma0, flown=0, told=0, stop="",
+                best_val=v0, best_step=-1, wall=time.perf_counter() - t0)
     history: list[dict[str, Any]] = [row0]
     rollouts = 0
-    for g in range(gens):
-        normals = np.asarray(jax.random.normal(jax.random.fold_in(key, g), (lam, n)),
-                             np.float64)
-        if base.method == "cmaes":
-            x = cma.ask(normals)
+    for g, k in enumerate(sizes):
+        if es is not None:
+            x = np.asarray(es.ask(), np.float64)[:k]
         else:
-            x = rs_best_x + rs_sigma * normals
-        batch = problem.sampler(g * base.batch, base.batch)
-        zs = jax.tree.map(lambda *a: jnp.stack(a), *[space.unflatten(xi, dtype) for xi in x])
-        f = np.asarray(pop_loss(zs, problem.nominal, batch), np.float64)
-        f = np.where(np.isfinite(f), f, np.inf)
-        rollouts += per_gen
-        if base.method == "cmaes":
-            cma.tell(x, f)
-            centre, spread = cma.mean, cma.sigma
+            x = base.sigma0 * rng.standard_normal((k, n))
+        f = loss(x, g * base.batch, base.batch)
+        before, rollouts = rollouts, rollouts + k * base.batch
+        told = 0
+        if es is not None:
+            if k >= min_tell:
+                with warnings.catch_warnings():
+                    # A short last generation: pycma warns that it is not its popsize.
+                    warnings.simplefilter("ignore")
+                    # Crashes of the plant are finite costs; a non-finite loss (NaN sensor)
+                    # ranks last.
+                    es.tell(list(x), list(np.where(np.isfinite(f), f, 1e30)))
+                told = k
+            centre, spread = np.asarray(es.mean, np.float64), float(es.sigma)
         else:
             i = int(np.argmin(f))
-            if f[i] < rs_best_f:
-                rs_best_x, rs_best_f = x[i], float(f[i])
-            else:
-                rs_sigma *= 0.85
-            centre, spread = rs_best_x, rs_sigma
-        row = {"step": g, "rollouts": rollouts, "loss": float(np.mean(f[np.isfinite(f)]))
-               if np.any(np.isfinite(f)) else math.inf, "best_candidate": float(np.min(f)),
-               "sigma": float(spread), "val_loss": math.nan, "val_rmse": math.nan,
-               "val_crash": math.nan}
-        if (g + 1) % base.val_every == 0 or g + 1 == gens:
+            if f[i] < rs_f:
+                rs_x, rs_f = x[i], float(f[i])
+            centre, spread = rs_x, base.sigma0
+        fin = f[np.isfinite(f)]
+        row = {"step": g, "rollouts": rollouts,
+               "loss": float(np.mean(fin)) if fin.size else math.inf,
+               "best_candidate": float(np.min(f)), "sigma": spread, "flown": k, "told": told,
+               "stop": ",".join(sorted(es.stop())) if es is not None else "",
+               "val_loss": math.nan, "val_rmse": math.nan, "val_crash": math.nan}
+        if rollouts // base.val_every > before // base.val_every or g + 1 == len(sizes):
             zc = space.unflatten(centre, dtype)
-            v, vaux = validate(problem, zc)
+            v, vaux = validate_fn(zc)
             row.update(val_loss=v, val_rmse=vaux["rmse"], val_crash=vaux["crash"])
             if v < best_v:
                 best_v, best_z, best_gen = v, jax.device_get(zc), g

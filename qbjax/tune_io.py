@@ -29,7 +29,12 @@ the tuner's own settings::
       bounds: {ratio: 10, fields: {delta: {ratio: 4}}}  # per field: ratio | lo, hi | fixed
       validation: {rollouts: 32, every: 5, seed: 6}     # held-out, true laws, full flight
       test: {rollouts: 200}        # the study's own first rollouts (what a sweep flies)
-      baseline: {method: cmaes, batch: 6, popsize: 0, sigma0: 0.5, seed: 7, every: 2}
+      baseline: {method: cmaes, batch: 1, popsize: 0, sigma0: 0.5, seed: 7, every: 20}
+                                   # gradient-free: cmaes (pycma) or random; batch: flights
+                                   # per candidate; popsize 0: pycma's 4 + 3 ln n; every:
+                                   # validate every this many training flights (default
+                                   # validation.every * batch); rollouts: the flight budget
+                                   # (default steps * batch, the gradient tuner's)
       checkpoint_every: 5
       remat: false                 # checkpointed backward pass (SimConfig.remat): memory
                                    # ~ sqrt(flight length) instead of ~ flight length
@@ -103,7 +108,7 @@ class TuneConfig:
         start: "default" or the path of a gains file to start from.
         val_rollouts, val_seed: the validation set.
         test_rollouts: the held-out test set (the study's rollouts 0 .. n - 1).
-        baseline: the gradient-free baseline (its budget: steps * batch rollouts unless set).
+        baseline: the gradient-free baseline (its budget: steps * batch flights unless set).
         output: results folder.
         gains: where the tuned gains are installed.
         remat: rematerialise the tuning rollouts' backward pass (`SimConfig.remat`).
@@ -350,22 +355,8 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
         start = str((base / start).resolve())
         load_gains(controller, start)  # validated now, not after the first step
 
-    bl = _map(t.get("baseline"), file, "tune.baseline", BASELINE_KEYS)
-    try:
-        baseline = tune.Baseline(
-            method=_str(bl.get("method", "cmaes"), file, "tune.baseline.method"),
-            popsize=_num(bl.get("popsize", 0), file, "tune.baseline.popsize", integer=True,
-                         lo=0),
-            batch=_num(bl.get("batch", 6), file, "tune.baseline.batch", integer=True, lo=1),
-            sigma0=_num(bl.get("sigma0", 0.5), file, "tune.baseline.sigma0", lo=0.0,
-                        lo_open=True),
-            rollouts=_num(bl.get("rollouts", n_steps * batch), file, "tune.baseline.rollouts",
-                          integer=True, lo=1),
-            val_every=_num(bl.get("every", 2), file, "tune.baseline.every", integer=True, lo=1),
-            seed=_num(bl.get("seed", study.seed + 3), file, "tune.baseline.seed",
-                      integer=True, lo=0, hi=2**31 - 1))
-    except ConfigError as exc:
-        raise _err(file, "tune.baseline", str(exc)) from None
+    baseline = _parse_baseline(t.get("baseline"), file, budget=n_steps * batch,
+                               every=val_every * batch, seed=study.seed + 3)
 
     out = output if output is not None else t.get("output", f"results/tuning/{controller}")
     out = _str(str(out) if isinstance(out, os.PathLike) else out, file, "tune.output")
@@ -386,6 +377,39 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
                     train_uncertainty=train_unc, source=file)
     tune.make_space(controller, ratio=ratio, fields=fields)  # bounds checked now
     return tc
+
+
+def _parse_baseline(raw, file, *, budget: int, every: int, seed: int) -> tune.Baseline:
+    """``tune.baseline``: the gradient-free search and its flight budget.
+
+    Defaults give the gradient tuner's budget (`budget` = steps * batch training flights),
+    its validation points (every `every` = val_every * batch training flights), one flight
+    per candidate and pycma's default population.
+    """
+    bl = _map(raw, file, "tune.baseline", BASELINE_KEYS)
+    method = _str(bl.get("method", "cmaes"), file, "tune.baseline.method")
+    if method not in ("cmaes", "random"):
+        raise _err(file, "tune.baseline.method", f"must be cmaes or random, got {method!r}")
+    popsize = _num(bl.get("popsize", 0), file, "tune.baseline.popsize", integer=True, lo=0)
+    if popsize and popsize < 3:
+        raise _err(file, "tune.baseline.popsize", f"0 (pycma's default) or >= 3, got {popsize}")
+    per = _num(bl.get("batch", 1), file, "tune.baseline.batch", integer=True, lo=1)
+    rollouts = _num(bl.get("rollouts", budget), file, "tune.baseline.rollouts", integer=True,
+                    lo=1)
+    if rollouts % per:
+        raise _err(file, "tune.baseline.rollouts", f"the budget {rollouts} is not a multiple "
+                   f"of tune.baseline.batch ({per} flights per candidate)")
+    try:
+        return tune.Baseline(
+            method=method, popsize=popsize, batch=per, rollouts=rollouts,
+            sigma0=_num(bl.get("sigma0", 0.5), file, "tune.baseline.sigma0", lo=0.0,
+                        lo_open=True),
+            val_every=_num(bl.get("every", every), file, "tune.baseline.every", integer=True,
+                           lo=1),
+            seed=_num(bl.get("seed", seed), file, "tune.baseline.seed", integer=True, lo=0,
+                      hi=2**31 - 1))
+    except ConfigError as exc:
+        raise _err(file, "tune.baseline", str(exc)) from None
 
 
 # --- Problems ----------------------------------------------------------------------------

@@ -361,25 +361,126 @@ def test_bad_validation_rolls_back_to_the_best_gains(small_problem, monkeypatch)
     assert not np.array_equal(seen[1], seen[2])
 
 
-def test_cma_es_minimises_a_quadratic():
-    n = 6
-    cma = tune._CMA(n, 1.0)
-    rng = np.random.default_rng(0)
-    target = np.linspace(-1.0, 2.0, n)
-    for _ in range(150):
-        x = cma.ask(rng.standard_normal((cma.lam, n)))
-        f = np.sum((x - target) ** 2 * np.arange(1, n + 1), axis=1)
-        cma.tell(x, f)
-    np.testing.assert_allclose(cma.mean, target, atol=1e-4)
+def _quadratic_problem(n_target_seed=0):
+    """The SMC's gain space (24 free entries) with the rollout replaced by a known function:
+    f(x) = sum_i w_i (x_i - t_i)^2, minimum 0 at t (the search works on z's free entries)."""
+    space = tune.make_space("smc", ratio=4.0)
+    n = space.n_free()
+    t = np.linspace(-1.0, 1.0, n)
+    w = np.linspace(1.0, 3.0, n)
+    seen = []
+
+    def loss(x, start, k):
+        seen.append((len(x), start, k))
+        return np.sum(w * (x - t) ** 2, axis=1)
+
+    def val(z):
+        v = float(np.sum(w * (space.flatten(z) - t) ** 2))
+        return v, {"rmse": v, "crash": 0.0}
+
+    prob = tune.Problem(controller="smc", space=space, objective=tune.Objective(),
+                        sim=SimConfig(), eval_sim=SimConfig(), nominal=nominal_params(),
+                        sampler=None, validation=None, batch=4)
+    return prob, loss, val, seen, t
 
 
-def test_baseline_stays_within_budget(small_problem):
-    base = tune.Baseline(method="random", popsize=3, batch=2, rollouts=13, val_every=1)
+def test_cma_es_converges_on_a_quadratic_and_spends_the_budget_exactly():
+    """pycma, imported without matplotlib (the core does not plot), with its defaults on 24
+    dimensions: population 4 + floor(3 ln 24) = 13, mu = 6. A
+    budget of 100 generations and 7 flights leaves a last generation of 7 >= mu candidates,
+    which CMA-ES is told; the flights flown add up to the budget exactly."""
+    prob, loss, val, seen, t = _quadratic_problem()
+    base = tune.Baseline(method="cmaes", rollouts=13 * 100 + 7, val_every=13 * 10, seed=3)
+    assert base.population(24) == 13
+    z, hist = tune.run_baseline(prob, base, loss=loss, validate_fn=val)
+    assert [k for k, _, _ in seen] == [13] * 100 + [7]
+    # Generation g flies the training stream's rollout g (one flight per candidate).
+    assert [s for _, s, _ in seen] == list(range(101)) and {b for _, _, b in seen} == {1}
+    assert sum(k for k, _, _ in seen) == base.rollouts == hist[-1]["rollouts"]
+    assert [r["flown"] for r in hist[1:]] == [13] * 100 + [7] and hist[-1]["told"] == 7
+    # Validated after every 130 flights (generations 9, 19, ...) and after the last.
+    vals = [r["step"] for r in hist if not math.isnan(r["val_loss"])]
+    assert vals == [-1] + [10 * i + 9 for i in range(10)] + [100]
+    v0 = val(prob.space.zeros())[0]
+    assert hist[0]["val_loss"] == pytest.approx(v0) and v0 > 10.0
+    # From f(0) = 16 to below 1e-3 of it, the step size adapted down by over 30x.
+    assert hist[-1]["best_val"] < 1e-3 * v0
+    np.testing.assert_allclose(prob.space.flatten(z), t, atol=0.05)
+    assert hist[-1]["sigma"] < base.sigma0 / 30
+
+
+def test_random_search_spends_the_budget_and_samples_around_the_start():
+    prob, loss, val, seen, t = _quadratic_problem()
+    base = tune.Baseline(method="random", popsize=5, batch=2, rollouts=34, val_every=10, seed=1)
+    xs = []
+
+    def spy(x, start, k):
+        xs.append(x)
+        return loss(x, start, k)
+
+    z, hist = tune.run_baseline(prob, base, loss=spy, validate_fn=val)
+    # 34 flights: 3 generations of 5 candidates x 2 flights, then 2 candidates.
+    assert [(k, s, b) for k, s, b in seen] == [(5, 0, 2), (5, 2, 2), (5, 4, 2), (2, 6, 2)]
+    assert hist[-1]["rollouts"] == 34 and hist[-1]["told"] == 0
+    x = np.concatenate(xs)
+    # N(0, 0.5^2) in every coordinate: 17 x 24 draws.
+    assert abs(x.mean()) < 0.1 and x.std() == pytest.approx(0.5, rel=0.15)
+    # The kept point is the sample with the lowest training loss.
+    f = np.sum(np.linspace(1, 3, x.shape[1]) * (x - t) ** 2, axis=1)
+    if hist[-1]["best_step"] >= 0:
+        np.testing.assert_allclose(prob.space.flatten(z), x[np.argmin(f)], rtol=1e-6)
+    with pytest.raises(ConfigError, match="not a multiple"):
+        tune.Baseline(batch=4, rollouts=30)
+
+
+def test_pycma_is_imported_without_matplotlib():
+    """The core imports no matplotlib; pycma would import pyplot (for its own plots)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from qbjax import tune; assert tune.Baseline().population(24) == 13; "
+            "es = tune._cma(24, tune.Baseline(), 13); "
+            "assert 'cma' in sys.modules and 'matplotlib' not in sys.modules, 'matplotlib'")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+@pytest.mark.parametrize("method", ["cmaes", "random"])
+def test_baseline_seed_reproduces_its_history_and_seeds_differ(method):
+    prob, loss, val, _, _ = _quadratic_problem()
+    calls = []
+
+    def hist(seed):
+        calls.append(seed)
+        base = tune.Baseline(method=method, rollouts=13 * 6, val_every=13, seed=seed)
+        z, h = tune.run_baseline(prob, base, loss=loss, validate_fn=val)
+        np.random.seed(len(calls))  # noqa: NPY002 (pycma must not draw from this one)
+        return [(r["rollouts"], r["loss"], r["best_val"]) for r in h], prob.space.flatten(z)
+
+    a, za = hist(5)
+    b, zb = hist(5)
+    c, zc = hist(6)
+    assert a == b and np.array_equal(za, zb)
+    assert a != c and not np.array_equal(za, zc)
+
+
+def test_cma_es_flies_the_training_stream_on_the_rollout(small_problem):
+    """The default loss flies the candidates on the training stream with the true laws:
+    a generation's losses are `validate`'s loss of each candidate on ``sampler(g, 1)``,
+    and the validated start is `validate` at z = 0."""
+    base = tune.Baseline(method="cmaes", popsize=3, rollouts=6, val_every=3, seed=2)
     z, hist = tune.run_baseline(small_problem, base)
-    assert hist[-1]["rollouts"] == 12 and len(hist) == 3
-    assert np.isfinite(hist[-1]["best_val"])
-    g = small_problem.space.gains(z)
-    assert np.all(np.asarray(g.lam) > 0)
+    assert [r["rollouts"] for r in hist] == [0, 3, 6] and hist[-1]["told"] == 3
+    v0, _ = tune.validate(small_problem, small_problem.space.zeros())
+    assert hist[0]["val_loss"] == pytest.approx(v0)
+    assert hist[-1]["best_val"] <= v0 and np.isfinite(hist[-1]["best_val"])
+    x = np.zeros((3, small_problem.space.n_free()))
+    x[1], x[2] = 0.3, -0.3
+    f = tune.population_loss(small_problem, x, small_problem.sampler(1, 1))
+    one = dataclasses.replace(small_problem, validation=small_problem.sampler(1, 1))
+    ref = [tune.validate(one, small_problem.space.unflatten(xi))[0] for xi in x]
+    np.testing.assert_allclose(f, ref, rtol=1e-5)
+    assert len(set(f.tolist())) == 3
 
 
 # --- Configs and the CLI -----------------------------------------------------------------
@@ -395,7 +496,7 @@ def _tiny_config(tmp_path, **tune_over):
         "tune": {"controller": "smc", "duration": 2.0, "steps": 2, "batch": 2,
                  "smooth": [[0.0, 1.0]], "validation": {"rollouts": 2, "every": 1},
                  "test": {"rollouts": 2}, "checkpoint_every": 1,
-                 "baseline": {"batch": 1, "popsize": 2, "every": 1},
+                 "baseline": {"batch": 1, "popsize": 4, "every": 1},
                  "output": str(tmp_path / "out"), "gains": str(tmp_path / "gains" / "smc.yaml")},
     }
     for k, v in tune_over.items():
@@ -415,6 +516,12 @@ def _tiny_config(tmp_path, **tune_over):
     ({"smooth": [[0.5, 1.0]]}, "smooth"),
     ({"uncertainty": {"m": {"dist": "uniform", "pct": 150}}}, "tune.uncertainty.m.pct"),
     ({"uncertainty": {"mass": 1.0}}, "tune.uncertainty.mass: unknown key"),
+    ({"baseline": {"method": "nelder"}}, "tune.baseline.method: must be cmaes or random"),
+    ({"baseline": {"popsize": 2}}, "tune.baseline.popsize: 0 .* or >= 3"),
+    ({"baseline": {"batch": 3}}, "tune.baseline.rollouts: the budget 4 is not a multiple"),
+    ({"baseline": {"sigma0": 0}}, "tune.baseline.sigma0: must be > 0"),
+    ({"baseline": {"sigma": 1}}, "tune.baseline.sigma: unknown key"),
+    ({"baseline": {"every": 0}}, "tune.baseline.every: must be >= 1"),
 ])
 def test_bad_tune_configs_are_rejected(tmp_path, change, match):
     from qbjax.tune_io import load_tune_config
@@ -475,6 +582,9 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
         assert np.all(v <= np.float32(getattr(space.hi, name)))
     summary = pd.read_csv(out / "heldout_summary.csv")
     assert list(summary["b"]) == ["tuned", "baseline"] and (summary["n"] == 2).all()
+    # The baseline's budget is the gradient run's 2 x 2 flights: one generation of 4.
+    bh = pd.read_csv(out / "baseline_history.csv")
+    assert list(bh["rollouts"]) == [0, 4] and list(bh["told"]) == [0, 4]
     # A second run into the same folder must be asked for; --resume of a finished run
     # keeps its history.
     assert main(["tune", str(cfg), "--quiet"]) == 2
