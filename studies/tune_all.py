@@ -1,5 +1,8 @@
 """Tune all five controllers, run the gradient-free baseline, and write the tuning report.
 
+The baseline is the tuning file's ``tune.baseline`` (pycma's CMA-ES at the gradient run's
+flight budget), one seed; `studies/tune_baselines.py` compares the methods over seeds.
+
     python studies/tune_all.py                 # tune smc, flc, bsc, pftc, aftc, then report
     python studies/tune_all.py --only smc flc  # some of them
     python studies/tune_all.py --report        # only rebuild the report from the folders
@@ -13,7 +16,8 @@ The report (``results/tuning/``):
 - ``summary.csv`` / ``summary.md``: per controller, held-out mean RMSE and crash rate with
   the hand-chosen, the gradient-tuned and the baseline's gains (95 % intervals; paired
   differences), the validated losses, and the rollouts each method needed;
-- ``history.png``: validated loss against training rollouts, gradient tuner and baseline;
+- ``history.png``: validated loss against training rollouts, gradient tuner and baseline
+  (one seed each; the comparison over seeds is `studies/tune_baselines.py`);
 - ``tracking_<name>.png``: one held-out flight with the hand-chosen and the tuned gains.
 """
 
@@ -175,7 +179,9 @@ def history_figure(names) -> None:
         bp = OUT / name / "baseline_history.csv"
         if bp.is_file():
             b = pd.read_csv(bp).dropna(subset=["val_loss"])
-            ax.plot(b["rollouts"], b["val_loss"] * 1e3, "s-", ms=3, label="CMA-ES (validated)")
+            method = str(b["method"].iloc[0]) if len(b) else "baseline"
+            ax.plot(b["rollouts"], b["val_loss"] * 1e3, "s-", ms=3,
+                    label=f"{method} (validated)")
         ax.set_title(name.upper())
         ax.set_xlabel("training rollouts")
         ax.set_yscale("log")

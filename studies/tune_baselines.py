@@ -206,6 +206,8 @@ def finals(cells: pd.DataFrame) -> pd.DataFrame:
                      "val_final": float(h["best_val"].iloc[-1]),
                      "wall_s": float(h["wall"].max())})
     df = pd.DataFrame(rows)
+    df["cmaes_median_final"] = np.nan
+    df["flights_to_cmaes_median"] = np.nan
     # Flights each cell needed to reach the CMA-ES cells' median final loss.
     for name, g in df.groupby("controller"):
         cm = g[g["method"] == "cmaes"]["val_final"]
@@ -215,8 +217,8 @@ def finals(cells: pd.DataFrame) -> pd.DataFrame:
         for i in g.index:
             h = cells[(cells["controller"] == name) & (cells["method"] == df.at[i, "method"])
                       & (cells["seed"] == df.at[i, "seed"])]
-            df.at[i, "cmaes_median_final"] = target
-            df.at[i, "flights_to_cmaes_median"] = flights_to_reach(h, target)
+            df.loc[i, "cmaes_median_final"] = target
+            df.loc[i, "flights_to_cmaes_median"] = flights_to_reach(h, target)
     return df
 
 
@@ -257,6 +259,7 @@ def figure(cur: pd.DataFrame, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     names = list(dict.fromkeys(cur["controller"]))
     fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.2), squeeze=False)
@@ -274,6 +277,10 @@ def figure(cur: pd.DataFrame, path: Path) -> None:
         ax.set_title(name.upper())
         ax.set_xlabel("training flights flown")
         ax.set_yscale("log")
+        fmt = matplotlib.ticker.FormatStrFormatter("%.3g")
+        ax.yaxis.set_major_formatter(fmt)
+        ax.yaxis.set_minor_formatter(fmt)
+        ax.tick_params(axis="y", which="minor", labelsize=6)
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].set_ylabel("best validated loss [mm]")
     axes[0][0].legend(fontsize=7)
