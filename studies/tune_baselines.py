@@ -29,7 +29,9 @@ validated loss of every cell on a grid of flights, with the median, min and max 
 seeds), ``final.csv`` (final losses per cell), ``summary.md`` (table) and ``loss.png``
 (median line and min-max band per method, one panel per controller). A cell whose history
 exists is not run again (a killed batch resumes where it stopped; the gradient cells also
-from their checkpoint).
+from their checkpoint). A gradient cell not finished when the report is made enters it
+as ``<name>/gradient_s<k>.partial.csv`` (its history up to its last checkpoint), drawn
+dashed and left out of the medians.
 """
 
 from __future__ import annotations
@@ -150,6 +152,7 @@ def run_cell(name: str, method: str, k: int) -> float:
                     {"tuned_by": f"studies/tune_baselines.py ({method}, seed {k})",
                      "train_seed": tc.seed, "val_loss": float(df["best_val"].iloc[-1])})
     write_csv(df, folder / f"{stem}.csv")  # last: its presence marks the cell done
+    (folder / f"{stem}.partial.csv").unlink(missing_ok=True)
     if method == "gradient":
         (folder / "checkpoints" / f"{stem}.pkl").unlink(missing_ok=True)
     return time.perf_counter() - t0
@@ -159,7 +162,27 @@ def run_cell(name: str, method: str, k: int) -> float:
 
 
 def load_cells(names) -> pd.DataFrame:
-    frames = [pd.read_csv(p) for n in names for p in sorted((OUT / n).glob("*_s*.csv"))]
+    """Every finished cell's history (``complete``), and the checkpointed history of a
+    gradient cell still running or stopped (``complete`` False: flown up to its last
+    checkpoint)."""
+    frames = []
+    for n in names:
+        for p in sorted((OUT / n).glob("*_s*.csv")):
+            if not p.name.endswith(".partial.csv"):
+                frames.append(pd.read_csv(p).assign(complete=True))
+        for p in sorted((OUT / n / "checkpoints").glob("gradient_s*.pkl")):
+            k = int(p.stem.split("_s")[-1])
+            if (OUT / n / f"gradient_s{k}.csv").is_file():
+                continue
+            state, _ = tune.load_checkpoint(p)
+            df = tio.history_frame(state.history, n, "gradient")
+            df.insert(2, "seed", k)
+            df.insert(3, "train_seed", cell_config(n, k).seed)
+            # Kept beside the results (checkpoints are not): the report can be rebuilt.
+            write_csv(df, OUT / n / f"gradient_s{k}.partial.csv")
+        for p in sorted((OUT / n).glob("*.partial.csv")):
+            if not (OUT / n / p.name.replace(".partial", "")).is_file():
+                frames.append(pd.read_csv(p).assign(complete=False))
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
 
@@ -176,15 +199,26 @@ def best_so_far(h: pd.DataFrame, grid: np.ndarray) -> np.ndarray:
 def curves(cells: pd.DataFrame, step: int = 1) -> pd.DataFrame:
     rows = []
     for (name, method), g in cells.groupby(["controller", "method"], sort=False):
-        budget = int(g["rollouts"].max())
+        budget = int(cells[cells["controller"] == name]["rollouts"].max())
         grid = np.arange(0, budget + 1, step)
-        per_seed = {int(k): best_so_far(h, grid) for k, h in g.groupby("seed")}
+        per_seed, partial = {}, {}
+        for k, h in g.groupby("seed"):
+            v = best_so_far(h, grid)
+            if h["complete"].all():
+                per_seed[int(k)] = v
+            else:  # flown only up to its last validation
+                v[grid > h.dropna(subset=["val_loss"])["rollouts"].max()] = np.nan
+                partial[int(k)] = v
+        if not per_seed:
+            continue
         mat = np.vstack(list(per_seed.values()))
         df = pd.DataFrame({"controller": name, "method": method, "flights": grid,
                            "n_seeds": mat.shape[0], "median": np.median(mat, axis=0),
                            "min": mat.min(axis=0), "max": mat.max(axis=0)})
         for k, v in per_seed.items():
             df[f"seed{k}"] = v
+        for k, v in partial.items():
+            df[f"seed{k}_partial"] = v
         rows.append(df)
     return pd.concat(rows, ignore_index=True)
 
@@ -200,6 +234,7 @@ def finals(cells: pd.DataFrame) -> pd.DataFrame:
     for (name, method, k), h in cells.groupby(["controller", "method", "seed"], sort=False):
         rows.append({"controller": name, "method": method, "seed": int(k),
                      "train_seed": int(h["train_seed"].iloc[0]),
+                     "complete": bool(h["complete"].all()),
                      "flights": int(h["rollouts"].max()),
                      "validations": int(h["val_loss"].notna().sum()),
                      "val_start": float(h["val_loss"].iloc[0]),
@@ -210,7 +245,7 @@ def finals(cells: pd.DataFrame) -> pd.DataFrame:
     df["flights_to_cmaes_median"] = np.nan
     # Flights each cell needed to reach the CMA-ES cells' median final loss.
     for name, g in df.groupby("controller"):
-        cm = g[g["method"] == "cmaes"]["val_final"]
+        cm = g[(g["method"] == "cmaes") & g["complete"]]["val_final"]
         if cm.empty:
             continue
         target = float(np.median(cm))
@@ -237,20 +272,33 @@ def markdown(fin: pd.DataFrame) -> str:
         "median [min, max] | flights to CMA-ES median final, per seed | median |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    partial_note = False
     for (name, method), g in fin.groupby(["controller", "method"], sort=False):
         g = g.sort_values("seed")
-        v = g["val_final"].to_numpy()
-        reach = g.get("flights_to_cmaes_median", pd.Series(np.nan, index=g.index)).to_numpy()
-        rs = ", ".join("never" if not math.isfinite(r) else str(int(r)) for r in reach)
-        med = (np.median(np.where(np.isfinite(reach), reach, np.inf))
-               if len(reach) else math.nan)
+        done = g[g["complete"]]
+        v = done["val_final"].to_numpy()
+        per_seed = [_mm(x) for x in v]
+        per_seed += [f"({_mm(r['val_final'])} at {r['flights']})*"
+                     for _, r in g[~g["complete"]].iterrows()]
+        partial_note |= bool((~g["complete"]).any())
+        reach = g["flights_to_cmaes_median"].to_numpy()
+        rs = ", ".join("never" if not math.isfinite(r) and c else
+                       "not yet*" if not math.isfinite(r) else str(int(r))
+                       for r, c in zip(reach, g["complete"], strict=True))
+        rd = done["flights_to_cmaes_median"].to_numpy()
+        med = np.median(np.where(np.isfinite(rd), rd, np.inf)) if len(rd) else math.nan
         med_s = ("never" if med == math.inf else "-" if not math.isfinite(med)
                  else f"{med:.0f}")
+        stat = (f"{_mm(float(np.median(v)))} [{_mm(float(v.min()))}, {_mm(float(v.max()))}]"
+                if len(v) else "-")
         lines.append(
-            f"| {name} | {LABELS.get(method, method)} | {len(g)} | {int(g['flights'].max())} "
-            f"| {_mm(float(g['val_start'].iloc[0]))} | {', '.join(_mm(x) for x in v)} "
-            f"| {_mm(float(np.median(v)))} [{_mm(float(v.min()))}, {_mm(float(v.max()))}] "
-            f"| {rs} | {med_s} |")
+            f"| {name} | {LABELS.get(method, method)} | {len(done)} | {int(g['flights'].max())} "
+            f"| {_mm(float(g['val_start'].iloc[0]))} | {', '.join(per_seed)} "
+            f"| {stat} | {rs} | {med_s} |")
+    if partial_note:
+        lines += ["", "\\* a gradient run stopped before its budget (the afternoon's CPU): "
+                  "its best validated loss at the flights it reached; it enters neither the "
+                  "medians nor the seed counts."]
     return "\n".join(lines) + "\n"
 
 
@@ -274,6 +322,9 @@ def figure(cur: pd.DataFrame, path: Path) -> None:
                     label=f"{LABELS[method]} (median of {int(c['n_seeds'].iloc[0])})")
             ax.fill_between(c["flights"], c["min"] * 1e3, c["max"] * 1e3, step="post",
                             color=col, alpha=0.2, lw=0)
+            for k in [x for x in c.columns if x.endswith("_partial")]:
+                ax.step(c["flights"], c[k] * 1e3, where="post", color=col, lw=0.8, ls="--",
+                        label=f"{LABELS[method]}, {k[:-8]} (stopped early)")
         ax.set_title(name.upper())
         ax.set_xlabel("training flights flown")
         ax.set_yscale("log")
