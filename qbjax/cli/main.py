@@ -12,7 +12,7 @@ import sys
 
 from qbjax.errors import ConfigError
 
-COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report")
+COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report", "calibrate")
 
 
 def build_parser() -> argparse.ArgumentParser:
