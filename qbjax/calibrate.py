@@ -63,7 +63,7 @@ import optax
 
 from qbjax.config import CHANNELS
 from qbjax.errors import ConfigError
-from qbjax.flight_tests import AXES, FlightTests, constant_windows
+from qbjax.flight_tests import AXES, FAULT_ONSET, FlightTests, constant_windows
 from qbjax.params import Params
 from qbjax.reference import WINDOW_NAMES, WINDOWS
 from qbjax.rollout import SimConfig, make_rollout, reference_rows
@@ -279,7 +279,9 @@ def flight_targets(ft: FlightTests, controllers: Sequence[str],
     off_by_axis: dict[int, list[float]] = {0: [], 1: [], 2: []}
     for c in controllers:
         for a, ax in enumerate(AXES):
-            for w in constant_windows(ax):
+            tab = ft.table[ft.mask(controller=c, axis=ax)]
+            onset = FAULT_ONSET.get(tab[0]) if len(tab) else None
+            for w in constant_windows(ax, fault_onset=onset):
                 k = WINDOW_NAMES.index(w)
                 if WINDOWS[k][0] >= until:
                     continue

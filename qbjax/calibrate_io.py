@@ -63,7 +63,14 @@ from qbjax import calibrate as cal
 from qbjax.config import Study, _read_yaml, load_gains, parse_study
 from qbjax.controllers import get_controller
 from qbjax.errors import ConfigError
-from qbjax.flight_tests import AXES, CHAPTER4, TABLES, FlightTests, window_class
+from qbjax.flight_tests import (
+    AXES,
+    CHAPTER4,
+    FAULT_ONSET,
+    TABLES,
+    FlightTests,
+    window_class,
+)
 from qbjax.reference import WINDOW_NAMES
 from qbjax.sampling import make_sampler, sample_scenarios
 
@@ -478,7 +485,7 @@ def fly_world(study: Study, controller: str, n: int, duration: float = 75.0,
     return cal.fly_stats(sim, controller, controller_gains(controller, gains), nominal, sc)
 
 
-REPORT_CLASSES = ("constant", "after_corner")
+REPORT_CLASSES = ("constant", "after_corner", "fault")
 
 
 def comparison_table(ft: FlightTests, flown: Mapping[str, Mapping[str, Mapping[str, Any]]],
@@ -503,7 +510,7 @@ def comparison_table(ft: FlightTests, flown: Mapping[str, Mapping[str, Mapping[s
         table_of = {ax: ft.table[ft.mask(controller=c, axis=ax)][0] for ax in AXES}
         for a, ax in enumerate(AXES):
             for k, w in enumerate(WINDOW_NAMES):
-                cls = window_class(ax, w)
+                cls = window_class(ax, w, fault_onset=FAULT_ONSET.get(table_of[ax]))
                 if cls not in REPORT_CLASSES:
                     continue
                 for q in ("scatter", "offset"):
@@ -613,6 +620,7 @@ def comparison_figure(table: pd.DataFrame, flown: Mapping[str, Mapping[str, Any]
              if window_class(ax, w) == "constant"]
     fig, axs = plt.subplots(len(controllers), 1, figsize=(10, 2.4 * len(controllers)),
                             squeeze=False, sharex=True)
+    classes = {(r.controller, r.axis, r.window): r["class"] for _, r in table.iterrows()}
     colours = ["#9aa7b8", "#3b7dd8", "#2a9d5c"]
     for i, c in enumerate(controllers):
         axp = axs[i, 0]
@@ -629,7 +637,12 @@ def comparison_figure(table: pd.DataFrame, flown: Mapping[str, Mapping[str, Any]
         fv = [1e3 * table[(table.controller == c) & (table.axis == ax) & (table.window == w)
                           & (table.quantity == "scatter")]["flight"].iloc[0]
               for _, ax, _, w in cells]
-        axp.plot(np.arange(len(cells)), fv, "r*", ms=11, label="flight", zorder=5)
+        held = [classes.get((c, ax, w)) == "constant" for _, ax, _, w in cells]
+        x = np.arange(len(cells))
+        fv = np.asarray(fv)
+        axp.plot(x[held], fv[held], "r*", ms=11, label="flight", zorder=5)
+        axp.plot(x[~np.asarray(held)], fv[~np.asarray(held)], "r*", ms=11, mfc="none",
+                 zorder=5)  # the fault's window of Chapter 5 (not a target)
         axp.set_yscale("log")
         axp.set_ylabel(f"{c.upper()}\nscatter [mm]")
         axp.grid(True, axis="y", alpha=0.3)

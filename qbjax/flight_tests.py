@@ -45,6 +45,9 @@ calibration and its scores use a window of an axis only where that axis' referen
   +-0.5 s smoothing of a corner of *another* axis at its ends, or of its own corner at the
   window's end (where the reference has moved by under 7 mm at the boundary): x 5-15,
   15-30; y 5-15; z 15-30, 30-45, 45-60, 60-75. Only these count as constant-reference.
+- ``fault``: in the Chapter 5 tables, the window that holds the rotor fault's onset
+  (15-30 s; the 15 % loss of rotor 4 at 20 s): it holds the recovery transient (the
+  flights' z scatter there is 13-14 mm against 7-10 mm in the later windows).
 - ``overall``: the whole record (take-off and landing included).
 """
 
@@ -65,6 +68,9 @@ CHAPTER4 = ("flc", "smc", "bsc")
 CHAPTER5 = ("pftc", "aftc")
 COLUMNS = ("table", "altitude", "controller", "axis", "window", "stat", "value", "usable",
            "reason")
+FAULT_ONSET: dict[str, float] = {"5-1": 20.0, "5-2": 20.0, "5-3": 20.0}
+"""Onset of the rotor fault in the flights of each table [s] (thesis §5.2: 15 % loss of
+rotor 4 at 20 s)."""
 SETTLE = 1.0
 """s: a window starting within this long after the end of its axis' movement is
 ``after_corner`` (the corner's smoothing is +-0.5 s; the rest is the controller's
@@ -208,13 +214,16 @@ def load_flight_tests(path: str | Path | None = None) -> FlightTests:
 # --- Which windows count ------------------------------------------------------------------
 
 
-def window_class(axis: str, window: str, square: Square | None = None) -> str:
-    """"constant", "after_corner", "takeoff", "ramp" or "overall" (module docstring).
+def window_class(axis: str, window: str, square: Square | None = None,
+                 fault_onset: float | None = None) -> str:
+    """"constant", "after_corner", "takeoff", "ramp", "fault" or "overall" (module
+    docstring).
 
     Derived from the square's waypoints: an axis' window is a ``ramp`` if the axis' slope is
     non-zero anywhere strictly inside ``[start + h, end - h]`` (h the corner smoothing);
     otherwise ``after_corner`` (``takeoff`` for z) if that axis' last movement ended less
-    than `SETTLE` before the window's start, else ``constant``.
+    than `SETTLE` before the window's start, else ``fault`` if `fault_onset` [s] lies in the
+    window, else ``constant``.
     """
     square = Square() if square is None else square
     if window == "overall":
@@ -231,9 +240,13 @@ def window_class(axis: str, window: str, square: Square | None = None) -> str:
     ended = [t1 for _, t1 in moving if t1 <= a + h]
     if ended and a - max(ended) < SETTLE:
         return "takeoff" if axis == "z" and max(ended) == wp[1][0] else "after_corner"
+    if fault_onset is not None and a <= fault_onset < b:
+        return "fault"
     return "constant"
 
 
-def constant_windows(axis: str, square: Square | None = None) -> tuple[str, ...]:
+def constant_windows(axis: str, square: Square | None = None,
+                     fault_onset: float | None = None) -> tuple[str, ...]:
     """The constant-reference windows of `axis` (those `window_class` calls "constant")."""
-    return tuple(w for w in WINDOW_NAMES if window_class(axis, w, square) == "constant")
+    return tuple(w for w in WINDOW_NAMES
+                 if window_class(axis, w, square, fault_onset) == "constant")

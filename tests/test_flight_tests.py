@@ -168,6 +168,10 @@ def test_window_rule():
     assert window_class("z", "5-15") == "takeoff"
     assert [window_class("x", w) for w in ("30-45", "60-75")] == ["ramp"] * 2
     assert window_class("y", "overall") == "overall"
+    # Chapter 5: the window of the fault's onset (20 s) holds its transient.
+    assert window_class("z", "15-30", fault_onset=20.0) == "fault"
+    assert constant_windows("z", fault_onset=20.0) == ("30-45", "45-60", "60-75")
+    assert constant_windows("x", fault_onset=20.0) == ("5-15",)
     # Moving the take-off earlier makes z's first window constant: the rule reads the square.
     early = Square(takeoff=(0.5, 3.0))
     assert window_class("z", "5-15", early) == "constant"

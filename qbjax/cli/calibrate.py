@@ -165,6 +165,8 @@ def run(args) -> int:
           cio.markdown_table(table, worlds), "",
           "## After-corner windows (reported, not targets)", "",
           cio.markdown_table(table, worlds, classes=("after_corner",)), "",
+          "## Chapter 5: the window of the fault (rotor 4 at 20 s; reported, not targets)",
+          "", cio.markdown_table(table, worlds, classes=("fault",)), "",
           "## Mean offsets (window mean minus the reference's)", "",
           cio.markdown_table(table, worlds, quantity="offset"), ""]
     targets = {w: cio.check_targets(table, w, cc.controller) for w in worlds}
