@@ -582,8 +582,19 @@ def run(problem: Problem, sched: Schedule, state: State | None = None,
     return final
 
 
-def result(problem: Problem, state: State) -> dict[str, float]:
-    """The fitted values: the mean of u over the averaged steps (the last u if none)."""
+def result(problem: Problem, state: State, sched: Schedule | None = None
+           ) -> dict[str, float]:
+    """The fitted values: the mean of u over the averaged steps of a finished run.
+
+    A run stopped before its averaged steps (`sched` given and ``state.step`` short of
+    ``sched.steps``) averages instead over the last ``ceil(average * step)`` steps it took:
+    the geometric mean of their parameter values (the history's, after each step).
+    """
+    if sched is not None and state.step < sched.steps and state.history:
+        n = max(1, int(math.ceil(sched.average * state.step)))
+        rows = state.history[-n:]
+        return {name: float(np.exp(np.mean([math.log(r[name]) for r in rows])))
+                for name in problem.space.names}
     u = state.u_sum / state.n_sum if state.n_sum else state.u
     vals = np.asarray(problem.space.values(jnp.asarray(u, jnp.float32)), np.float64)
     return dict(zip(problem.space.names, vals.tolist(), strict=True))

@@ -686,11 +686,35 @@ def report_worlds(cc: CalibConfig, sections: Mapping[str, Any] | None
     return out
 
 
+def _cached_fly(cache: Path | None, study: Study, controller: str, n: int, duration: float,
+                gains: str) -> dict[str, np.ndarray]:
+    """`fly_world`, kept in `cache` (one .npz per study, controller, n, duration, gains)."""
+    if cache is None:
+        return fly_world(study, controller, n, duration, gains)
+    from qbjax.config import SCENARIO_KEYS, study_to_dict
+
+    r = study_to_dict(study)
+    blob = json.dumps({"s": {k: r[k] for k in SCENARIO_KEYS}, "c": controller, "n": n,
+                       "d": duration, "g": gains}, sort_keys=True, default=str)
+    path = cache / f"{controller}-{hashlib.sha256(blob.encode()).hexdigest()[:16]}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    out = fly_world(study, controller, n, duration, gains)
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
+    np.savez(tmp, **out)
+    os.replace(tmp, path)
+    return out
+
+
 def run_report(cc: CalibConfig, ft: FlightTests, sections: Mapping[str, Any] | None,
-               n: int, gains: str = "default", progress=None):
+               n: int, gains: str = "default", progress=None, cache: Path | None = None,
+               worlds: Sequence[str] = ("today", "calibrated")):
     """Fly today's and the calibrated worlds (n flights per controller and world, the
     studies' own first scenarios, `cc.duration` long) and tabulate them against the
-    flights. Returns ``(table, flown, controllers)``."""
+    flights; flown statistics are kept in `cache` (a rerun flies only what is new).
+    Returns ``(table, flown, controllers)``."""
     flown: dict[str, dict[str, Any]] = {"today": {}}
     if sections is not None:
         flown["calibrated"] = {}
@@ -700,11 +724,13 @@ def run_report(cc: CalibConfig, ft: FlightTests, sections: Mapping[str, Any] | N
             if c in ctrls:
                 continue
             ctrls.append(c)
-            flown["today"][c] = fly_world(today, c, n, cc.duration, gains)
+            if "today" in worlds:
+                flown["today"][c] = _cached_fly(cache, today, c, n, cc.duration, gains)
             if progress:
                 progress(f"today {c}")
-            if calib is not None:
-                flown["calibrated"][c] = fly_world(calib, c, n, cc.duration, gains)
+            if calib is not None and "calibrated" in worlds:
+                flown["calibrated"][c] = _cached_fly(cache, calib, c, n, cc.duration, gains)
                 if progress:
                     progress(f"calibrated {c}")
+    flown = {w: per for w, per in flown.items() if per}
     return comparison_table(ft, flown, ctrls), flown, ctrls

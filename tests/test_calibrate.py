@@ -90,11 +90,18 @@ def test_bounds_keep_parameters_inside():
     assert float(sp.values(jnp.asarray(sp.u_of([0.37])))[0]) == pytest.approx(0.37, rel=1e-5)
 
 
-def test_preset_study_flies_the_calibrations_scenarios(problem):
-    cc, pb = problem
-    vals = {"sensor_xy": 0.004, "bias_xy": 0.007}
+def test_preset_study_flies_the_calibrations_scenarios(ft, tmp_path):
+    """A std-type parameter: the calibration samples N(0, 1) and scales by theta; the preset
+    study draws N(0, theta^2) from the same stream, i.e. the same scenarios."""
+    raw = _config(tmp_path)
+    raw["calibrate"]["params"]["bias_xy"] = {
+        "keys": ["noise.x.bias", "noise.y.bias"], "kind": "std", "init": 0.003,
+        "lo": 1.0e-4, "hi": 0.05, "unit": "m"}
+    cc = cio.parse_calib_config(raw, file="c.yaml")
+    pb = cio.build_problem(cc, ft)
+    vals = {"sensor_xy": 0.004, "sensor_z": 0.003, "bias_xy": 0.007}
     unit = pb.sampler(0, 3)
-    got = pb.space.apply(jnp.asarray([0.004, 0.007]), unit)
+    got = pb.space.apply(jnp.asarray([vals[n] for n in pb.space.names]), unit)
     from qbjax.sampling import make_sampler
 
     st = cio.calibrated_study(cc, vals).replace(seed=cc.seed)
@@ -102,10 +109,12 @@ def test_preset_study_flies_the_calibrations_scenarios(problem):
     np.testing.assert_allclose(np.asarray(got.noise.bias), np.asarray(direct.noise.bias),
                                rtol=1e-6, atol=1e-12)
     np.testing.assert_array_equal(np.asarray(got.noise.sigma), np.asarray(direct.noise.sigma))
-    assert np.all(np.asarray(direct.noise.bias)[:, [0, 2]] != 0.0)  # x, y biased
+    b = np.asarray(direct.noise.bias)
+    assert np.all(b[:, [0, 2]] != 0.0) and np.all(b[:, 4:] == 0.0)  # x, y biased only
     sec = cio.preset_sections(cc, vals)
     assert sec["noise"]["x"] == {"sigma": 0.004,
                                  "bias": {"dist": "normal", "mean": 0.0, "std": 0.007}}
+    assert sec["noise"]["z"] == {"sigma": 0.003}
 
 
 SCHED = cal.Schedule(steps=24, lr=0.08, warmup=0, final_lr=0.05, average=0.25,

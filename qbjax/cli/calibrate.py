@@ -38,6 +38,10 @@ def add_parser(sub) -> None:
     p.add_argument("--gains", default=None,
                    help="gains file the fitted controller flies (overrides calibrate.gains; "
                    "'default': its hand-chosen gains)")
+    p.add_argument("--stop", type=int, default=None,
+                   help="stop after this many steps of the schedule and finish there (the "
+                   "result averages the last steps taken); with --resume and the "
+                   "checkpoint's step, finish a run without flying more")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in the output folder from its checkpoint")
     p.add_argument("--force", action="store_true",
@@ -52,6 +56,8 @@ def add_parser(sub) -> None:
                    help="no fit: report today's world (and the installed preset's)")
     p.add_argument("--report-n", type=int, default=None,
                    help="flights per controller and world (overrides calibrate.report)")
+    p.add_argument("--worlds", default="today,calibrated",
+                   help="worlds the report flies (comma separated: today, calibrated)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -109,19 +115,22 @@ def run(args) -> int:
 
         meta = {"run_hash": run_hash, "config": cc.source}
         try:
-            state = cal.run(problem, sched, state, checkpoint=ck, meta=meta,
-                            callback=progress)
+            state = cal.run(problem, sched, state, stop=args.stop, checkpoint=ck,
+                            meta=meta, callback=progress)
         finally:
             bar.close()
         hist = cio.history_frame(state.history)
         write_parquet(hist, out / "history.parquet")
         write_csv(hist, out / "history.csv")
-        values = cal.result(problem, state)
+        values = cal.result(problem, state, sched)
+        stopped = state.step < sched.steps
         fitted = {"values": values,
                   "units": {p.name: p.unit for p in cc.space.params},
                   "controller": cc.controller, "gains": cc.gains, "tables": list(cc.tables),
-                  "steps": sched.steps, "batch": cc.batch,
-                  "rollouts": sched.steps * cc.batch, "averaged_steps": sched.n_average(),
+                  "steps": state.step, "scheduled_steps": sched.steps, "batch": cc.batch,
+                  "rollouts": state.step * cc.batch,
+                  "averaged_steps": (max(1, math.ceil(sched.average * state.step)) if stopped
+                                     else sched.n_average()),
                   "run_hash": run_hash, "config": cc.source,
                   "final_loss": state.history[-1]["loss"] if state.history else None}
         write_yaml(fitted, out / "fitted.yaml")
@@ -136,7 +145,7 @@ def run(args) -> int:
             cio.write_preset(cc.preset, sections, header)
             for g in cc.studies:
                 cio.generate_study(g, sections, cc.preset, f"Study {g.name}.")
-        print(f"calibrated in {time.perf_counter() - t0:.0f} s ({sched.steps} steps x "
+        print(f"calibrated in {time.perf_counter() - t0:.0f} s ({state.step} steps x "
               f"{cc.batch} rollouts): " + ", ".join(f"{k} = {v:.4g}"
                                                    for k, v in values.items()))
         if not args.no_install:
@@ -152,8 +161,10 @@ def run(args) -> int:
 
     bar = tqdm(total=None, desc="report", unit="world", disable=args.quiet, file=sys.stderr)
     try:
-        table, flown, ctrls = cio.run_report(cc, ft, sections, n_rep,
-                                             progress=lambda s: bar.update(1))
+        table, flown, ctrls = cio.run_report(
+            cc, ft, sections, n_rep, gains="default",  # every controller: hand-chosen gains
+            progress=lambda s: bar.update(1), cache=out / "report" / "cache",
+            worlds=tuple(w.strip() for w in args.worlds.split(",")))
     finally:
         bar.close()
     rep = out / "report"
