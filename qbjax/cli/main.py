@@ -12,7 +12,7 @@ import sys
 
 from qbjax.errors import ConfigError
 
-COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report", "columns")
+COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report", "calibrate", "columns")
 
 
 def build_parser() -> argparse.ArgumentParser:
