@@ -1,13 +1,18 @@
-"""Units and meanings of the columns of a sweep's rollouts table.
+"""Units and meanings of the columns of a sweep's tables (rollouts, summary, paired, traces).
 
 `qbjax columns` prints them, `docs/columns.md` is generated from them, and `qbjax.sweep`
-writes them into the Parquet file's schema metadata (``df.attrs["columns"]``, a JSON string
+writes them into each Parquet file's schema metadata (``df.attrs["columns"]``, a JSON string
 of `describe`, which pandas keeps in the schema and reads back).
+
+A documented name may be a family: ``<window>``, ``<axis>``, ``<name>``, ``<t>``, ``<metric>``
+stand for any part of a name, and ``<rollouts column>`` for any rollouts column (a group's
+bin bounds in the summary and paired tables carry the unit of the column they bin).
 """
 
 from __future__ import annotations
 
 import fnmatch
+import re
 
 _CHANNEL_UNITS = {"x": "m", "y": "m", "z": "m", "xd": "m/s", "yd": "m/s", "zd": "m/s",
                   "theta": "rad", "phi": "rad", "psi": "rad", "thetad": "rad/s",
@@ -69,6 +74,9 @@ def rollouts_columns() -> list[tuple[str, str, str]]:
         ("pf_max_err", "m", "largest position error after the fault onset"),
         ("recovery_time", "s", "from the onset until the error last exceeded sim.recovery_tol "
                                "(NaN: no fault or crashed)"),
+        ("recovered", "bool", "recovery_time is a recovery (False for a faulty crash-free "
+                              "flight still above the tolerance at its end: recovery_time is "
+                              "then censored, end of flight - onset)"),
         ("effort", "N^2", "mean over the flight of the sum of squared rotor forces"),
         ("sat_time", "s", "time with some rotor at a thrust limit"),
     ]
@@ -85,32 +93,198 @@ def rollouts_columns() -> list[tuple[str, str, str]]:
     return rows
 
 
+_GROUP_ROWS = [
+    ("group", "", "the study's group the row belongs to (all: every rollout)"),
+    ("bin", "", "the group's bin, e.g. fault_k=[0.1, 0.2) (all: every rollout)"),
+]
+_LEVEL = "at stats.confidence"
+
+
+def _ci(name: str, unit: str, what: str) -> list[tuple[str, str, str]]:
+    """A statistic and its interval's bounds (the method named in `what`'s parentheses)."""
+    m = re.search(r"\(([^;)]*interval)", what)
+    return [(name, unit, what), (f"{name}_lo, {name}_hi", unit,
+                                 f"{m.group(1) if m else 'interval'} of {name} {_LEVEL}")]
+
+
+def summary_columns() -> list[tuple[str, str, str]]:
+    """(column or pattern, unit, meaning) of the summary table (`qbjax.stats.summarize`)."""
+    nc = "over the crash-free rollouts"
+    rows = [("controller", "", "the controller's label in the study"), *_GROUP_ROWS,
+            ("n", "", "rollouts in the cell"),
+            ("n_success", "", "rollouts meeting the study's success criteria"),
+            ("success_rate", "1", "fraction successful"),
+            ("success_lo, success_hi", "1", f"its Wilson interval {_LEVEL}"),
+            ("n_crash", "", "rollouts that crashed"),
+            ("crash_rate", "1", "fraction crashed"),
+            ("crash_lo, crash_hi", "1", f"its Wilson interval {_LEVEL}"),
+            ("n_crash_free", "", "rollouts that did not crash")]
+    rows += [
+        *_ci("rmse_mean_nocrash", "m", f"mean rmse {nc} (BCa bootstrap interval)"),
+        ("rmse_median_nocrash", "m", f"median rmse {nc}"),
+        ("rmse_p95_nocrash", "m", f"95th percentile of rmse {nc}"),
+        ("rmse_cvar95_nocrash", "m", f"CVaR95 of rmse {nc}: mean of its worst 5 %"),
+        ("max_err_median_nocrash", "m", f"median max_err {nc}"),
+        ("max_err_p95_nocrash", "m", f"95th percentile of max_err {nc}"),
+        ("max_err_max_nocrash", "m", f"largest max_err {nc}"),
+        ("pf_rmse_mean_nocrash", "m", f"mean post-fault rmse {nc} (faulty flights)"),
+        ("pf_rmse_median_nocrash", "m", f"median post-fault rmse {nc}"),
+        ("pf_max_err_median_nocrash", "m", f"median post-fault max_err {nc}"),
+        ("pf_max_err_p95_nocrash", "m", f"95th percentile of post-fault max_err {nc}"),
+        ("effort_mean_nocrash", "N^2", f"mean effort {nc}"),
+        ("sat_time_mean_nocrash", "s", f"mean sat_time {nc}"),
+        ("crash_loss", "m", "the rmse a crash counts as in the _all columns (sim.flyaway)"),
+        *_ci("rmse_mean_all", "m", "mean rmse over every rollout, a crash = crash_loss "
+             "(BCa bootstrap interval)"),
+        ("rmse_p95_all", "m", "95th percentile of that loss over every rollout"),
+        ("rmse_cvar95_all", "m", "CVaR95 of that loss: mean of its worst 5 %"),
+        ("n_recovered", "", "faulty crash-free rollouts that recovered"),
+        ("n_not_recovered", "", "faulty crash-free rollouts still above sim.recovery_tol at "
+                                "the end (censored)"),
+        *_ci("recovery_km_median", "s", "Kaplan-Meier median recovery time after the onset "
+             "(Brookmeyer-Crowley interval; inf: not reached)"),
+        *_ci("recovery_by_<t>s", "1", "Kaplan-Meier fraction recovered <t> s after the onset "
+             "(t = 1, 5, 10)"),
+        *_ci("crash_km_median", "s", "Kaplan-Meier median time to crash (no crash: censored "
+             "at the end of the flight; inf: not reached)"),
+        ("n_detected", "", "faulty rollouts the FDD detected at or after the onset"),
+        ("n_never_detected", "", "faulty rollouts never detected (censored)"),
+        *_ci("detect_km_median", "s", "Kaplan-Meier median detection delay after the onset "
+             "(inf: not reached)"),
+        ("ctrl_<name>_median", "", "median of a numeric controller diagnostic (unit as in "
+                                   "the rollouts table)"),
+        ("ctrl_<name>_rate", "1", "fraction of rollouts where a boolean diagnostic is True"),
+        ("baseline", "", "the controller the d_ columns are taken against (stats.baseline)"),
+        *_ci("d_success", "1", "success_rate minus the baseline's, paired by scenario "
+             "(Newcombe interval)"),
+        ("d_success_p", "1", "exact McNemar p-value of d_success"),
+        *_ci("d_rmse_nocrash", "m", "mean rmse minus the baseline's over the scenarios both "
+             "flew crash-free (BCa interval)"),
+        ("n_pairs_nocrash", "", "scenarios both this controller and the baseline flew "
+                                "crash-free"),
+        *_ci("d_rmse_all", "m", "mean rmse (a crash = crash_loss) minus the baseline's over "
+             "every scenario (BCa interval)"),
+        *_bound_rows(),
+    ]
+    return rows
+
+
+def _bound_rows() -> list[tuple[str, str, str]]:
+    return [("<rollouts column>_lo, <rollouts column>_hi", "(of the column)",
+             "bounds [lo, hi) of a group's numeric bin (the last bin includes hi)"),
+            ("<rollouts column>", "(of the column)", "the value of a group's value bin")]
+
+
+def paired_columns() -> list[tuple[str, str, str]]:
+    """(column or pattern, unit, meaning) of the paired table (`qbjax.stats.paired_table`)."""
+    from qbjax.stats import PAIRED_METRICS
+
+    mu = "(of the metric)"
+    return [
+        *_GROUP_ROWS,
+        ("a, b", "", "the two controllers compared (a before b in study order)"),
+        ("metric", "", f"the metric compared: {', '.join(PAIRED_METRICS)} (rmse_all: a crash "
+                       "= the sweep's crash loss, sim.flyaway)"),
+        ("condition", "", "all: every scenario; no crash: the scenarios both flew crash-free"),
+        ("n_pairs", "", "scenarios in the comparison"),
+        ("mean_a, mean_b", mu, "mean of the metric over those scenarios (success: the rate, "
+                               "unit 1; effort: N^2; the others: m)"),
+        ("diff", mu, "mean of a - b over the pairs"),
+        ("diff_lo, diff_hi", mu, f"its interval {_LEVEL} (success: Newcombe; else BCa "
+                                 "bootstrap)"),
+        ("p_value", "1", "exact McNemar p-value (success only; NaN otherwise)"),
+        ("a_only, b_only", "", "discordant pairs: scenarios only a (only b) succeeded in "
+                               "(success only)"),
+        *_bound_rows(),
+    ]
+
+
+def traces_columns() -> list[tuple[str, str, str]]:
+    """(column or pattern, unit, meaning) of the traces table (`qbjax.sweep.trace_table`)."""
+    from qbjax.config import CHANNELS
+
+    rows = [("controller", "", "the controller's label in the study"),
+            ("rollout", "", "scenario index (as in the rollouts table)"),
+            ("t", "s", "time of the sample"),
+            ("crashed", "bool", "t at or after the crash: the vehicle is frozen there")]
+    rows += [(c, _CHANNEL_UNITS[c], f"true state {c}") for c in CHANNELS]
+    rows += [("x_ref, y_ref, z_ref", "m", "reference position"),
+             ("err", "m", "|reference - position|"),
+             ("u1", "m/s^2", "sum of the commanded rotor forces / m (thesis eq. 5-7)"),
+             ("u2, u3, u4", "1/(m s^2)", "(F1 - F2)/Jx, (F3 - F4)/Jy, (F1 + F2 - F3 - F4)/Jz "
+              "of the commanded forces (thesis eq. 5-7)"),
+             ("F1, F2, F3, F4", "N", "force each rotor delivers (after the fault)")]
+    return rows
+
+
+TABLES = {"rollouts": rollouts_columns, "summary": summary_columns,
+          "paired": paired_columns, "traces": traces_columns}
+"""Each written table's column documentation, by the table's file stem."""
+
+
 def _pattern(name: str) -> list[str]:
-    return [p.strip().replace("<window>", "*").replace("<axis>", "*").replace("<name>", "*")
-            for p in name.split(",")]
+    return [re.sub(r"<[^>]+>", "*", p.strip()) for p in name.split(",")]
 
 
-def undocumented(columns) -> list[str]:
-    """The columns `rollouts_columns` does not describe."""
-    pats = [p for name, _, _ in rollouts_columns() for p in _pattern(name)]
+def _entries(table: str) -> list[tuple[str, str, str]]:
+    """(fnmatch pattern, unit, meaning) of `table`, a group bound expanded over the
+    rollouts columns with that column's unit."""
+    if table not in TABLES:
+        raise ValueError(f"unknown table {table!r}; one of {', '.join(TABLES)}")
+    base = [(p, u, w) for n, u, w in rollouts_columns() for p in _pattern(n)]
+    out = []
+    for name, unit, what in TABLES[table]():
+        for part in (p.strip() for p in name.split(",")):
+            if "<rollouts column>" in part:
+                suffix = part.replace("<rollouts column>", "")
+                out += [(p + suffix, u, f"{what}: {w}") for p, u, w in base]
+            else:
+                out.extend((p, unit, what) for p in _pattern(part))
+    return out
+
+
+def undocumented(columns, table: str = "rollouts") -> list[str]:
+    """The columns of `table` its documentation does not describe."""
+    pats = [p for p, _, _ in _entries(table)]
     return [c for c in columns if not any(fnmatch.fnmatchcase(c, p) for p in pats)]
 
 
-def markdown() -> str:
-    lines = ["# Columns of `rollouts.parquet`", "",
-             "One row per (controller, rollout); generated by `qbjax columns --format md`.",
-             "", "| column | unit | meaning |", "|---|---|---|"]
-    for name, unit, what in rollouts_columns():
-        lines.append(f"| `{name}` | {unit} | {what} |")
-    return "\n".join(lines) + "\n"
+_INTRO = {
+    "rollouts": "One row per (controller, rollout).",
+    "summary": "One row per (group, bin, controller): `qbjax.stats.summarize`. Tracking "
+               "statistics `_nocrash` are over the crash-free rollouts; `_all` over every "
+               "rollout, a crash counting as `crash_loss`.",
+    "paired": "One row per (group, bin, pair of controllers, metric): "
+              "`qbjax.stats.paired_table`.",
+    "traces": "One row per (controller, rollout, sample) of the recorded rollouts "
+              "(`record.rollouts`, every `record.every` s); float32.",
+}
 
 
-def describe(columns) -> dict[str, dict[str, str]]:
-    """``{column: {"unit": .., "meaning": ..}}`` for each of `columns` that is documented."""
-    table = [(p, unit, what) for name, unit, what in rollouts_columns() for p in _pattern(name)]
+def markdown(tables=None) -> str:
+    """The Markdown tables of `tables` (default: every table), as in docs/columns.md."""
+    tables = list(TABLES) if tables is None else list(tables)
+    lines = ["# Columns of a sweep's tables", "",
+             "Generated by `qbjax columns --format md`; the same units and meanings are in "
+             "each Parquet file's schema metadata (`pandas.read_parquet(path)"
+             ".attrs[\"columns\"]`, a JSON string). `<...>` stands for any part of a name.",
+             ""]
+    for t in tables:
+        lines += [f"## `{t}.parquet`", "", _INTRO[t], "", "| column | unit | meaning |",
+                  "|---|---|---|"]
+        for name, unit, what in TABLES[t]():
+            lines.append(f"| `{name}` | {unit} | {what} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def describe(columns, table: str = "rollouts") -> dict[str, dict[str, str]]:
+    """``{column: {"unit": .., "meaning": ..}}`` for each of `columns` of `table` that is
+    documented."""
+    entries = _entries(table)
     out = {}
     for c in columns:
-        for p, unit, what in table:
+        for p, unit, what in entries:
             if fnmatch.fnmatchcase(c, p):
                 out[c] = {"unit": unit, "meaning": what}
                 break

@@ -1084,18 +1084,21 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
     paired = paired_table(df, labels, groups=study.groups, confidence=st.confidence,
                           n_resamples=st.bootstrap, seed=study.seed,
                           crash_loss=study.sim.flyaway)
+    from qbjax.columns import describe
+
     if study.record.rollouts:
         traces = pd.concat([_read_part(folder, parts / lab / _traces_name(study),
                                        meta.traces(lab)) for lab in labels],
                            ignore_index=True)
+        traces.attrs = {"columns": json.dumps(describe(traces.columns, "traces"))}
         io.write_parquet(traces, folder / "traces.parquet")
     else:
         (folder / "traces.parquet").unlink(missing_ok=True)
-    from qbjax.columns import describe
-
-    # Units and meanings in the schema metadata; one JSON string, as pandas copies attrs
-    # along with every frame derived from this one.
+    # Units and meanings in each table's schema metadata; one JSON string, as pandas copies
+    # attrs along with every frame derived from this one.
     df.attrs["columns"] = json.dumps(describe(df.columns))
+    summary.attrs = {"columns": json.dumps(describe(summary.columns, "summary"))}
+    paired.attrs = {"columns": json.dumps(describe(paired.columns, "paired"))}
     io.write_parquet(df, folder / "rollouts.parquet")
     io.write_parquet(summary, folder / "summary.parquet")
     io.write_csv(summary, folder / "summary.csv")

@@ -281,9 +281,9 @@ def test_one_cli_dialect(capsys):
     assert "0 <= I < N" in capsys.readouterr().err
 
 
-def test_every_rollouts_column_is_documented(swept):
-    """`qbjax columns` (and docs/columns.md, generated from it) describes every column a
-    sweep writes; the committed docs are the generated ones."""
+def test_every_column_of_the_written_tables_is_documented(swept):
+    """`qbjax columns` (and docs/columns.md, generated from it) describes every column of
+    the tables a sweep writes; the committed docs are the generated ones."""
     import pandas as pd
 
     from qbjax.columns import markdown, undocumented
@@ -298,6 +298,14 @@ def test_every_rollouts_column_is_documented(swept):
     assert docs["win_var_overall_z"]["unit"] == "m^2"
     assert undocumented(["rmse", "win_mean_5_15_x", "made_up"]) == ["made_up"]
     assert (ROOT / "docs" / "columns.md").read_text() == markdown()
+    # So do the summary and paired tables (tests/test_columns.py: every family of columns).
+    for name in ("summary", "paired"):
+        t = pd.read_parquet(swept / f"{name}.parquet")
+        assert undocumented(t.columns, name) == [], name
+        assert set(json.loads(t.attrs["columns"])) == set(t.columns), name
+    docs = json.loads(pd.read_parquet(swept / "summary.parquet").attrs["columns"])
+    assert docs["rmse_mean_nocrash_hi"]["unit"] == "m"
+    assert docs["recovery_km_median"]["unit"] == "s"
 
 
 def test_a_result_shows_its_summary_as_html_in_notebooks(swept):
