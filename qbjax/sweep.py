@@ -108,7 +108,7 @@ import sys
 import threading
 import time
 import types
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -599,6 +599,30 @@ def _clear(folder: Path) -> None:
             shutil.rmtree(folder / sub)
 
 
+def _compile_bar(n: int, progress: bool, name: str):
+    """The compile phase's progress bar: programs compiled, elapsed, time left."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=n, disable=not progress or not n, desc=f"{name}: compiling",
+                unit="program", dynamic_ncols=True, leave=True)
+
+
+def _compile_all(jobs: Sequence[Callable[[], Any]], bar) -> None:
+    """Run the compile `jobs` on as many threads as cores, `bar` ticking as each ends.
+
+    XLA compiles one program on one core, and a five-controller study needs ten; the first
+    failure is raised once the others are done.
+    """
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    if not jobs:
+        return
+    with ThreadPoolExecutor(min(len(jobs), os.cpu_count() or 1)) as pool:
+        for done in as_completed([pool.submit(job) for job in jobs]):
+            done.result()
+            bar.update(1)
+
+
 def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
           chunk: int | None = None, force: bool = False, progress: bool = False,
           shard: tuple[int, int] | None = None, devices: int | None = None,
@@ -751,43 +775,46 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
 
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(units) + len(traces_todo), disable=not progress, unit="chunk",
-               desc=study.name, dynamic_ncols=True, leave=True)
+    bar = None
     written = 0
     sampler = None
     t0 = time.perf_counter()
-    if units:
-        sampler = _sampler(study, batch, disk)
-    # Compile every program this run needs at once, on as many threads as cores: XLA
-    # compiles one program on one core, and a five-controller study needs ten.
-    compile_jobs = []
-    for lab in dict.fromkeys(lab for _, lab in units):
-        runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh, disk)
-        compile_jobs.append((runners[lab], lambda c=units[0][0]: sampler(
-            np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
-    rec_runners: dict[str, _Runner] = {}
-    if traces_todo:
-        rb = _padded(rec_n, ndev)
-        rec_idx = np.arange(rb, dtype=np.int32)
-        if sampler is None or rb > batch:
-            rec_scen = _sampler(study, rb, disk)(rec_idx)[0]
-        else:  # the first rows of the chunk sampler's batch: no other sampler to compile
-            rec_scen = jax.tree.map(lambda v: v[:rb], sampler(np.arange(batch, dtype=np.int32))[0])
-        for lab in traces_todo:
-            rec_runners[lab] = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh, disk)
-            compile_jobs.append((rec_runners[lab], lambda: rec_scen))
-    # Largest programs first (the gains' size tells the AFTC from the simple laws), so that
-    # no long compilation starts last.
-    compile_jobs.sort(key=lambda job: -sum(np.size(x) for x in jax.tree.leaves(job[0].gains[0])))
+    rb = _padded(rec_n, ndev) if traces_todo else 0
+    # Every program this run compiles (the scenario samplers and each controller's rollout),
+    # with a bar of its own: a cold compile of a five-controller study takes minutes.
+    n_programs = (bool(units) + len(dict.fromkeys(lab for _, lab in units)) + len(traces_todo)
+                  + bool(traces_todo and (not units or rb > batch)))
     try:
-        if compile_jobs:
-            from concurrent.futures import ThreadPoolExecutor
-
-            bar.set_description_str(f"{study.name} (compiling {len(compile_jobs)})")
-            with ThreadPoolExecutor(min(len(compile_jobs), os.cpu_count() or 1)) as pool:
-                list(pool.map(lambda job: job[0].compile(job[1]()), compile_jobs))
-            bar.set_description_str(study.name)
-            bar.reset(total=bar.total)  # the time left from flying, not compiling
+        with _compile_bar(n_programs, progress, study.name) as cbar:
+            if units:
+                sampler = _sampler(study, batch, disk)
+                cbar.update(1)
+            compile_jobs = []
+            for lab in dict.fromkeys(lab for _, lab in units):
+                runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh, disk)
+                compile_jobs.append((runners[lab], lambda c=units[0][0]: sampler(
+                    np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
+            rec_runners: dict[str, _Runner] = {}
+            if traces_todo:
+                rec_idx = np.arange(rb, dtype=np.int32)
+                if sampler is None or rb > batch:
+                    rec_scen = _sampler(study, rb, disk)(rec_idx)[0]
+                    cbar.update(1)
+                else:  # the first rows of the chunk sampler's batch: no other sampler
+                    rec_scen = jax.tree.map(lambda v: v[:rb],
+                                            sampler(np.arange(batch, dtype=np.int32))[0])
+                for lab in traces_todo:
+                    rec_runners[lab] = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh,
+                                               disk)
+                    compile_jobs.append((rec_runners[lab], lambda: rec_scen))
+            # Largest programs first (the gains' size tells the AFTC from the simple laws), so
+            # that no long compilation starts last.
+            compile_jobs.sort(
+                key=lambda job: -sum(np.size(x) for x in jax.tree.leaves(job[0].gains[0])))
+            _compile_all([lambda job=job: job[0].compile(job[1]()) for job in compile_jobs],
+                         cbar)
+        bar = tqdm(total=len(units) + len(traces_todo), disable=not progress, unit="chunk",
+                   desc=study.name, dynamic_ncols=True, leave=True)
         run_rec["compile_s"] += time.perf_counter() - t0
         run_rec["compile_cache"] = disk.stats()
         current = None
@@ -839,7 +866,8 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
             exc.remaining = len(units) + len(traces_todo) - written
         raise
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         run_rec["wall_s"] = time.perf_counter() - t_start
         run_rec["peak_rss_mib"] = io.peak_rss_mib()
         if run_rec["units_run"] or run_rec["traces_run"] or reflown:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -279,6 +280,42 @@ def test_one_cli_dialect(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["sweep", "x.yaml", "--shard", "3/2"])
     assert "0 <= I < N" in capsys.readouterr().err
+
+
+def test_the_compile_phase_has_a_progress_bar_that_quiet_silences(swept, tmp_path, capsys):
+    """Another seed flies the fixture's programs (compiled already in this process): the
+    bar counts the sampler and both controllers' rollouts; --quiet shows no bar at all."""
+    args = ["sweep", FAULT15, *_sets([*TINY, "seed=8"])]
+    assert main([*args, "--out", str(tmp_path / "loud")]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"fault15: compiling: 100%.*\b3/3 \[\d+:\d+<00:00", err), err
+    assert re.search(r"fault15: 100%.*\b2/2 \[", err), err  # then the flights' bar
+    assert main([*args, "--out", str(tmp_path / "quiet"), "--quiet"]) == 0
+    assert "compiling" not in capsys.readouterr().err
+
+
+def test_the_compile_bar_ticks_per_program_and_raises_the_first_failure(capsys):
+    from qbjax.sweep import _compile_all, _compile_bar
+
+    done = []
+    with _compile_bar(3, True, "study") as bar:
+        _compile_all([lambda i=i: done.append(i) for i in range(3)], bar)
+        assert bar.n == 3
+    assert sorted(done) == [0, 1, 2]
+    assert re.search(r"study: compiling: 100%.*3/3 \[.*program", capsys.readouterr().err)
+
+    def boom():
+        raise RuntimeError("no such program")
+
+    with _compile_bar(2, True, "study") as bar:
+        with pytest.raises(RuntimeError, match="no such program"):
+            _compile_all([boom, lambda: done.append("other")], bar)
+        assert bar.n < 2  # the failed program is not counted
+    assert done[-1] == "other"  # the other job still ran to its end
+    capsys.readouterr()
+    with _compile_bar(2, False, "study") as bar:  # --quiet
+        _compile_all([lambda: None] * 2, bar)
+    assert capsys.readouterr().err == ""
 
 
 def test_every_column_of_the_written_tables_is_documented(swept):
