@@ -200,9 +200,12 @@ class SweepResult:
 
         s = self.summary[self.summary["group"] == "all"]
         names = {"controller": "controller", "n": "n", "success_rate": "success",
-                 "crash_rate": "crash rate", "rmse_mean": "RMSE mean [m]",
-                 "rmse_p95": "RMSE p95 [m]", "max_err_p95": "max err p95 [m]",
-                 "recovery_time_median": "recovery [s]", "effort_mean": "effort [N^2]"}
+                 "crash_rate": "crash rate", "rmse_mean_nocrash": "RMSE mean, no crash [m]",
+                 "rmse_p95_nocrash": "RMSE p95, no crash [m]",
+                 "max_err_p95_nocrash": "max err p95, no crash [m]",
+                 "rmse_mean_all": "RMSE mean, crash = loss [m]",
+                 "recovery_km_median": "recovery median [s]",
+                 "effort_mean_nocrash": "effort, no crash [N^2]"}
         names = {k: v for k, v in names.items() if k in s.columns}
         table = s[list(names)].rename(columns=names).to_html(
             index=False, float_format=lambda v: f"{v:.4g}", na_rep="-")

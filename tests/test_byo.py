@@ -353,7 +353,10 @@ def test_a_result_shows_its_summary_as_html_in_notebooks(swept):
     page = SweepResult.load(swept)._repr_html_()
     assert page.count("<table") == 1 and "mylab_lqr" in page and "smc" in page
     s = pd.read_parquet(swept / "summary.parquet").set_index(["group", "controller"])
-    assert f"{s.loc[('all', 'smc'), 'rmse_mean']:.4g}" in page
+    for col in ("rmse_mean_nocrash", "rmse_mean_all", "recovery_km_median"):
+        assert f"{s.loc[('all', 'smc'), col]:.4g}" in page, col
+    # Every column it names is one the summary has (none silently dropped).
+    assert page.count("<th>") == 10
 
 
 def test_tune_set_errors_name_the_set_and_reach_into_a_study_file(tmp_path, capsys):
