@@ -108,7 +108,7 @@ import sys
 import threading
 import time
 import types
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -200,9 +200,12 @@ class SweepResult:
 
         s = self.summary[self.summary["group"] == "all"]
         names = {"controller": "controller", "n": "n", "success_rate": "success",
-                 "crash_rate": "crash rate", "rmse_mean": "RMSE mean [m]",
-                 "rmse_p95": "RMSE p95 [m]", "max_err_p95": "max err p95 [m]",
-                 "recovery_time_median": "recovery [s]", "effort_mean": "effort [N^2]"}
+                 "crash_rate": "crash rate", "rmse_mean_nocrash": "RMSE mean, no crash [m]",
+                 "rmse_p95_nocrash": "RMSE p95, no crash [m]",
+                 "max_err_p95_nocrash": "max err p95, no crash [m]",
+                 "rmse_mean_all": "RMSE mean, crash = loss [m]",
+                 "recovery_km_median": "recovery median [s]",
+                 "effort_mean_nocrash": "effort, no crash [N^2]"}
         names = {k: v for k, v in names.items() if k in s.columns}
         table = s[list(names)].rename(columns=names).to_html(
             index=False, float_format=lambda v: f"{v:.4g}", na_rep="-")
@@ -599,6 +602,30 @@ def _clear(folder: Path) -> None:
             shutil.rmtree(folder / sub)
 
 
+def _compile_bar(n: int, progress: bool, name: str):
+    """The compile phase's progress bar: programs compiled, elapsed, time left."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=n, disable=not progress or not n, desc=f"{name}: compiling",
+                unit="program", dynamic_ncols=True, leave=True)
+
+
+def _compile_all(jobs: Sequence[Callable[[], Any]], bar) -> None:
+    """Run the compile `jobs` on as many threads as cores, `bar` ticking as each ends.
+
+    XLA compiles one program on one core, and a five-controller study needs ten; the first
+    failure is raised once the others are done.
+    """
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    if not jobs:
+        return
+    with ThreadPoolExecutor(min(len(jobs), os.cpu_count() or 1)) as pool:
+        for done in as_completed([pool.submit(job) for job in jobs]):
+            done.result()
+            bar.update(1)
+
+
 def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
           chunk: int | None = None, force: bool = False, progress: bool = False,
           shard: tuple[int, int] | None = None, devices: int | None = None,
@@ -751,43 +778,46 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
 
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(units) + len(traces_todo), disable=not progress, unit="chunk",
-               desc=study.name, dynamic_ncols=True, leave=True)
+    bar = None
     written = 0
     sampler = None
     t0 = time.perf_counter()
-    if units:
-        sampler = _sampler(study, batch, disk)
-    # Compile every program this run needs at once, on as many threads as cores: XLA
-    # compiles one program on one core, and a five-controller study needs ten.
-    compile_jobs = []
-    for lab in dict.fromkeys(lab for _, lab in units):
-        runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh, disk)
-        compile_jobs.append((runners[lab], lambda c=units[0][0]: sampler(
-            np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
-    rec_runners: dict[str, _Runner] = {}
-    if traces_todo:
-        rb = _padded(rec_n, ndev)
-        rec_idx = np.arange(rb, dtype=np.int32)
-        if sampler is None or rb > batch:
-            rec_scen = _sampler(study, rb, disk)(rec_idx)[0]
-        else:  # the first rows of the chunk sampler's batch: no other sampler to compile
-            rec_scen = jax.tree.map(lambda v: v[:rb], sampler(np.arange(batch, dtype=np.int32))[0])
-        for lab in traces_todo:
-            rec_runners[lab] = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh, disk)
-            compile_jobs.append((rec_runners[lab], lambda: rec_scen))
-    # Largest programs first (the gains' size tells the AFTC from the simple laws), so that
-    # no long compilation starts last.
-    compile_jobs.sort(key=lambda job: -sum(np.size(x) for x in jax.tree.leaves(job[0].gains[0])))
+    rb = _padded(rec_n, ndev) if traces_todo else 0
+    # Every program this run compiles (the scenario samplers and each controller's rollout),
+    # with a bar of its own: a cold compile of a five-controller study takes minutes.
+    n_programs = (bool(units) + len(dict.fromkeys(lab for _, lab in units)) + len(traces_todo)
+                  + bool(traces_todo and (not units or rb > batch)))
     try:
-        if compile_jobs:
-            from concurrent.futures import ThreadPoolExecutor
-
-            bar.set_description_str(f"{study.name} (compiling {len(compile_jobs)})")
-            with ThreadPoolExecutor(min(len(compile_jobs), os.cpu_count() or 1)) as pool:
-                list(pool.map(lambda job: job[0].compile(job[1]()), compile_jobs))
-            bar.set_description_str(study.name)
-            bar.reset(total=bar.total)  # the time left from flying, not compiling
+        with _compile_bar(n_programs, progress, study.name) as cbar:
+            if units:
+                sampler = _sampler(study, batch, disk)
+                cbar.update(1)
+            compile_jobs = []
+            for lab in dict.fromkeys(lab for _, lab in units):
+                runners[lab] = _Runner(cfg, by_name[lab], gains[lab], nominal, mesh, disk)
+                compile_jobs.append((runners[lab], lambda c=units[0][0]: sampler(
+                    np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
+            rec_runners: dict[str, _Runner] = {}
+            if traces_todo:
+                rec_idx = np.arange(rb, dtype=np.int32)
+                if sampler is None or rb > batch:
+                    rec_scen = _sampler(study, rb, disk)(rec_idx)[0]
+                    cbar.update(1)
+                else:  # the first rows of the chunk sampler's batch: no other sampler
+                    rec_scen = jax.tree.map(lambda v: v[:rb],
+                                            sampler(np.arange(batch, dtype=np.int32))[0])
+                for lab in traces_todo:
+                    rec_runners[lab] = _Runner(rcfg, by_name[lab], gains[lab], nominal, mesh,
+                                               disk)
+                    compile_jobs.append((rec_runners[lab], lambda: rec_scen))
+            # Largest programs first (the gains' size tells the AFTC from the simple laws), so
+            # that no long compilation starts last.
+            compile_jobs.sort(
+                key=lambda job: -sum(np.size(x) for x in jax.tree.leaves(job[0].gains[0])))
+            _compile_all([lambda job=job: job[0].compile(job[1]()) for job in compile_jobs],
+                         cbar)
+        bar = tqdm(total=len(units) + len(traces_todo), disable=not progress, unit="chunk",
+                   desc=study.name, dynamic_ncols=True, leave=True)
         run_rec["compile_s"] += time.perf_counter() - t0
         run_rec["compile_cache"] = disk.stats()
         current = None
@@ -839,7 +869,8 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
             exc.remaining = len(units) + len(traces_todo) - written
         raise
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         run_rec["wall_s"] = time.perf_counter() - t_start
         run_rec["peak_rss_mib"] = io.peak_rss_mib()
         if run_rec["units_run"] or run_rec["traces_run"] or reflown:
@@ -1084,18 +1115,21 @@ def _merge(study: Study, folder: Path, labels, chunk_rows: int, n_chunks: int,
     paired = paired_table(df, labels, groups=study.groups, confidence=st.confidence,
                           n_resamples=st.bootstrap, seed=study.seed,
                           crash_loss=study.sim.flyaway)
+    from qbjax.columns import describe
+
     if study.record.rollouts:
         traces = pd.concat([_read_part(folder, parts / lab / _traces_name(study),
                                        meta.traces(lab)) for lab in labels],
                            ignore_index=True)
+        traces.attrs = {"columns": json.dumps(describe(traces.columns, "traces"))}
         io.write_parquet(traces, folder / "traces.parquet")
     else:
         (folder / "traces.parquet").unlink(missing_ok=True)
-    from qbjax.columns import describe
-
-    # Units and meanings in the schema metadata; one JSON string, as pandas copies attrs
-    # along with every frame derived from this one.
+    # Units and meanings in each table's schema metadata; one JSON string, as pandas copies
+    # attrs along with every frame derived from this one.
     df.attrs["columns"] = json.dumps(describe(df.columns))
+    summary.attrs = {"columns": json.dumps(describe(summary.columns, "summary"))}
+    paired.attrs = {"columns": json.dumps(describe(paired.columns, "paired"))}
     io.write_parquet(df, folder / "rollouts.parquet")
     io.write_parquet(summary, folder / "summary.parquet")
     io.write_csv(summary, folder / "summary.csv")

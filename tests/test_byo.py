@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -281,9 +282,45 @@ def test_one_cli_dialect(capsys):
     assert "0 <= I < N" in capsys.readouterr().err
 
 
-def test_every_rollouts_column_is_documented(swept):
-    """`qbjax columns` (and docs/columns.md, generated from it) describes every column a
-    sweep writes; the committed docs are the generated ones."""
+def test_the_compile_phase_has_a_progress_bar_that_quiet_silences(swept, tmp_path, capsys):
+    """Another seed flies the fixture's programs (compiled already in this process): the
+    bar counts the sampler and both controllers' rollouts; --quiet shows no bar at all."""
+    args = ["sweep", FAULT15, *_sets([*TINY, "seed=8"])]
+    assert main([*args, "--out", str(tmp_path / "loud")]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"fault15: compiling: 100%.*\b3/3 \[\d+:\d+<00:00", err), err
+    assert re.search(r"fault15: 100%.*\b2/2 \[", err), err  # then the flights' bar
+    assert main([*args, "--out", str(tmp_path / "quiet"), "--quiet"]) == 0
+    assert "compiling" not in capsys.readouterr().err
+
+
+def test_the_compile_bar_ticks_per_program_and_raises_the_first_failure(capsys):
+    from qbjax.sweep import _compile_all, _compile_bar
+
+    done = []
+    with _compile_bar(3, True, "study") as bar:
+        _compile_all([lambda i=i: done.append(i) for i in range(3)], bar)
+        assert bar.n == 3
+    assert sorted(done) == [0, 1, 2]
+    assert re.search(r"study: compiling: 100%.*3/3 \[.*program", capsys.readouterr().err)
+
+    def boom():
+        raise RuntimeError("no such program")
+
+    with _compile_bar(2, True, "study") as bar:
+        with pytest.raises(RuntimeError, match="no such program"):
+            _compile_all([boom, lambda: done.append("other")], bar)
+        assert bar.n < 2  # the failed program is not counted
+    assert done[-1] == "other"  # the other job still ran to its end
+    capsys.readouterr()
+    with _compile_bar(2, False, "study") as bar:  # --quiet
+        _compile_all([lambda: None] * 2, bar)
+    assert capsys.readouterr().err == ""
+
+
+def test_every_column_of_the_written_tables_is_documented(swept):
+    """`qbjax columns` (and docs/columns.md, generated from it) describes every column of
+    the tables a sweep writes; the committed docs are the generated ones."""
     import pandas as pd
 
     from qbjax.columns import markdown, undocumented
@@ -298,6 +335,14 @@ def test_every_rollouts_column_is_documented(swept):
     assert docs["win_var_overall_z"]["unit"] == "m^2"
     assert undocumented(["rmse", "win_mean_5_15_x", "made_up"]) == ["made_up"]
     assert (ROOT / "docs" / "columns.md").read_text() == markdown()
+    # So do the summary and paired tables (tests/test_columns.py: every family of columns).
+    for name in ("summary", "paired"):
+        t = pd.read_parquet(swept / f"{name}.parquet")
+        assert undocumented(t.columns, name) == [], name
+        assert set(json.loads(t.attrs["columns"])) == set(t.columns), name
+    docs = json.loads(pd.read_parquet(swept / "summary.parquet").attrs["columns"])
+    assert docs["rmse_mean_nocrash_hi"]["unit"] == "m"
+    assert docs["recovery_km_median"]["unit"] == "s"
 
 
 def test_a_result_shows_its_summary_as_html_in_notebooks(swept):
@@ -308,7 +353,10 @@ def test_a_result_shows_its_summary_as_html_in_notebooks(swept):
     page = SweepResult.load(swept)._repr_html_()
     assert page.count("<table") == 1 and "mylab_lqr" in page and "smc" in page
     s = pd.read_parquet(swept / "summary.parquet").set_index(["group", "controller"])
-    assert f"{s.loc[('all', 'smc'), 'rmse_mean']:.4g}" in page
+    for col in ("rmse_mean_nocrash", "rmse_mean_all", "recovery_km_median"):
+        assert f"{s.loc[('all', 'smc'), col]:.4g}" in page, col
+    # Every column it names is one the summary has (none silently dropped).
+    assert page.count("<th>") == 10
 
 
 def test_tune_set_errors_name_the_set_and_reach_into_a_study_file(tmp_path, capsys):
