@@ -300,8 +300,22 @@ def test_resumed_run_continues_the_same_history(small_problem, tmp_path):
 
 
 def test_non_finite_steps_are_skipped(small_problem):
-    """A NaN sensor in one scenario gives NaN commands, effort and loss: the step is skipped
-    and counted. (A NaN in the true plant alone ends that flight as a crash instead.)"""
+    """A NaN initial state in one scenario gives a NaN error, effort and loss: the step is
+    skipped and counted, and the gains stay where they were."""
+
+    def bad_sampler(start, n):
+        b = small_problem.sampler(start, n)
+        return b.replace(init=b.init.at[0, 0].set(jnp.nan))
+
+    prob = dataclasses.replace(small_problem, sampler=bad_sampler)
+    st = tune.run(prob, SCHED, stop=2)  # the compiled step of the runs above is reused
+    assert st.skipped == 2 and not any(r["finite"] for r in st.history[1:])
+    np.testing.assert_array_equal(prob.space.flatten(st.z), 0.0)
+
+
+def test_a_nan_sensor_is_a_crash_not_a_skipped_step(small_problem):
+    """A NaN sensor gives NaN commands: that flight ends as a `nonfinite_command` crash with
+    finite metrics, so the step's loss and gradient stay finite and the step is taken."""
 
     def bad_sampler(start, n):
         b = small_problem.sampler(start, n)
@@ -309,9 +323,9 @@ def test_non_finite_steps_are_skipped(small_problem):
         return b.replace(noise=dataclasses.replace(b.noise, sigma=sigma))
 
     prob = dataclasses.replace(small_problem, sampler=bad_sampler)
-    st = tune.run(prob, SCHED, stop=2)  # the compiled step of the runs above is reused
-    assert st.skipped == 2 and not any(r["finite"] for r in st.history[1:])
-    np.testing.assert_array_equal(prob.space.flatten(st.z), 0.0)
+    st = tune.run(prob, SCHED, stop=2)
+    assert st.skipped == 0 and all(r["finite"] for r in st.history[1:])
+    assert np.any(prob.space.flatten(st.z) != 0.0)
 
 
 def test_exploding_gradients_are_skipped(small_problem):
