@@ -200,7 +200,9 @@ def run(args) -> int:
 
     candidates = {"default": problem.space.default, "tuned": best}
     if args.baseline:
-        bbar = tqdm(total=None, desc=f"{tc.baseline.method} {tc.controller}", unit="gen",
+        per_gen = tc.baseline.population(problem.space.n_free()) * tc.baseline.batch
+        bbar = tqdm(total=-(-tc.baseline.rollouts // per_gen),  # generations: an ETA
+                    desc=f"{tc.baseline.method} {tc.controller}", unit="gen",
                     disable=args.quiet, file=sys.stderr, dynamic_ncols=True)
 
         def bprog(row):
