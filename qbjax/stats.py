@@ -510,18 +510,11 @@ def holm(p) -> np.ndarray:
         S. Holm, "A simple sequentially rejective multiple test procedure", Scand. J.
         Statist. 6 (1979) 65-70.
     """
-    p = np.asarray(p, dtype=np.float64)
-    out = np.full(p.shape, np.nan)
-    ok = ~np.isnan(p)
-    v = p[ok]
-    m = v.size
-    if m:
-        order = np.argsort(v, kind="stable")
-        adj = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * v[order]))
-        res = np.empty(m)
-        res[order] = adj
-        out[ok] = res
-    return out
+    def adjust(v):
+        m = v.size
+        return np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * v))
+
+    return _adjust_sorted(p, adjust)
 
 
 def benjamini_hochberg(p) -> np.ndarray:
@@ -532,17 +525,23 @@ def benjamini_hochberg(p) -> np.ndarray:
     References:
         Y. Benjamini and Y. Hochberg, JRSS B 57 (1995) 289-300.
     """
+    def adjust(v):
+        scaled = v * v.size / np.arange(1, v.size + 1)
+        return np.minimum(1.0, np.minimum.accumulate(scaled[::-1])[::-1])
+
+    return _adjust_sorted(p, adjust)
+
+
+def _adjust_sorted(p, adjust) -> np.ndarray:
+    """`adjust` (ascending p-values -> adjusted ones) applied to the non-NaN entries of p."""
     p = np.asarray(p, dtype=np.float64)
     out = np.full(p.shape, np.nan)
     ok = ~np.isnan(p)
     v = p[ok]
-    m = v.size
-    if m:
+    if v.size:
         order = np.argsort(v, kind="stable")
-        scaled = v[order] * m / np.arange(1, m + 1)
-        adj = np.minimum(1.0, np.minimum.accumulate(scaled[::-1])[::-1])
-        res = np.empty(m)
-        res[order] = adj
+        res = np.empty(v.size)
+        res[order] = adjust(v[order])
         out[ok] = res
     return out
 

@@ -29,6 +29,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import yaml
+from test_sweep import STUDY  # the same tiny study, so both files check the same rows
 
 from qbjax import io
 from qbjax.cli.main import main
@@ -36,24 +37,6 @@ from qbjax.io import FolderBusy, FolderLock
 from qbjax.sweep import SweepOutputError, SweepResult, sweep
 
 ROOT = Path(__file__).resolve().parent.parent
-STUDY = {  # test_sweep.STUDY
-    "name": "tiny",
-    "seed": 5,
-    "rollouts": 20,
-    "controllers": ["smc"],
-    "sim": {"duration": 20.0, "integrator": "euler", "physics_rate": 200.0,
-            "control_rate": 200.0},
-    "uncertainty": {"m": {"dist": "uniform", "pct": 10}, "Jx": {"dist": "normal", "pct": 5}},
-    "noise": {"preset": "default", "delay": {"dist": "choice", "values": [0.0, 0.01]}},
-    "disturbance": {"gyro_mean": {"dist": "uniform", "low": -50, "high": 50}},
-    "fault": {"rotor": "random", "magnitude": {"dist": "uniform", "low": 0.0, "high": 0.6},
-              "onset": {"dist": "uniform", "low": 0.5, "high": 1.5}},
-    "success": {"max_err": 0.3},
-    "groups": [{"by": "fault_k", "bins": [0.0, 0.3, 0.6]}],
-    "stats": {"bootstrap": 200},
-    "record": {"rollouts": 0},
-    "execution": {"chunk": 7},
-}
 CHUNKS = ["c000000.parquet", "c000001.parquet", "c000002.parquet"]
 
 # `qbjax sweep` run once for each command line in argv[1] (JSON), in one process (the second
