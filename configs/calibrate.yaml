@@ -30,7 +30,7 @@ study:
     turb_torque_sigma_theta: 0.3   # fitted (torque_rp)
     turb_torque_sigma_phi: 0.3
     turb_torque_sigma_psi: 0.1     # held: yaw does not reach the position at psi = 0
-    turb_torque_tau: 0.1           # held: a wake's time scale (qbjax.scenario.ROUGH_DEFAULTS)
+    turb_torque_tau: 0.1           # held: a wake's time scale (qbjax.core.scenario.ROUGH_DEFAULTS)
     rotor_noise_sigma: 0.02        # fitted (rotor_noise)
     rotor_noise_tau: 0.05          # held: motor and blade fluctuations, faster than the lag
     rotor_gain_std: 0.02           # held: 2 % spread of the rotors' thrust constants

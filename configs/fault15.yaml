@@ -21,7 +21,7 @@ uncertainty:                     # the true plant around the nominal (Tables 3-1
   Jr: {dist: uniform, pct: 50}
   drag: {dist: uniform, pct: 50}
 noise:
-  preset: default                # qbjax.scenario.DEFAULT_SENSOR_SIGMA: motion capture + IMU
+  preset: default                # qbjax.core.scenario.DEFAULT_SENSOR_SIGMA: motion capture + IMU
 disturbance:                     # gyroscopic Omega, "added randomly" (§4.1.2)
   gyro_mean: {dist: uniform, low: -50.0, high: 50.0}
   gyro_amp: {dist: uniform, low: 0.0, high: 50.0}

@@ -62,12 +62,12 @@ import numpy as np
 import optax
 
 from qbjax.config import CHANNELS
+from qbjax.core.params import Params
+from qbjax.core.reference import WINDOW_NAMES, WINDOWS
+from qbjax.core.rollout import SimConfig, make_rollout, reference_rows
+from qbjax.core.scenario import Scenario
 from qbjax.errors import ConfigError
 from qbjax.flight_tests import AXES, FAULT_ONSET, FlightTests, constant_windows
-from qbjax.params import Params
-from qbjax.reference import WINDOW_NAMES, WINDOWS
-from qbjax.rollout import SimConfig, make_rollout, reference_rows
-from qbjax.scenario import Scenario
 
 KINDS = ("value", "std")
 POS_CHANNELS = (0, 2, 4)  # x, y, z in the 12 rigid-body channels
@@ -88,7 +88,7 @@ def _leaf_table() -> dict[str, tuple[tuple[str, ...], int | None]]:
         t[f"disturbance.gust_{ax}"] = (("dist", "gust_amp"), j)
     for f in ("gyro_mean", "gyro_amp", "gyro_freq", "gust_freq"):
         t[f"disturbance.{f}"] = (("dist", f), None)
-    # The disturbances of a real indoor flight (`qbjax.scenario.Rough`); a study flies a
+    # The disturbances of a real indoor flight (`qbjax.core.scenario.Rough`); a study flies a
     # term only when its intensity is given and not 0, so the calibration's own study
     # gives every fitted intensity its starting value.
     for j, ax in enumerate(AXES):

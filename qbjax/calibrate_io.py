@@ -61,7 +61,8 @@ import yaml
 
 from qbjax import calibrate as cal
 from qbjax.config import Study, _read_yaml, load_gains, parse_study
-from qbjax.controllers import get_controller
+from qbjax.core.controllers import get_controller
+from qbjax.core.reference import WINDOW_NAMES
 from qbjax.errors import ConfigError
 from qbjax.flight_tests import (
     AXES,
@@ -71,7 +72,6 @@ from qbjax.flight_tests import (
     FlightTests,
     window_class,
 )
-from qbjax.reference import WINDOW_NAMES
 from qbjax.sampling import make_sampler, sample_scenarios
 
 CALIB_KEYS = ("controller", "gains", "tables", "duration", "steps", "batch", "seed", "lr",

@@ -31,7 +31,7 @@ _DIST_UNITS = {"gyro_mean": "rad/s", "gyro_amp": "rad/s", "gyro_freq": "Hz",
 def rollouts_columns() -> list[tuple[str, str, str]]:
     """(column or pattern, unit, meaning) of the rollouts table, in table order."""
     from qbjax.config import CHANNELS, DISTURBANCE_FIELDS, PARAM_NAMES
-    from qbjax.reference import WINDOW_NAMES
+    from qbjax.core.reference import WINDOW_NAMES
 
     rows = [("controller", "", "the controller's label in the study"),
             ("rollout", "", "scenario index; equal indices are the same scenario for every "

@@ -13,7 +13,7 @@ Schema (every section optional except ``controllers``)::
     rollouts: 200                  # scenarios per controller (--n overrides)
     controllers:                   # names, or mappings
       - smc                        # built-in, or your own: mylab.lqr:CONTROLLER (module:
-                                   # attribute) or an entry point of `qbjax.controllers`
+                                   # attribute) or an entry point of `qbjax.core.controllers`
       - {name: aftc, knowledge: oracle, label: aftc_oracle, gains: gains/aftc.yaml}
     sim:                           # SimConfig and the reference square
       duration: 84.0               # flight [s]
@@ -26,7 +26,7 @@ Schema (every section optional except ``controllers``)::
       touchdown_crash: 1.0         # [m/s]
       flyaway: 3.0                 # [m]
       recovery_tol: 0.05           # [m]
-    params: {c: 0.033}             # nominal values that differ from qbjax.params.Params
+    params: {c: 0.033}             # nominal values that differ from qbjax.core.params.Params
     uncertainty:                   # the true plant, per Params field (or `drag`: all six)
       m: {dist: uniform, pct: 10}          # nominal * U(0.9, 1.1)
       Jx: {dist: normal, pct: 5}           # N(nominal, (5 % nominal)^2)
@@ -34,15 +34,15 @@ Schema (every section optional except ``controllers``)::
       c: {dist: identified}                # spread of the identified p10 (see below)
       Jr: {dist: uniform, low: 2e-5, high: 5e-5}
     noise:                         # sensors: measured = true(t - delay) + bias + sigma N(0,1)
-      preset: default              # qbjax.scenario.DEFAULT_SENSOR_SIGMA (or none)
+      preset: default              # qbjax.core.scenario.DEFAULT_SENSOR_SIGMA (or none)
       scale: 1.0                   # multiplies the preset's sigmas
       delay: 0.0                   # [s], one for every channel; a number or a distribution
       position: {sigma: 0.002}     # a channel (x, xd, .., psid) or a group (position,
       z: {bias: {dist: normal, mean: 0, std: 0.005}}    # velocity, attitude, rates, all)
-    disturbance:                   # qbjax.scenario.Disturbance fields, each a distribution
+    disturbance:                   # qbjax.core.scenario.Disturbance fields, each a distribution
       gyro_mean: {dist: uniform, low: -50, high: 50}    # Omega [rad/s]
       wind_x: 0.0                  # wind_x/y/z, gust_x/y/z [m/s^2]; gust_freq [Hz] ...
-      # A real indoor flight (qbjax.scenario.Rough); each term exists only when its
+      # A real indoor flight (qbjax.core.scenario.Rough); each term exists only when its
       # intensity is given and not fixed at 0 (then the study flies exactly the calm model):
       turb_force_sigma_x: 0.05     # turbulent force (acceleration), stationary std per axis
       turb_force_sigma_y: 0.05     #   x, y, z, earth frame [m/s^2], in [0, 10]
@@ -81,7 +81,7 @@ Schema (every section optional except ``controllers``)::
     gains_dir: gains               # tuned gains <gains_dir>/<controller>.yaml, when present
     reference: {kind: circle, radius: 0.75, period: 25, laps: 2}   # default: the square
       # circle | figure8 (size) | waypoints (points: [[t, x, y(, z)], ...]) | csv (file,
-      # smoothing): see qbjax.reference; altitude and duration come from sim; every
+      # smoothing): see qbjax.core.reference; altitude and duration come from sim; every
       # kind takes off and lands as the square (takeoff: [0.5, 4.5], landing, smooth)
 
 Distributions (``dist:``), for any field that takes one; a bare number is a fixed value:
@@ -92,7 +92,7 @@ inclusive). ``pct`` is relative to the nominal value and only for ``uncertainty`
 is in standard deviations (of log for lognormal).
 
 ``identified`` uses the identified attitude parameters of Tables 3-3..3-11
-(`qbjax.params.IDENTIFIED`): the pooled coefficient of variation cv = std / |mean| of the
+(`qbjax.core.params.IDENTIFIED`): the pooled coefficient of variation cv = std / |mean| of the
 twelve runs of the gain that contains the field sets a log-normal factor with the same cv,
 ``nominal * exp(s z)``, ``s = scale * sqrt(log(1 + cv^2))``, z standard normal truncated at
 ``clip`` (default 2). Mapping: Jx and l <- p2 (the pitch gain ~ l / Jx), Jy <- p6 (roll gain
@@ -101,11 +101,11 @@ a numerator (l, c) and a denominator (J) alike. The identified spreads are large
 0.65, 0.30 for p2, p6, p10): they include the run-to-run scatter of the identification.
 
 The disturbances of a real indoor flight (``turb_*``, ``rotor_*``, ``ground_effect_*``;
-`qbjax.scenario.Rough`): the turbulent force and torque and each rotor's thrust noise are
+`qbjax.core.scenario.Rough`): the turbulent force and torque and each rotor's thrust noise are
 Ornstein-Uhlenbeck processes with the stated stationary std and correlation time, sampled
 exactly at the control rate and held over its physics steps; the thrust-gain errors are
 fixed per rollout; the ground effect is Cheeseman-Bennett's, capped at 4/3
-(`qbjax.plant.ground_effect`). A term whose intensity is absent or fixed at 0 does not
+(`qbjax.core.plant.ground_effect`). A term whose intensity is absent or fixed at 0 does not
 exist in the rollout (the same compiled program as without it); a present one takes its
 intensities as data, so they are swept (and differentiated) under one compiled rollout.
 
@@ -129,8 +129,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from qbjax.core.params import PARAM_NAMES, Params, identified_spread
 from qbjax.errors import ConfigError
-from qbjax.params import PARAM_NAMES, Params, identified_spread
 
 CHANNELS: tuple[str, ...] = (
     "x", "xd", "y", "yd", "z", "zd", "theta", "thetad", "phi", "phid", "psi", "psid",
@@ -166,17 +166,17 @@ ROUGH_FIELDS: dict[str, tuple[float, float, float]] = {
     "ground_effect_radius": (0.0, 0.0, 1.0),
     "ground_effect_height": (0.15, 0.0, 2.0),
 }
-"""Disturbance factors of a real indoor flight (`qbjax.scenario.Rough`): default when not
+"""Disturbance factors of a real indoor flight (`qbjax.core.scenario.Rough`): default when not
 given, and the interval every draw must lie in (intensities >= 0, correlation times in
 0.01..10 s). The defaults of the correlation times and the rotor height are those of
-`qbjax.scenario.ROUGH_DEFAULTS`."""
+`qbjax.core.scenario.ROUGH_DEFAULTS`."""
 
 DISTURBANCE_FIELDS: tuple[str, ...] = (
     "gyro_mean", "gyro_amp", "gyro_freq", "gyro_phase",
     "wind_x", "wind_y", "wind_z", "gust_x", "gust_y", "gust_z", "gust_freq", "gust_phase",
     *ROUGH_FIELDS,
 )
-"""Scalar disturbance factors (`qbjax.scenario.Disturbance`, wind and gust split by axis,
+"""Scalar disturbance factors (`qbjax.core.scenario.Disturbance`, wind and gust split by axis,
 then `ROUGH_FIELDS`)."""
 
 DISCRETE_COLUMNS: tuple[str, ...] = ("fault_rotor", "fault_shape", "noise_delay")
@@ -491,8 +491,8 @@ class ControllerSpec:
 
     Attributes:
         label: its name in the results (unique; default: the registry name).
-        name: controller name: built-in (`qbjax.controllers.REGISTRY`), ``module:attribute``
-            or a ``qbjax.controllers`` entry point (`qbjax.controllers.get_controller`).
+        name: controller name: built-in (`qbjax.core.controllers.REGISTRY`), ``module:attribute``
+            or a ``qbjax.controllers`` entry point (`qbjax.core.controllers.get_controller`).
         gains: gains file (absolute after loading) or None for the default search.
     """
 
@@ -503,7 +503,7 @@ class ControllerSpec:
 
 @dataclasses.dataclass(frozen=True)
 class SimSpec:
-    """Rollout settings (`qbjax.rollout.SimConfig`, `qbjax.reference.Square`)."""
+    """Rollout settings (`qbjax.core.rollout.SimConfig`, `qbjax.core.reference.Square`)."""
 
     duration: float = 84.0
     physics_rate: float = 400.0
@@ -554,7 +554,7 @@ class NoiseSpec:
 
 @dataclasses.dataclass(frozen=True)
 class FaultSpec:
-    """Loss of effectiveness of one rotor (`qbjax.scenario.Fault`)."""
+    """Loss of effectiveness of one rotor (`qbjax.core.scenario.Fault`)."""
 
     rotor: tuple[int, ...]
     magnitude: Dist
@@ -631,7 +631,7 @@ class Study:
     output: str
     gains_dir: str
     source: str | None = None
-    reference: Any = None  # a qbjax.reference trajectory; None: the thesis square
+    reference: Any = None  # a qbjax.core.reference trajectory; None: the thesis square
 
     def replace(self, **changes) -> Study:
         return dataclasses.replace(self, **changes)
@@ -653,9 +653,9 @@ class Study:
         return study_to_dict(self)
 
     def trajectory(self):
-        """The reference the rollouts fly (`qbjax.reference`), at the sim's altitude and
+        """The reference the rollouts fly (`qbjax.core.reference`), at the sim's altitude and
         duration."""
-        from qbjax.reference import Square
+        from qbjax.core.reference import Square
 
         if self.reference is None:
             return Square(altitude=self.sim.altitude, duration=self.sim.duration)
@@ -725,7 +725,7 @@ def load_gains(controller: str, path: str | os.PathLike | None = None, *,
     Returns:
         The gains pytree.
     """
-    from qbjax.controllers import get_controller
+    from qbjax.core.controllers import get_controller
 
     ctrl = get_controller(controller)
     default = ctrl.default_gains()
@@ -1012,16 +1012,16 @@ REFERENCE_KEYS: dict[str, tuple[str, ...]] = {
     "waypoints": ("points", "takeoff", "landing", "smooth"),
     "csv": ("file", "smoothing", "sha256"),
 }
-"""Keys of each ``reference.kind`` (`qbjax.reference.TRAJECTORIES`); altitude and duration
+"""Keys of each ``reference.kind`` (`qbjax.core.reference.TRAJECTORIES`); altitude and duration
 come from ``sim``."""
 
 
 def parse_reference(raw, ctx: _Ctx, base: Path, sim: SimSpec):
-    """The ``reference:`` section as a `qbjax.reference` trajectory (None: the square).
+    """The ``reference:`` section as a `qbjax.core.reference` trajectory (None: the square).
 
     A bare kind (``reference: circle``) takes that kind's defaults.
     """
-    from qbjax import reference as refmod
+    from qbjax.core import reference as refmod
 
     if raw is None:
         return None
@@ -1092,8 +1092,8 @@ def _parse_params(raw, ctx: _Ctx) -> dict[str, float]:
 
 
 def _parse_controllers(raw, ctx: _Ctx, base: Path, check_registry: bool):
-    from qbjax.controllers import REGISTRY
-    from qbjax.controllers import default_label as controller_label
+    from qbjax.core.controllers import REGISTRY
+    from qbjax.core.controllers import default_label as controller_label
 
     if isinstance(raw, str):
         raw = [raw]
@@ -1180,7 +1180,7 @@ def _parse_uncertainty(raw, ctx: _Ctx, nominal: Params) -> dict[str, Dist]:
 
 
 def _parse_noise(raw, ctx: _Ctx, sim: SimSpec) -> NoiseSpec:
-    from qbjax.scenario import DEFAULT_SENSOR_SIGMA
+    from qbjax.core.scenario import DEFAULT_SENSOR_SIGMA
 
     keys = ("preset", "scale", "delay", *CHANNEL_GROUPS, *CHANNELS)
     d = _mapping(raw, ctx, keys)

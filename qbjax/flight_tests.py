@@ -22,7 +22,7 @@ of every fit and score:
   (0.0009 m^2 for SMC) is that of a vehicle near y = 0: the cell was copied from its
   neighbour. The variances of that window are kept.
 
-The Ref rows agree with the reconstructed square (`qbjax.reference.reference_window_stats`)
+The Ref rows agree with the reconstructed square (`qbjax.core.reference.reference_window_stats`)
 to the printed digits in every window; the "overall" means (-0.5375 in Chapter 4, -0.5484 in
 Chapter 5) depend on the record length, which the thesis does not state.
 
@@ -60,7 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qbjax.reference import WINDOW_NAMES, WINDOWS, Square
+from qbjax.core.reference import WINDOW_NAMES, WINDOWS, Square
 
 AXES = ("x", "y", "z")
 TABLES = {"4-1": "x", "4-2": "y", "4-3": "z", "5-1": "x", "5-2": "y", "5-3": "z"}
@@ -86,7 +86,7 @@ class FlightTests:
         altitude: z* of the flight [m] (0.4 in Chapter 4, 0.5 in Chapter 5).
         controller: "ref", "flc", "smc", "bsc", "pftc" or "aftc".
         axis: "x", "y" or "z".
-        window: one of `qbjax.reference.WINDOW_NAMES`.
+        window: one of `qbjax.core.reference.WINDOW_NAMES`.
         stat: "mean" [m] or "variance" [m^2].
         value: the tabulated number.
         usable: False for entries that cannot be what was measured (see `reason`).

@@ -1,7 +1,7 @@
 """Figures of one flight in the thesis' set (Figs. 4-1..4-10 and their SMC/BSC twins).
 
 Host side: uses matplotlib (Agg). Every function takes the recorded trajectory of
-`qbjax.rollout` (``out["record"]``, NumPy arrays) and returns the written paths.
+`qbjax.core.rollout` (``out["record"]``, NumPy arrays) and returns the written paths.
 """
 
 from __future__ import annotations

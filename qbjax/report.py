@@ -536,10 +536,10 @@ def fdd_tables(rollouts: pd.DataFrame, labels: Sequence[str], confidence: float 
                ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Detection figures of every controller that records FDD diagnostics.
 
-    Definitions follow `qbjax.fdd.detection_report`: a detection at or after the onset
-    counts, with delay ``t_detect - onset``; a detection before the onset, or any detection
-    in a flight without a fault, is a false alarm; a detection is correctly isolated when
-    the flagged rotor is the faulty one.
+    Definitions follow `qbjax.core.controllers.fdd.detection_report`: a detection at or after
+    the onset counts, with delay ``t_detect - onset``; a detection before the onset, or any
+    detection in a flight without a fault, is a false alarm; a detection is correctly
+    isolated when the flagged rotor is the faulty one.
 
     Returns:
         ``(summary, delays)``: per controller n_fault, detected (count, rate, Wilson
@@ -846,7 +846,7 @@ def build_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
 
 
 def _sweep_report(s: SweepData, w: _Writer, min_n: int = 20) -> dict[str, Any]:
-    from qbjax.rollout import reference_rows
+    from qbjax.core.rollout import reference_rows
     from qbjax.sweep import sim_config
 
     study, r, labels = s.study, s.rollouts, s.labels
@@ -1142,7 +1142,7 @@ def gains_flown(s: SweepData) -> dict[str, str]:
     """Per controller: "default" when the gains it flew (the results folder's
     ``gains/<label>.yaml``) equal its ``default_gains()``, else the file they came from."""
     from qbjax.config import gains_to_data
-    from qbjax.controllers import get_controller
+    from qbjax.core.controllers import get_controller
 
     src = {c.get("label"): str(c.get("gains", "")) for c in s.manifest.get("controllers") or []}
     out = {}
@@ -1264,7 +1264,7 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
             start = ((cfg.get("tune") or {}).get("start")) or "default"
         try:
             from qbjax.config import gains_to_data, load_gains
-            from qbjax.controllers import get_controller
+            from qbjax.core.controllers import get_controller
 
             g0 = (get_controller(controller).default_gains() if start == "default"
                   else load_gains(controller, start))

@@ -34,8 +34,8 @@ from qbjax.config import (
     Study,
     study_to_dict,
 )
-from qbjax.params import PARAM_NAMES, Params
-from qbjax.scenario import (
+from qbjax.core.params import PARAM_NAMES, Params
+from qbjax.core.scenario import (
     FAULT_SHAPES,
     OU,
     Disturbance,
@@ -53,7 +53,7 @@ ROUGH_TERMS: dict[str, tuple[str, ...]] = {
     "rotor_gain_std": ("rotor_gain_std",),
     "ground": ("ground_effect_radius",),
 }
-"""Each `qbjax.scenario.Rough` term and the intensity factors that bring it into being."""
+"""Each `qbjax.core.scenario.Rough` term and the intensity factors that bring it into being."""
 
 
 def rough_terms(study: Study) -> tuple[str, ...]:

@@ -74,14 +74,14 @@ same scenario for every controller); the sampled scenario: ``p_<param>`` (true p
 ``noise_sigma_<ch>``, ``noise_bias_<ch>``, ``noise_delay`` [s], ``dist_<field>``,
 ``init_<ch>``, ``fault_rotor`` (0: none), ``fault_k``, ``fault_onset`` [s] (inf: none),
 ``fault_shape``, ``fault_ramp``, ``fault_period``, ``fault_duty``; the rollout's metrics
-(`qbjax.rollout`): ``win_mean_<window>_<axis>``, ``win_var_<window>_<axis>`` (windows
+(`qbjax.core.rollout`): ``win_mean_<window>_<axis>``, ``win_var_<window>_<axis>`` (windows
 5_15 .. 60_75 and overall), ``rmse``, ``rmse_x/y/z``, ``max_err``, ``max_tilt`` (largest
 |pitch| or |roll| [rad]), ``rate_rms`` (RMS pitch and roll rate [rad/s]), ``effort``,
 ``sat_time``, ``flight_time``, ``crashed``, ``crash_time``, ``crash_cause`` (``none``;
 ``tilt``: |pitch| or |roll| over the limit, a tipped touchdown included; ``touchdown``: the
 ground hit faster than the limit; ``flyaway``: the position error over the limit;
 ``nonfinite``: the plant state inf/NaN; ``nonfinite_command``: an inf/NaN rotor command from
-a finite measurement; see `qbjax.rollout.CRASH_CAUSES`), ``has_fault``, ``pf_rmse``,
+a finite measurement; see `qbjax.core.rollout.CRASH_CAUSES`), ``has_fault``, ``pf_rmse``,
 ``pf_z_rmse``, ``pf_max_err``, ``recovery_time`` [s] with its censoring flag ``recovered``
 (False for a faulty crash-free flight whose error was still above ``sim.recovery_tol`` when
 it ended: its recovery_time is then the censoring time, end of flight - onset, not a
@@ -130,9 +130,9 @@ from qbjax.config import (
     study_hashes,
     study_to_dict,
 )
+from qbjax.core.reference import WINDOW_NAMES
+from qbjax.core.rollout import CRASH_CAUSES, SimConfig, make_rollout
 from qbjax.errors import ConfigError
-from qbjax.reference import WINDOW_NAMES
-from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
 from qbjax.sampling import factor_table
 from qbjax.stats import paired_table, summarize
 

@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from qbjax.reference import WINDOW_NAMES
+from qbjax.core.reference import WINDOW_NAMES
 
 AXES = ("x", "y", "z")
 WINDOW_COLUMNS = tuple(w.replace("-", "_") for w in WINDOW_NAMES)

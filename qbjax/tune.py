@@ -29,7 +29,7 @@ with ``z = 0`` at the hand-chosen default. Entries whose default is not positive
 Sign and saturation inside the controllers are replaced by tanh only while tuning
 (`SimConfig.smooth`, set per stage by the schedule `smooth`); validation, best-gain selection
 and every reported number use the true control laws (``smooth = 0``) on the full flight. The
-width factor w of `qbjax.controllers.base.switch` turns sign(s) into tanh(s / (0.01 w)) and a
+width factor w of `qbjax.core.controllers.base.switch` turns sign(s) into tanh(s / (0.01 w)) and a
 boundary layer sat(s / delta) into tanh(s / (delta w)). For a sign law, decreasing widths
 anneal towards the true law. A boundary layer is already Lipschitz, and shrinking w would
 move its surrogate towards sign, away from it; so the default schedule flies tanh(s / delta)
@@ -60,11 +60,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qbjax.controllers import get_controller
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import Params, hover_force
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import Scenario
 from qbjax.errors import ConfigError
-from qbjax.params import Params, hover_force
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import Scenario
 
 Sampler = Callable[[int, int], Scenario]
 """``sampler(start, n) -> Scenario``: the batch of training rollouts ``start .. start + n - 1``

@@ -72,9 +72,9 @@ from qbjax.config import (
     parse_study,
     save_gains,
 )
-from qbjax.controllers import get_controller
+from qbjax.core.controllers import get_controller
+from qbjax.core.rollout import SimConfig
 from qbjax.errors import ConfigError
-from qbjax.rollout import SimConfig
 from qbjax.sampling import make_sampler
 
 TUNE_KEYS = (

@@ -37,9 +37,9 @@ import numpy as np
 import pandas as pd
 
 from qbjax.config import load_study
-from qbjax.controllers import get_controller
-from qbjax.reference import Square
-from qbjax.rollout import SimConfig, make_rollout
+from qbjax.core.controllers import get_controller
+from qbjax.core.reference import Square
+from qbjax.core.rollout import SimConfig, make_rollout
 from qbjax.sampling import sample_scenarios
 
 STUDY = "configs/fault15.yaml"

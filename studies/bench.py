@@ -12,7 +12,7 @@ Measured in the same run:
 - the NumPy baseline (`studies/numpy_baseline.py`) vectorised over the same batches and as a
   per-rollout loop, on a shorter flight (`--numpy-duration`; its cost per step is constant,
   so the rate carries over), at the same precision;
-- every controller in `qbjax.controllers.REGISTRY` at batch 1,000 and 10,000 with noise;
+- every controller in `qbjax.core.controllers.REGISTRY` at batch 1,000 and 10,000 with noise;
 - with `--variants`, what each optimisation is worth (noise blocks, devices, unrolling,
   the rollout before the optimisations when `--before` names a checkout of it);
 - reverse mode over a full flight with and without `remat` (time and peak memory);
@@ -51,8 +51,8 @@ def _scenarios(B: int, noise: bool, seed: int = 0):
     import jax
     import jax.numpy as jnp
 
-    from qbjax.params import nominal_params
-    from qbjax.scenario import Noise, make_scenario
+    from qbjax.core.params import nominal_params
+    from qbjax.core.scenario import Noise, make_scenario
 
     sig = jnp.asarray(SIGMA if noise else [0.0] * 12, jnp.float32)
     sc = make_scenario(nominal_params(), noise=Noise(sig, jnp.zeros(12, jnp.float32),
@@ -76,14 +76,14 @@ def _work_jax(a: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
-    import qbjax.rollout
-    from qbjax.controllers import get_controller
-    from qbjax.params import nominal_params
-    from qbjax.reference import Square
-    from qbjax.rollout import SimConfig, make_rollout
+    import qbjax.core.rollout
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.reference import Square
+    from qbjax.core.rollout import SimConfig, make_rollout
 
     for k, v in a.get("module", {}).items():  # implementation knobs of the variants
-        setattr(qbjax.rollout, k, v)
+        setattr(qbjax.core.rollout, k, v)
     fields = {f.name for f in dataclasses.fields(SimConfig)}
     kw = {k: v for k, v in a.get("sim", {}).items() if k in fields}
     cfg = SimConfig(square=Square(duration=a["duration"]), noise=a["noise"], **kw)
@@ -112,10 +112,10 @@ def _work_numpy(a: dict) -> dict:
     sys.path.insert(0, str(ROOT / "studies"))
     import numpy_baseline as nb
 
-    from qbjax.controllers import get_controller
-    from qbjax.params import nominal_params
-    from qbjax.reference import Square
-    from qbjax.rollout import SimConfig
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.reference import Square
+    from qbjax.core.rollout import SimConfig
 
     cfg = SimConfig(square=Square(duration=a["duration"]), noise=a["noise"])
     scs = _scenarios(a["batch"], a["noise"])
@@ -133,10 +133,10 @@ def _work_grad(a: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from qbjax.controllers import get_controller
-    from qbjax.params import nominal_params
-    from qbjax.reference import Square
-    from qbjax.rollout import SimConfig, make_rollout
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.reference import Square
+    from qbjax.core.rollout import SimConfig, make_rollout
 
     cfg = SimConfig(square=Square(duration=a["duration"]), smooth=1.0, remat=a["remat"])
     ctrl = get_controller("smc")
@@ -162,7 +162,7 @@ def _work_plain(a: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from qbjax.params import nominal_params
+    from qbjax.core.params import nominal_params
 
     p = nominal_params().astype(jnp.float32)
     dt, sub = 0.0025, 2
@@ -271,7 +271,7 @@ def _work_crazyflow(a: dict) -> dict:
 
 ROUGH_ALL = {"force_sigma": [0.05, 0.05, 0.02], "torque_sigma": [0.5, 0.5, 0.1],
              "rotor_sigma": 0.03, "rotor_gain_std": 0.02, "ground_radius": 0.127}
-"""The whole `qbjax.scenario.Rough` set, at intensities of the order a calibration finds."""
+"""The whole `qbjax.core.scenario.Rough` set, at intensities of the order a calibration finds."""
 
 
 def _work_rough(a: dict) -> dict:
@@ -283,11 +283,11 @@ def _work_rough(a: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from qbjax.controllers import get_controller
-    from qbjax.params import nominal_params
-    from qbjax.reference import Square
-    from qbjax.rollout import SimConfig, make_rollout
-    from qbjax.scenario import make_rough
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.reference import Square
+    from qbjax.core.rollout import SimConfig, make_rollout
+    from qbjax.core.scenario import make_rough
 
     cfg = SimConfig(square=Square(duration=a["duration"]), noise=True)
     gains, nominal = get_controller("smc").default_gains(), nominal_params().astype(jnp.float32)
@@ -322,7 +322,7 @@ def disturbance_report(res: list[dict], args) -> str:
     L = [f"# Cost of the disturbances of a real flight ({time.strftime('%Y-%m-%d %H:%M')})", "",
          f"`python studies/bench.py --disturbance`: SMC, float32, sensor noise on, "
          f"{args.duration:g} s flights, the same scenarios without and with every "
-         f"`qbjax.scenario.Rough` term ({json.dumps(ROUGH_ALL)}; OU force and torque "
+         f"`qbjax.core.scenario.Rough` term ({json.dumps(ROUGH_ALL)}; OU force and torque "
          "turbulence, rotor thrust noise, rotor gain errors, ground effect). Both flown in "
          "one process, alternately, best of "
          f"{args.reps} each, so the ratio is measured under the same load (load average at "
@@ -516,7 +516,7 @@ def report(res: list[dict], args) -> str:
 
 
 def plan(args) -> list[dict]:
-    from qbjax.controllers import REGISTRY
+    from qbjax.core.controllers import REGISTRY
 
     base = {"duration": args.duration, "reps": args.reps, "xla_flags_all": args.xla_flags}
     specs = []

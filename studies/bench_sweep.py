@@ -182,7 +182,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_num_cpu_devices", args.host_devices)
 
     from qbjax.config import load_gains, load_study
-    from qbjax.rollout import make_rollout
+    from qbjax.core.rollout import make_rollout
     from qbjax.sampling import sample_scenarios
     from qbjax.sweep import format_summary, sim_config, sweep
 

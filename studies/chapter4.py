@@ -1,6 +1,6 @@
 """The thesis' Chapter 4 comparison in simulation: FLC, SMC and BSC on the same square.
 
-Beside the thesis' three, FLC-att (`qbjax.controllers.flc_att`, the attitude-loop variant
+Beside the thesis' three, FLC-att (`qbjax.core.controllers.flc_att`, the attitude-loop variant
 of the feedback linearization, eq. 4-9..4-11) flies the same cases; it stands next to FLC
 in every table. Each controller flies the Chapter 4 square (altitude 0.4 m) from the
 ground, with its default gains and the nominal model *without drag* (the thesis designs
@@ -19,7 +19,7 @@ laws take them as zero, and ``smc_sign``, SMC with the thesis' pure sign law (de
 chattering (rotor command total variation at the full control rate) is measured beside the
 boundary layer's (``chattering.csv``).
 
-Noise is `qbjax.scenario.default_noise()`: sigma 2 mm on position, 1 cm/s on velocity
+Noise is `qbjax.core.scenario.default_noise()`: sigma 2 mm on position, 1 cm/s on velocity
 (indoor motion capture, the Qball-X4's position source), 5 mrad on attitude and 0.02 rad/s on
 rates (a filtered MEMS IMU), white at the 200 Hz control rate. The same seed gives the same
 noise sequence to every controller, so per-seed differences between controllers are paired.
@@ -57,18 +57,18 @@ import pandas as pd
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from qbjax.controllers import get_controller  # noqa: E402
-from qbjax.params import hover_force, nominal_params  # noqa: E402
-from qbjax.plotting import REF_STYLE, STYLE  # noqa: E402
-from qbjax.reference import Square  # noqa: E402
-from qbjax.rollout import SimConfig, make_rollout, reference_rows  # noqa: E402
-from qbjax.scenario import (  # noqa: E402
+from qbjax.core.controllers import get_controller  # noqa: E402
+from qbjax.core.params import hover_force, nominal_params  # noqa: E402
+from qbjax.core.reference import Square  # noqa: E402
+from qbjax.core.rollout import SimConfig, make_rollout, reference_rows  # noqa: E402
+from qbjax.core.scenario import (  # noqa: E402
     DEFAULT_SENSOR_SIGMA,
     default_noise,
     make_scenario,
     no_disturbance,
     stack,
 )
+from qbjax.plotting import REF_STYLE, STYLE  # noqa: E402
 from qbjax.tables import to_markdown, window_table  # noqa: E402
 
 CONTROLLERS = ("flc", "flc_att", "smc", "bsc", "smc_ff", "bsc_ff", "smc_sign")

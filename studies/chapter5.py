@@ -6,7 +6,7 @@ A 15 % loss of effectiveness of rotor 4 at t = 20 s (§5.2.1) on the Chapter 5 s
     smc          the SMC of Chapter 4 (eq. 4-24), no fault tolerance
     pftc         the passive fault-tolerant SMC (§5.2.1, eq. 5-1..5-3)
     aftc_oracle  the active one (§5.2.2), told the fault's size and time, as in the thesis
-    aftc         the active one with the fault found by the FDD (`qbjax.fdd`)
+    aftc         the active one with the fault found by the FDD (`qbjax.core.controllers.fdd`)
 
 with their default gains. Plant and controller model are `nominal_params()` (drag 0.05 1/s
 on every axis, known to the controllers). Conditions, SEEDS seeds each (the same noise
@@ -21,7 +21,7 @@ sequence per seed for every controller, so per-seed differences are paired):
                  disturbance other than the faults, passive fault-tolerant control is more
                  vulnerable")
 
-Noise is `qbjax.scenario.default_noise()` (2 mm, 1 cm/s, 5 mrad, 0.02 rad/s).
+Noise is `qbjax.core.scenario.default_noise()` (2 mm, 1 cm/s, 5 mrad, 0.02 rad/s).
 
 Writes under --out (default results/chapter5): ``windows.md`` / ``windows_<case>.csv``
 (Tables 5-1..5-3 layout: per-window mean and variance of x, y, z, seed-averaged),
@@ -31,7 +31,7 @@ isolation and estimate; mean and 95 % t-interval over seeds), ``paired.csv`` (pe
 differences between controllers), the figure set of seed 0 of the fault case
 (``path3d``, ``tracking``, ``attitude``, ``inputs``, ``forces`` with the onset marked, and
 ``fault_zoom``: errors and roll over 18-30 s), ``pftc_design.csv`` (the PFTC loop-shape
-candidates of `qbjax.controllers.pftc`), ``fdd_uncertainty.csv`` (the FDD over the first
+candidates of `qbjax.core.controllers.pftc`), ``fdd_uncertainty.csv`` (the FDD over the first
 --uncertain sampled flights of configs/fault15.yaml, with and without their fault: the
 true plant off the model by up to 10 % in mass and inertias, 20 % in rotor bandwidth, the
 identified spread of the yaw gain, random gyroscopic disturbance) and ``config.json``.
@@ -57,13 +57,15 @@ import pandas as pd
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from qbjax import fdd  # noqa: E402
-from qbjax.controllers import get_controller, pftc  # noqa: E402
-from qbjax.params import Params, nominal_params  # noqa: E402
-from qbjax.plotting import STYLE, flight_figures  # noqa: E402
-from qbjax.reference import Square  # noqa: E402
-from qbjax.rollout import SimConfig, make_rollout, reference_rows  # noqa: E402
-from qbjax.scenario import (  # noqa: E402
+from qbjax.core.controllers import (  # noqa: E402
+    fdd,  # noqa: E402
+    get_controller,
+    pftc,
+)
+from qbjax.core.params import Params, nominal_params  # noqa: E402
+from qbjax.core.reference import Square  # noqa: E402
+from qbjax.core.rollout import SimConfig, make_rollout, reference_rows  # noqa: E402
+from qbjax.core.scenario import (  # noqa: E402
     DEFAULT_SENSOR_SIGMA,
     default_noise,
     make_scenario,
@@ -71,6 +73,7 @@ from qbjax.scenario import (  # noqa: E402
     rotor_fault,
     stack,
 )
+from qbjax.plotting import STYLE, flight_figures  # noqa: E402
 from qbjax.tables import fmt_sig, to_markdown, window_table  # noqa: E402
 
 CONTROLLERS = ("smc", "pftc", "aftc_oracle", "aftc")
@@ -277,7 +280,7 @@ def forces_figure(outs, i: int, path: Path):
 
 
 def pftc_design(out_dir: Path) -> pd.DataFrame:
-    """The PFTC loop-shape candidates (`qbjax.controllers.pftc`, step 2), flown on 7 cases."""
+    """The PFTC loop-shape candidates (`qbjax.core.controllers.pftc`, step 2), flown on 7 cases."""
     cfg = SimConfig(square=Square(altitude=0.5))
     nominal = nominal_params()
     cases = [(4, 0.0), (4, 0.15), (4, 0.25), (4, 0.35), (4, 0.45), (1, 0.15), (1, 0.3)]
@@ -326,8 +329,8 @@ def fdd_under_uncertainty(out_dir: Path, n: int, study_path: str) -> pd.DataFram
     """The FDD in the study `study_path` (configs/fault15.yaml: parameter uncertainty, noise,
     gyroscopic disturbance), its first n sampled flights with their fault and without."""
     from qbjax.config import load_study
+    from qbjax.core.scenario import no_fault
     from qbjax.sampling import sample_scenarios
-    from qbjax.scenario import no_fault
 
     study = load_study(study_path)
     faulty, _ = sample_scenarios(study, np.arange(n))

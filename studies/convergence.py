@@ -24,10 +24,10 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-from qbjax.controllers import get_controller  # noqa: E402
-from qbjax.params import nominal_params  # noqa: E402
-from qbjax.rollout import SimConfig, rollout_one  # noqa: E402
-from qbjax.scenario import default_noise, make_scenario, rotor_fault  # noqa: E402
+from qbjax.core.controllers import get_controller  # noqa: E402
+from qbjax.core.params import nominal_params  # noqa: E402
+from qbjax.core.rollout import SimConfig, rollout_one  # noqa: E402
+from qbjax.core.scenario import default_noise, make_scenario, rotor_fault  # noqa: E402
 
 STEPS = ((0.005, 1), (0.0025, 2), (0.00125, 4), (0.000625, 8))
 

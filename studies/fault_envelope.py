@@ -34,12 +34,12 @@ import pandas as pd
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from qbjax.controllers import get_controller  # noqa: E402
-from qbjax.params import nominal_params  # noqa: E402
+from qbjax.core.controllers import get_controller  # noqa: E402
+from qbjax.core.params import nominal_params  # noqa: E402
+from qbjax.core.reference import Square  # noqa: E402
+from qbjax.core.rollout import SimConfig, make_rollout  # noqa: E402
+from qbjax.core.scenario import default_noise, make_scenario, rotor_fault, stack  # noqa: E402
 from qbjax.plotting import STYLE  # noqa: E402
-from qbjax.reference import Square  # noqa: E402
-from qbjax.rollout import SimConfig, make_rollout  # noqa: E402
-from qbjax.scenario import default_noise, make_scenario, rotor_fault, stack  # noqa: E402
 from qbjax.tables import to_markdown  # noqa: E402
 
 CONTROLLERS = ("smc", "pftc", "aftc_oracle", "aftc")

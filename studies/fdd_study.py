@@ -12,13 +12,14 @@ Hz, the size of results/chapter5's "fault+dist" case).
    intermittent, 4 s period at 50 % duty), rotor 1..4 in turn, onset 20 s, flights of
    40 s: a miss is no detection by 40 s (20 s after the onset); delay = detection - onset.
    AFTC-FDD in closed loop with its default detector.
-3. The threshold/persistence trade-off (ROC). Before its first detection AFTC flies
-   exactly as SMC (its nominal law), so the detector's decisions for any threshold and
-   persistence can be replayed offline on SMC flights: the estimator (`qbjax.fdd.update`)
-   is run over each recorded flight, and the relative loss series decides. Healthy set:
-   the first --roc fault-free flights of (1); faulty set: the same scenarios with 15 %
-   abrupt loss of rotor 1..4 at 20 s, a detection counting if it falls within 1 s of the
-   onset. For each persistence P, a flight is flagged at threshold h iff the P-period
+3. The threshold/persistence trade-off (ROC). Before its first detection AFTC flies exactly
+   as SMC (its nominal law), so the detector's decisions for any threshold and persistence
+   can be replayed offline on SMC flights: the estimator
+   (`qbjax.core.controllers.fdd.update`) is run over each recorded flight, and the relative
+   loss series decides. Healthy set: the first --roc fault-free flights of (1); faulty set:
+   the same scenarios with 15 % abrupt loss of rotor 1..4 at 20 s, a detection counting if
+   it falls within 1 s of the onset. For each persistence P, a flight is flagged at
+   threshold h iff the P-period
    running minimum of some rotor's relative loss exceeds h; its largest such minimum is the
    flight's statistic, and sweeping h traces the ROC.
 
@@ -45,13 +46,15 @@ import yaml
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from qbjax import fdd  # noqa: E402
 from qbjax.config import parse_study  # noqa: E402
-from qbjax.controllers import get_controller  # noqa: E402
-from qbjax.reference import Square  # noqa: E402
-from qbjax.rollout import SimConfig, make_rollout  # noqa: E402
+from qbjax.core.controllers import (
+    fdd,  # noqa: E402
+    get_controller,  # noqa: E402
+)
+from qbjax.core.reference import Square  # noqa: E402
+from qbjax.core.rollout import SimConfig, make_rollout  # noqa: E402
+from qbjax.core.scenario import make_fault, no_fault  # noqa: E402
 from qbjax.sampling import sample_scenarios  # noqa: E402
-from qbjax.scenario import make_fault, no_fault  # noqa: E402
 
 STUDY = "configs/fault15.yaml"
 WIND = {

@@ -4,7 +4,7 @@ A reference implementation written the way one would without JAX: arrays of shap
 with the batch as the last axis, one NumPy call per operation, a Python loop over time.
 `simulate` flies a whole batch at once (vectorised); `simulate_per_rollout` loops over the
 rollouts one at a time, the way a scalar simulator is usually driven. Both follow
-`qbjax.rollout` step by step (thesis eq. 4-13 plant with eq. 3-7 rotor lags, RK4 at dt with
+`qbjax.core.rollout` step by step (thesis eq. 4-13 plant with eq. 3-7 rotor lags, RK4 at dt with
 `substeps` per control period, SMC of §4.2 with boundary layers, window statistics and the
 robustness metrics accumulated per step), at the precision of `cfg.dtype`.
 
@@ -23,11 +23,11 @@ import time
 
 import numpy as np
 
-from qbjax.reference import WINDOWS
-from qbjax.rollout import SimConfig
+from qbjax.core.reference import WINDOWS
+from qbjax.core.rollout import SimConfig
 
 X, XD, Y, YD, Z, ZD, TH, THD, PH, PHD, PS, PSD = range(12)
-TILT_CMD_MAX = 0.5  # as qbjax.controllers.smc
+TILT_CMD_MAX = 0.5  # as qbjax.core.controllers.smc
 GROUND_ZERO = np.array([0, 1, 0, 1, 1, 1, 1, 1, 1, 1, 0, 1] + [0] * 4, dtype=bool)
 
 
@@ -39,7 +39,7 @@ def _np_tree(tree):
 
 
 class Reference:
-    """The smoothed square (qbjax.reference) with its first two derivatives, in NumPy."""
+    """The smoothed square (qbjax.core.reference) with its first two derivatives, in NumPy."""
 
     def __init__(self, cfg: SimConfig, dtype):
         T, A = cfg.square.ramps()
@@ -79,7 +79,7 @@ def window_shift(cfg: SimConfig, ref: Reference) -> np.ndarray:
 
 
 def smc_control(g, nom, meas, ref_pos, ref_vel, ref_acc, int_e, dt):
-    """qbjax.controllers.smc.control on (12, B) measurements: rotor forces (4, B)."""
+    """qbjax.core.controllers.smc.control on (12, B) measurements: rotor forces (4, B)."""
     lam, kp, ks, delta = (v[:, None] for v in (g.lam, g.kp, g.ks, g.delta))
     pos, vel = meas[[X, Y, Z]], meas[[XD, YD, ZD]]
     th, ph, ps = meas[TH], meas[PH], meas[PS]
@@ -125,7 +125,7 @@ def smc_control(g, nom, meas, ref_pos, ref_vel, ref_acc, int_e, dt):
 
 
 def vector_field(s, F_cmd, p, eff, Omega, wind):
-    """qbjax.plant.vector_field on (16, B) states."""
+    """qbjax.core.plant.vector_field on (16, B) states."""
     xd, yd, zd = s[XD], s[YD], s[ZD]
     th, thd, ph, phd, ps, psd = s[TH], s[THD], s[PH], s[PHD], s[PS], s[PSD]
     F_lag = s[12:16]
@@ -150,7 +150,7 @@ def vector_field(s, F_cmd, p, eff, Omega, wind):
 
 
 def effectiveness(f, t):
-    """qbjax.scenario.effectiveness for (B,) fault fields: (4, B)."""
+    """qbjax.core.scenario.effectiveness for (B,) fault fields: (4, B)."""
     since = t - f.onset
     ramp = np.clip(since / np.maximum(f.ramp, 1e-9), 0.0, 1.0)
     period = np.maximum(f.period, 1e-9)
@@ -166,11 +166,11 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
         cfg: the rollout settings (square, dt, substeps, noise, crash limits, dtype).
         gains: `SMCGains` (JAX or NumPy arrays).
         nominal: the controller's `Params`.
-        scenarios: a `Scenario` batch as `qbjax.scenario.stack` builds it.
+        scenarios: a `Scenario` batch as `qbjax.core.scenario.stack` builds it.
         seed: seed of the NumPy noise generator.
 
     Returns:
-        The metrics of `qbjax.rollout.finalize` (rmse, max_err, win_mean, ...), batch first.
+        The metrics of `qbjax.core.rollout.finalize` (rmse, max_err, win_mean, ...), batch first.
     """
     if cfg.max_delay or cfg.integrator != "rk4" or cfg.smooth:
         raise ValueError("the NumPy baseline models RK4, no delay, true switching laws")
@@ -302,10 +302,10 @@ def simulate_per_rollout(cfg: SimConfig, gains, nominal, scenarios,
 
 
 def main(argv=None) -> int:
-    from qbjax.controllers import get_controller
-    from qbjax.params import nominal_params
-    from qbjax.reference import Square
-    from qbjax.scenario import make_scenario, stack
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.reference import Square
+    from qbjax.core.scenario import make_scenario, stack
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=100)

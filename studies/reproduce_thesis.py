@@ -48,7 +48,7 @@ SCALE = {"nominal": None, "noise": 1, "fault15": 1, "envelope": 2}
 
 def installed(name: str) -> bool:
     """Whether the controller's module is present in this checkout."""
-    from qbjax.controllers import REGISTRY
+    from qbjax.core.controllers import REGISTRY
 
     return name in REGISTRY and importlib.util.find_spec(REGISTRY[name]) is not None
 
@@ -60,7 +60,7 @@ def default_gains_files(folder: Path) -> dict[str, str]:
     flying the defaults whatever has been tuned takes a file that holds them.
     """
     from qbjax.config import save_gains
-    from qbjax.controllers import REGISTRY, get_controller
+    from qbjax.core.controllers import REGISTRY, get_controller
 
     out = {}
     for name in REGISTRY:

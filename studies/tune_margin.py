@@ -34,8 +34,8 @@ sys.path.insert(0, str(ROOT))
 from qbjax import tune  # noqa: E402
 from qbjax import tune_io as tio  # noqa: E402
 from qbjax.config import Dist, load_gains  # noqa: E402
+from qbjax.core.rollout import make_rollout  # noqa: E402
 from qbjax.io import write_csv  # noqa: E402
-from qbjax.rollout import make_rollout  # noqa: E402
 from qbjax.sampling import make_sampler  # noqa: E402
 from qbjax.stats import wilson_interval  # noqa: E402
 
@@ -104,7 +104,7 @@ def ringing_figure(name: str, problem, sc, idx: np.ndarray, cands: dict) -> None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from qbjax import plant
+    from qbjax.core import plant
 
     sub = jax.tree.map(lambda v: v[idx], sc)
     cfg = problem.eval_sim.replace(record_every=2, block=2)

@@ -27,11 +27,11 @@ import jax
 import numpy as np
 import pandas as pd
 
-from qbjax.controllers import get_controller
-from qbjax.params import nominal_params
-from qbjax.reference import Square
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import default_noise, make_scenario, rotor_fault, stack
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import default_noise, make_scenario, rotor_fault, stack
 
 C_VALUES = (0.0125, 0.014, 0.02, 0.0265, 0.033)
 CH4 = ("flc", "smc", "bsc")

@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.controllers import aftc, get_controller
-from qbjax.params import nominal_params
-from qbjax.plant import mixer, mixer_inv
-from qbjax.reference import Square, reference
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
+from qbjax.core.controllers import aftc, get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.plant import mixer, mixer_inv
+from qbjax.core.reference import Square, reference
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
 
 P = nominal_params()
 HOVER_U = jnp.array([P.g, 0.0, 0.0, 0.0])

@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import plant
-from qbjax.controllers import bsc, get_controller, smc
-from qbjax.params import nominal_params
-from qbjax.reference import Square, reference
+from qbjax.core import plant
+from qbjax.core.controllers import bsc, get_controller, smc
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square, reference
 
 P = nominal_params()
 SQ = Square(altitude=0.4)

@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import plant
-from qbjax.controllers import bsc, get_controller
-from qbjax.integrators import rk4
-from qbjax.params import hover_force, nominal_params
-from qbjax.reference import Square, reference
-from qbjax.rollout import SimConfig, make_rollout, reference_rows, rollout_one
-from qbjax.scenario import make_scenario, stack
+from qbjax.core import plant
+from qbjax.core.controllers import bsc, get_controller
+from qbjax.core.integrators import rk4
+from qbjax.core.params import hover_force, nominal_params
+from qbjax.core.reference import Square, reference
+from qbjax.core.rollout import SimConfig, make_rollout, reference_rows, rollout_one
+from qbjax.core.scenario import make_scenario, stack
 
 BSC = get_controller("bsc")
 DTC = 0.005  # control period of the default SimConfig [s]

@@ -23,9 +23,9 @@ sys.path.insert(0, str(ROOT / "examples" / "mylab"))
 
 from mylab import lqr  # noqa: E402
 
-from qbjax import controllers  # noqa: E402
 from qbjax.cli.main import main  # noqa: E402
 from qbjax.config import gains_to_data, load_gains, load_study, parse_study  # noqa: E402
+from qbjax.core import controllers  # noqa: E402
 from qbjax.errors import ConfigError  # noqa: E402
 
 LQR = "mylab.lqr:CONTROLLER"
@@ -80,7 +80,7 @@ BAD = _NotGains()
 @pytest.mark.parametrize("name, match", [
     ("nosuchlab.lqr:CONTROLLER", "no module named 'nosuchlab'"),
     ("mylab.lqr:NOPE", "module mylab.lqr has no attribute 'NOPE'"),
-    ("qbjax.params:Params", "is not a controller: .*lacks default_gains"),
+    ("qbjax.core.params:Params", "is not a controller: .*lacks default_gains"),
     ("test_byo:BAD", "gains must be a dataclass"),
     ("pid", "unknown controller 'pid'"),
 ])

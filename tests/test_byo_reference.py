@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from qbjax.config import parse_study
-from qbjax.errors import ConfigError
-from qbjax.reference import (
+from qbjax.core.reference import (
     WINDOWS,
     Circle,
     CsvTrajectory,
@@ -22,6 +21,7 @@ from qbjax.reference import (
     reference_window_stats,
     window_masks,
 )
+from qbjax.errors import ConfigError
 
 NAN = math.nan
 
@@ -270,10 +270,10 @@ def test_smc_flies_each_reference_closely(tmp_path):
     centimetres (the circle flies in tests/test_byo.py's sweep; waypoints are built as the
     square, which the controller tests fly); 5 ms RK4 steps keep the programs small.
     Flown once by hand, timed waypoints (0.3 m legs of 3 s) gave 0.034 m at most."""
-    from qbjax.controllers import get_controller
-    from qbjax.params import nominal_params
-    from qbjax.rollout import SimConfig, rollout_one
-    from qbjax.scenario import make_scenario, no_noise
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.rollout import SimConfig, rollout_one
+    from qbjax.core.scenario import make_scenario, no_noise
 
     kw = {"duration": 14.0, "takeoff": (0.2, 1.2), "smooth": 0.2}
     t = np.arange(0.0, 14.0001, 0.1)

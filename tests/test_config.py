@@ -17,9 +17,9 @@ from qbjax.config import (
     study_hashes,
     study_to_dict,
 )
-from qbjax.controllers import REGISTRY, get_controller
+from qbjax.core.controllers import REGISTRY, get_controller
+from qbjax.core.params import IDENTIFIED, Params
 from qbjax.errors import ConfigError
-from qbjax.params import IDENTIFIED, Params
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 GOOD = {

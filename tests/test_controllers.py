@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import controllers, plant
-from qbjax.controllers import get_controller
-from qbjax.params import nominal_params
-from qbjax.reference import Ref
-from qbjax.scenario import make_scenario
+from qbjax.core import controllers, plant
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Ref
+from qbjax.core.scenario import make_scenario
 
 P = nominal_params()
 DTC = 0.005

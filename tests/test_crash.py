@@ -6,12 +6,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import plant
-from qbjax.controllers import get_controller
-from qbjax.params import nominal_params
-from qbjax.reference import Square
-from qbjax.rollout import CRASH_CAUSES, SimConfig, make_rollout
-from qbjax.scenario import make_scenario, stack
+from qbjax.core import plant
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import CRASH_CAUSES, SimConfig, make_rollout
+from qbjax.core.scenario import make_scenario, stack
 
 P = nominal_params()
 SMC = get_controller("smc")

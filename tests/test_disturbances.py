@@ -1,4 +1,4 @@
-"""The disturbances of a real flight (`qbjax.scenario.Rough`): the OU processes' statistics
+"""The disturbances of a real flight (`qbjax.core.scenario.Rough`): the OU processes' statistics
 against theory, thrust noise and gain errors, the ground effect by hand, calm studies flown
 bit for bit as before, gradients against central differences, and bounds in the config."""
 
@@ -7,13 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import plant
 from qbjax.config import parse_study
-from qbjax.controllers import get_controller
-from qbjax.errors import ConfigError
-from qbjax.params import Params
-from qbjax.reference import Square
-from qbjax.rollout import (
+from qbjax.core import plant
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import Params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import (
     ROUGH_SLOTS,
     SimConfig,
     make_rollout,
@@ -21,8 +20,7 @@ from qbjax.rollout import (
     rough_noise,
     sensor_noise,
 )
-from qbjax.sampling import rough_terms, sample_scenarios
-from qbjax.scenario import (
+from qbjax.core.scenario import (
     OU,
     GroundEffect,
     Rough,
@@ -34,6 +32,8 @@ from qbjax.scenario import (
     stack,
     thrust_factor,
 )
+from qbjax.errors import ConfigError
+from qbjax.sampling import rough_terms, sample_scenarios
 from qbjax.sweep import sim_config
 
 DTC = 0.005  # control period [s]: the OU processes are sampled at this rate

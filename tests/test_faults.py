@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.controllers import get_controller
-from qbjax.params import nominal_params
-from qbjax.reference import Square
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import (
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import (
     default_noise,
     effectiveness,
     fault_profile,

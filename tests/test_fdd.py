@@ -8,12 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import fdd
-from qbjax.controllers import get_controller
-from qbjax.params import nominal_params
-from qbjax.reference import Square
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
+from qbjax.core.controllers import fdd, get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
 

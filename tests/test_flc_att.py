@@ -10,13 +10,14 @@ import pytest
 from scipy.linalg import expm
 from scipy.optimize import least_squares
 
-from qbjax import plant, tune
-from qbjax.controllers import flc_att, get_controller
-from qbjax.integrators import rk4
-from qbjax.params import hover_force, nominal_params
-from qbjax.reference import Square, reference
-from qbjax.rollout import SimConfig, make_rollout, reference_rows, rollout_one
-from qbjax.scenario import default_noise, make_scenario, stack
+from qbjax import tune
+from qbjax.core import plant
+from qbjax.core.controllers import flc_att, get_controller
+from qbjax.core.integrators import rk4
+from qbjax.core.params import hover_force, nominal_params
+from qbjax.core.reference import Square, reference
+from qbjax.core.rollout import SimConfig, make_rollout, reference_rows, rollout_one
+from qbjax.core.scenario import default_noise, make_scenario, stack
 
 CTRL = get_controller("flc_att")
 DTC = 0.005  # control period of the default SimConfig [s]

@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.controllers import get_controller
-from qbjax.params import nominal_params
-from qbjax.reference import Square
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import Disturbance, Noise, make_scenario, rotor_fault, stack
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import Disturbance, Noise, make_scenario, rotor_fault, stack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
 import numpy_baseline as nb  # noqa: E402

@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import plant
-from qbjax.controllers import get_controller, pftc
-from qbjax.params import nominal_params
-from qbjax.plant import mixer
-from qbjax.reference import Ref, Square
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import default_noise, make_scenario, rotor_fault, stack
+from qbjax.core import plant
+from qbjax.core.controllers import get_controller, pftc
+from qbjax.core.params import nominal_params
+from qbjax.core.plant import mixer
+from qbjax.core.reference import Ref, Square
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import default_noise, make_scenario, rotor_fault, stack
 
 P = nominal_params()
 PFTC = get_controller("pftc")

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from qbjax import plant
-from qbjax.integrators import euler, rk4
-from qbjax.params import Params, hover_force, nominal_params
+from qbjax.core import plant
+from qbjax.core.integrators import euler, rk4
+from qbjax.core.params import Params, hover_force, nominal_params
 
 
 def test_hover_is_an_equilibrium():

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.reference import WINDOWS, Square, reference, reference_window_stats
+from qbjax.core.reference import WINDOWS, Square, reference, reference_window_stats
 
 
 def test_matches_the_piecewise_linear_square_away_from_corners():

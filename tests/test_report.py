@@ -13,8 +13,8 @@ import yaml
 from qbjax import tables as T
 from qbjax.cli.main import main
 from qbjax.config import parse_study
+from qbjax.core.rollout import reference_rows
 from qbjax.report import build_report, spearman
-from qbjax.rollout import reference_rows
 from qbjax.sweep import sim_config, sweep
 
 TINY = {
@@ -298,7 +298,7 @@ def test_tuning_folder_gives_history_and_before_after(tmp_path):
 
 def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
     from qbjax.config import save_gains
-    from qbjax.controllers import get_controller
+    from qbjax.core.controllers import get_controller
     from qbjax.report import gains_flown, load_sweep
 
     res = tmp_path / "res"

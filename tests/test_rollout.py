@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax import plant
-from qbjax.controllers import get_controller
+from qbjax.core import plant
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import hover_force, nominal_params
+from qbjax.core.reference import Ref, Square
+from qbjax.core.rollout import SimConfig, make_rollout, reference_rows, rollout_one
+from qbjax.core.scenario import Noise, make_scenario, rotor_fault, stack
 from qbjax.errors import ConfigError
-from qbjax.params import hover_force, nominal_params
-from qbjax.reference import Ref, Square
-from qbjax.rollout import SimConfig, make_rollout, reference_rows, rollout_one
-from qbjax.scenario import Noise, make_scenario, rotor_fault, stack
 
 SMC = get_controller("smc")
 SIGMA = jnp.array([2e-3, 1e-2, 2e-3, 1e-2, 2e-3, 1e-2, 5e-3, 2e-2, 5e-3, 2e-2, 5e-3, 2e-2])

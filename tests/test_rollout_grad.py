@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.controllers import get_controller
-from qbjax.params import nominal_params
-from qbjax.reference import Square
-from qbjax.rollout import SimConfig, make_rollout, sensor_noise
-from qbjax.scenario import Noise, make_scenario, stack
+from qbjax.core.controllers import get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import SimConfig, make_rollout, sensor_noise
+from qbjax.core.scenario import Noise, make_scenario, stack
 
 SMC = get_controller("smc")
 SIGMA = jnp.array([2e-3, 1e-2, 2e-3, 1e-2, 2e-3, 1e-2, 5e-3, 2e-2, 5e-3, 2e-2, 5e-3, 2e-2])

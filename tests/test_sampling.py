@@ -5,7 +5,7 @@ import pytest
 from scipy import stats as sps
 
 from qbjax.config import parse_study
-from qbjax.params import Params
+from qbjax.core.params import Params
 from qbjax.sampling import factor_table, sample_scenarios
 
 N = 4000

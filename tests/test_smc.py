@@ -4,7 +4,7 @@ With the model exact, the law cancels gravity, drag and the inertia coupling, so
 channel's error obeys ``e'' + lambda e' + 2 kp e = -b ks sw(s)``, ``s = e' + lambda e +
 kp int(e)`` (b: cos(phi) cos(theta) for z, l for pitch and roll, c for yaw). That ODE is
 integrated here by SciPy, independently of the law, and compared with the error the law
-produces on the full nonlinear plant (`qbjax.plant.vector_field`: drag on every axis,
+produces on the full nonlinear plant (`qbjax.core.plant.vector_field`: drag on every axis,
 inertia coupling, yaw away from zero). A law with a sign error in any one cancellation term
 (a mutation made inside the test) must fail the same comparison.
 """
@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from qbjax import plant
-from qbjax.controllers import smc
-from qbjax.integrators import rk4
-from qbjax.params import nominal_params
-from qbjax.reference import Ref, Square
-from qbjax.rollout import SimConfig, make_rollout
-from qbjax.scenario import default_noise, make_scenario, stack
+from qbjax.core import plant
+from qbjax.core.controllers import smc
+from qbjax.core.integrators import rk4
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Ref, Square
+from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.scenario import default_noise, make_scenario, stack
 
 DTC = 1e-3  # control period of the test loop [s] (ZOH error O(DTC) against the ODE)
 T_END = 3.0

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from qbjax import tables as T
-from qbjax.reference import WINDOW_NAMES
+from qbjax.core.reference import WINDOW_NAMES
 from qbjax.stats import paired_table, summarize
 
 

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from qbjax import tune
-from qbjax.controllers import REGISTRY, get_controller
+from qbjax.core.controllers import REGISTRY, get_controller
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import Square
+from qbjax.core.rollout import SimConfig
+from qbjax.core.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
 from qbjax.errors import ConfigError
-from qbjax.params import nominal_params
-from qbjax.reference import Square
-from qbjax.rollout import SimConfig
-from qbjax.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
 
 TUNED = ("smc", "flc", "flc_att", "bsc", "pftc", "aftc", "aftc_oracle")
 FAULT_TOLERANT = ("pftc", "aftc", "aftc_oracle")

@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qbjax.controllers.base import arcsin
-from qbjax.plant import computed_once, sincos
+from qbjax.core.controllers.base import arcsin
+from qbjax.core.plant import computed_once, sincos
 
 
 def _ulps(got, exact):

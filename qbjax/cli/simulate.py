@@ -14,12 +14,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qbjax.controllers import get_controller, names
+from qbjax.core.controllers import get_controller, names
+from qbjax.core.params import nominal_params
+from qbjax.core.reference import WINDOW_NAMES, Square
+from qbjax.core.rollout import CRASH_CAUSES, SimConfig, reference_rows, rollout_one
+from qbjax.core.scenario import Disturbance, default_noise, make_scenario, no_noise, rotor_fault
 from qbjax.errors import ConfigError
-from qbjax.params import nominal_params
-from qbjax.reference import WINDOW_NAMES, Square
-from qbjax.rollout import CRASH_CAUSES, SimConfig, reference_rows, rollout_one
-from qbjax.scenario import Disturbance, default_noise, make_scenario, no_noise, rotor_fault
 
 
 def add_parser(sub) -> None:
@@ -96,13 +96,13 @@ def _reference(args):
 
 
 def _parse_rough(items: list[str]):
-    """`qbjax.scenario.Rough` from ``--disturbance KEY=VALUE`` items (None: none given).
+    """`qbjax.core.scenario.Rough` from ``--disturbance KEY=VALUE`` items (None: none given).
 
     The keys and bounds are the study's (`qbjax.config.ROUGH_FIELDS`); as in a study, a
     term exists only when its intensity is given and not 0.
     """
     from qbjax.config import ROUGH_FIELDS
-    from qbjax.scenario import make_rough
+    from qbjax.core.scenario import make_rough
 
     vals: dict[str, float] = {}
     for item in items:
@@ -144,7 +144,7 @@ def _load_gains(controller: str, path: str | None):
 
 
 def run(args) -> int:
-    from qbjax.controllers import default_label
+    from qbjax.core.controllers import default_label
 
     ctrl = get_controller(args.controller)
     args.label = default_label(args.controller)  # module:attribute -> the controller's name

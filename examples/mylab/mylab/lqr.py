@@ -12,7 +12,7 @@ and `qbjax tune` act on the LQR weights, not on the feedback gains). An integral
 error (gain ``ki``) removes the steady error a rotor fault or a mass error leaves.
 
 The position loop gives the thrust acceleration u1 and the virtual inputs ux, uy, turned
-into the pitch and roll demands by `qbjax.controllers.base.desired_attitude`; the attitude
+into the pitch and roll demands by `qbjax.core.controllers.base.desired_attitude`; the attitude
 loop's angular accelerations are divided by the input gains (l for pitch and roll, c for
 yaw) and the mixer inverse gives the rotor forces.
 
@@ -31,8 +31,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qbjax.controllers.base import Controller, desired_attitude, gyro_coupling
-from qbjax.plant import mixer_inv
+from qbjax.core.controllers.base import Controller, desired_attitude, gyro_coupling
+from qbjax.core.plant import mixer_inv
 
 TILT_MAX = 0.5  # rad; largest pitch or roll the position loop asks for
 _W = (1.0, 1.0, 2.0, 5.0, 5.0, 2.0)  # closed-loop bandwidth of each channel [rad/s]

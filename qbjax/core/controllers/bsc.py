@@ -24,7 +24,7 @@ from them (`desired_attitude`), and the attitude loop tracks them. As in the SMC
 attitude's rate and acceleration are taken as zero: the thesis' eq. 4-44 leaves them
 undefined, and differentiating the commanded angles would need the unmeasured acceleration.
 The ``bsc_ff`` variant takes them along the model instead (the model acceleration for the
-unmeasured one, as `qbjax.controllers.flc_att` does; `desired_attitude_rates`).
+unmeasured one, as `qbjax.core.controllers.flc_att` does; `desired_attitude_rates`).
 
 Error dynamics. In (e1, e2) each channel is ``e1' = -alpha1 e1 - e2``, ``e2' = e1 - alpha2 e2``,
 i.e. ``e1'' + (alpha1 + alpha2) e1' + (1 + alpha1 alpha2) e1 = 0``: natural frequency
@@ -45,9 +45,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qbjax.controllers.base import Controller, desired_attitude, gyro_coupling
-from qbjax.params import Params
-from qbjax.plant import mixer_inv
+from qbjax.core.controllers.base import Controller, desired_attitude, gyro_coupling
+from qbjax.core.params import Params
+from qbjax.core.plant import mixer_inv
 
 CHANNELS = ("x", "y", "z", "theta", "phi", "psi")
 TILT_CMD_MAX = 0.5  # rad; largest pitch/roll the position loop may ask for (as SMC)
@@ -90,7 +90,7 @@ def errors(gains: BSCGains, meas, ref, att_d, att_d_dot=None
     Args:
         gains: the gains (alpha1 enters e2).
         meas: (12,) measured rigid-body state.
-        ref: the position reference (`qbjax.reference.Ref`).
+        ref: the position reference (`qbjax.core.reference.Ref`).
         att_d: (3,) desired (theta, phi, psi).
         att_d_dot: (3,) their rates; None: taken as zero (the thesis' law).
 
@@ -135,15 +135,15 @@ def _position_loop(gains: BSCGains, p: Params, meas, ref):
 
 def desired_attitude_rates(gains: BSCGains, p: Params, meas, ref):
     """Desired pitch and roll with their derivatives along the model, as in SMC's
-    `qbjax.controllers.smc.desired_attitude_rates` (a jvp of the position loop: position at
+    `qbjax.core.controllers.smc.desired_attitude_rates` (a jvp of the position loop: position at
     the measured velocity, velocity at the model acceleration, angles at the measured
     rates, the reference at its derivatives; second derivatives from the reference alone).
 
     Returns:
         ``(u1, cc, att_d (2,), att_d_dot (2,), att_d_ddot (2,))``.
     """
-    from qbjax.controllers.flc import thrust_direction
-    from qbjax.controllers.flc_att import reference_attitude_ddot
+    from qbjax.core.controllers.flc import thrust_direction
+    from qbjax.core.controllers.flc_att import reference_attitude_ddot
 
     def loop(meas, pos, vel, acc):
         u1, th_d, ph_d, cc = _position_loop(gains, p, meas, ref._replace(pos=pos, vel=vel,

@@ -8,11 +8,11 @@ explicit pytree so that `jax.grad` reaches them:
     control(gains, nominal, meas, ref, ctrl_state, t, dt) -> (F_cmd, ctrl_state)
     diagnostics(ctrl_state) -> dict[str, scalar]     # recorded per rollout
 
-`nominal` is the controller's model (never the sampled truth, a `qbjax.params.Params`),
+`nominal` is the controller's model (never the sampled truth, a `qbjax.core.params.Params`),
 `meas` the (12,) measured rigid-body state ``[x, xd, y, yd, z, zd, theta, thetad, phi,
-phid, psi, psid]``, `ref` a `qbjax.reference.Ref` (position, its four derivatives and yaw),
+phid, psi, psid]``, `ref` a `qbjax.core.reference.Ref` (position, its four derivatives and yaw),
 `t` the time [s], `dt` the control period [s], and `F_cmd` the (4,) rotor force commands
-[N] before saturation. `scenario` is the rollout's `qbjax.scenario.Scenario` (most
+[N] before saturation. `scenario` is the rollout's `qbjax.core.scenario.Scenario` (most
 controllers ignore it; the oracle AFTC reads its fault). Each function sees one rollout:
 the rollout vmaps them over the batch and jits the whole flight, so they must be
 traceable (no Python branching on traced values, no host callbacks); `ctrl_state` is any
@@ -27,7 +27,7 @@ gradient); one that does not is tuned with its own law.
 
 A controller of your own needs no change to qbjax: build a `Controller` in any importable
 module and name it in a study as ``module:attribute`` (or register it as an entry point of
-the group ``qbjax.controllers``; see `qbjax.controllers`). ``examples/mylab`` is one, an
+the group ``qbjax.controllers``; see `qbjax.core.controllers`). ``examples/mylab`` is one, an
 LQR position and attitude controller.
 """
 
@@ -39,8 +39,8 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from qbjax.params import Params
-from qbjax.plant import computed_once, sincos
+from qbjax.core.params import Params
+from qbjax.core.plant import computed_once, sincos
 
 
 class Controller(NamedTuple):
@@ -81,7 +81,7 @@ def as_controller(obj) -> Controller:
         if missing:
             raise TypeError(f"{type(obj).__name__} object lacks {', '.join(missing)} (a "
                             "controller needs default_gains, init_state, control and "
-                            "diagnostics; see qbjax.controllers.base)")
+                            "diagnostics; see qbjax.core.controllers.base)")
         name = getattr(obj, "name", None) or getattr(obj, "__name__", type(obj).__name__)
         obj = Controller(name=str(name), gains_type=getattr(obj, "gains_type", object),
                          default_gains=obj.default_gains, init_state=obj.init_state,
@@ -126,7 +126,7 @@ _ASIN = (_F32(4.2163199048e-2), _F32(2.4181311049e-2), _F32(4.5470025998e-2),
 def arcsin(x: jnp.ndarray) -> jnp.ndarray:
     """asin(x) for |x| <= 1; in float32 by a polynomial that XLA vectorises.
 
-    As with `qbjax.plant.sincos`: XLA on the CPU lowers asin to the C library's scalar
+    As with `qbjax.core.plant.sincos`: XLA on the CPU lowers asin to the C library's scalar
     atan2, one element at a time, and the position loop of SMC and BSC needs two per step.
     The Cephes reduction (|x| > 0.5 through asin(x) = pi/2 - 2 asin(sqrt((1 - |x|) / 2)))
     and polynomial stay within 2.5 ulp of the exact value on [-1, 1] (the worst just above
@@ -152,7 +152,7 @@ def desired_attitude(ux: jnp.ndarray, uy: jnp.ndarray, psi: jnp.ndarray, tilt_ma
     ``uy = c(phi) s(theta) s(psi) - s(phi) c(psi)``; at psi = 0 this is the thesis'
     ``phi_d = -asin(uy)``, ``theta_d = asin(ux / cos(phi_d))``. The arguments are clipped so
     a large demand asks for at most `tilt_max` instead of producing NaN. sin, cos and asin
-    are the vectorised float32 ones (`qbjax.plant.sincos`, `arcsin`).
+    are the vectorised float32 ones (`qbjax.core.plant.sincos`, `arcsin`).
     """
     sps, cps = sincos(psi)
     lim = np.sin(tilt_max)

@@ -13,7 +13,7 @@ so that without uncertainty ``s_dot = -kp e - (gain) ks sw(s)``: the error obeys
 inputs (ux, uy); the desired pitch and roll follow from them (`desired_attitude`), and the
 attitude loop tracks them (desired attitude rates taken as zero, as the thesis' SMC does not
 differentiate the commanded angles; the ``smc_ff`` variant takes them and their
-accelerations along the model, as `qbjax.controllers.flc_att` does: `desired_attitude_rates`).
+accelerations along the model, as `qbjax.core.controllers.flc_att` does: `desired_attitude_rates`).
 `sw` is sign(s) (eq. 4-25) or the boundary layer
 sat(s/delta) (eq. 5-3), chosen per channel by delta.
 
@@ -39,9 +39,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qbjax.controllers.base import Controller, desired_attitude, gyro_coupling, switch
-from qbjax.params import Params
-from qbjax.plant import mixer_inv
+from qbjax.core.controllers.base import Controller, desired_attitude, gyro_coupling, switch
+from qbjax.core.params import Params
+from qbjax.core.plant import mixer_inv
 
 CHANNELS = ("x", "y", "z", "theta", "phi", "psi")
 TILT_CMD_MAX = 0.5  # rad; largest pitch/roll the position loop may ask for (~29 deg)
@@ -116,7 +116,7 @@ def _position_loop(gains: SMCGains, p: Params, pos, vel, q, r_pos, r_vel, r_acc,
 def desired_attitude_rates(gains: SMCGains, p: Params, meas, ref, int_e, dt, smooth=False):
     """Desired pitch and roll, their time derivatives along the model, and u1.
 
-    As `qbjax.controllers.flc_att` does for its position loop: the position loop's
+    As `qbjax.core.controllers.flc_att` does for its position loop: the position loop's
     (theta_d, phi_d) is a function of the measured position, velocity and attitude, the
     reference and the error integral; its derivative is a forward-mode jvp along the model,
     with position moving at the measured velocity, velocity at the model acceleration
@@ -128,8 +128,8 @@ def desired_attitude_rates(gains: SMCGains, p: Params, meas, ref, int_e, dt, smo
     Returns:
         ``(u1, att_d (2,), att_d_dot (2,), att_d_ddot (2,), int_p)``.
     """
-    from qbjax.controllers.flc import thrust_direction
-    from qbjax.controllers.flc_att import reference_attitude_ddot
+    from qbjax.core.controllers.flc import thrust_direction
+    from qbjax.core.controllers.flc_att import reference_attitude_ddot
 
     pos = tuple(meas[2 * i] for i in range(3))
     vel = tuple(meas[2 * i + 1] for i in range(3))

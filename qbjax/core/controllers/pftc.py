@@ -7,7 +7,7 @@ own gains and the thesis' boundary-layer law (eq. 5-3)
 
 a clip of s itself (not sat(s / delta)): inside the layer the switching term is the linear
 gain kps_i on s_i, outside it the constant kps_i * delta_i. The equivalent control u_hat_i
-and the surfaces s_i are those of SMC (`qbjax.controllers.smc.smc_inputs`, reused as is:
+and the surfaces s_i are those of SMC (`qbjax.core.controllers.smc.smc_inputs`, reused as is:
 ``kps * clip(s, -delta, delta) = (kps * delta) * sat(s / delta)``).
 
 Why the gains differ from SMC's. A loss k of one rotor at hover is a constant matched
@@ -49,10 +49,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from qbjax.controllers.base import Controller
-from qbjax.controllers.smc import SMCGains, SMCState, smc_inputs
-from qbjax.params import Params
-from qbjax.plant import mixer_inv
+from qbjax.core.controllers.base import Controller
+from qbjax.core.controllers.smc import SMCGains, SMCState, smc_inputs
+from qbjax.core.params import Params
+from qbjax.core.plant import mixer_inv
 
 DESIGN_LOSS = 0.30  # single-rotor loss the PFTC layer is sized for
 MARGIN = 1.5  # authority over the design disturbance

@@ -5,7 +5,7 @@ A name is one of three kinds, resolved in this order:
 - a built-in name (`REGISTRY`, e.g. ``"smc"``): a module of this package that exposes
   ``CONTROLLER``; imported on first use so that adding one costs the others nothing;
 - ``"package.module:ATTRIBUTE"``: any importable object that follows the controller
-  protocol of `qbjax.controllers.base` (a `Controller`, or any object with its attributes),
+  protocol of `qbjax.core.controllers.base` (a `Controller`, or any object with its attributes),
   e.g. ``mylab.lqr:CONTROLLER`` from a package of your own, nothing forked;
 - the name of an entry point of the group ``qbjax.controllers`` that an installed package
   declares (``[project.entry-points."qbjax.controllers"] lqr = "mylab.lqr:CONTROLLER"``).
@@ -22,19 +22,19 @@ import importlib
 import importlib.metadata
 import re
 
-from qbjax.controllers.base import Controller, as_controller
+from qbjax.core.controllers.base import Controller, as_controller
 from qbjax.errors import ConfigError
 
 REGISTRY: dict[str, str] = {
-    "smc": "qbjax.controllers.smc",
-    "flc": "qbjax.controllers.flc",
-    "flc_att": "qbjax.controllers.flc_att",
-    "bsc": "qbjax.controllers.bsc",
-    "smc_ff": "qbjax.controllers.smc_ff",
-    "bsc_ff": "qbjax.controllers.bsc_ff",
-    "pftc": "qbjax.controllers.pftc",
-    "aftc": "qbjax.controllers.aftc",
-    "aftc_oracle": "qbjax.controllers.aftc_oracle",
+    "smc": "qbjax.core.controllers.smc",
+    "flc": "qbjax.core.controllers.flc",
+    "flc_att": "qbjax.core.controllers.flc_att",
+    "bsc": "qbjax.core.controllers.bsc",
+    "smc_ff": "qbjax.core.controllers.smc_ff",
+    "bsc_ff": "qbjax.core.controllers.bsc_ff",
+    "pftc": "qbjax.core.controllers.pftc",
+    "aftc": "qbjax.core.controllers.aftc",
+    "aftc_oracle": "qbjax.core.controllers.aftc_oracle",
 }
 
 ENTRY_POINT_GROUP = "qbjax.controllers"

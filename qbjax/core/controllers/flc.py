@@ -73,9 +73,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qbjax.controllers.base import Controller, gyro_coupling
-from qbjax.params import Params
-from qbjax.plant import mixer_inv
+from qbjax.core.controllers.base import Controller, gyro_coupling
+from qbjax.core.params import Params
+from qbjax.core.plant import mixer_inv
 
 U1_FLOOR_G = 0.25  # u1 floor of the guarded inversion, as a fraction of g
 

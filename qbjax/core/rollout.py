@@ -19,7 +19,7 @@ rollout's results do not depend on the batch it flies in. Gradients stay finite 
 vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
 
 A scenario's `rough` terms (turbulence, rotor thrust noise and gain errors, ground effect;
-`qbjax.scenario.Rough`) exist in the compiled rollout only when the scenario pytree has
+`qbjax.core.scenario.Rough`) exist in the compiled rollout only when the scenario pytree has
 them: a calm batch flies the program it flew before they existed. Their random sequences
 come from the scenario's key by streams that never meet the sensor noise's
 (`rough_noise`, `rotor_gains`).
@@ -41,14 +41,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qbjax import plant
-from qbjax.controllers import get_controller
-from qbjax.controllers.base import Controller
-from qbjax.errors import ConfigError
-from qbjax.integrators import INTEGRATORS
-from qbjax.params import Params
-from qbjax.reference import Square, reference, reference_window_stats, window_masks
-from qbjax.scenario import (
+from qbjax.core import plant
+from qbjax.core.controllers import get_controller
+from qbjax.core.controllers.base import Controller
+from qbjax.core.integrators import INTEGRATORS
+from qbjax.core.params import Params
+from qbjax.core.reference import Square, reference, reference_window_stats, window_masks
+from qbjax.core.scenario import (
     Rough,
     Scenario,
     effectiveness,
@@ -58,6 +57,7 @@ from qbjax.scenario import (
     thrust_factor,
     wind_accel,
 )
+from qbjax.errors import ConfigError
 
 NOISE_RNGS = ("threefry",)
 
@@ -68,7 +68,7 @@ class SimConfig:
 
     Attributes:
         square: the reference trajectory (altitude, timing, corner smoothing, duration):
-            the thesis `Square` or another of `qbjax.reference.TRAJECTORIES`.
+            the thesis `Square` or another of `qbjax.core.reference.TRAJECTORIES`.
         dt: physics step [s].
         substeps: physics steps per control period (control period = dt * substeps).
         integrator: "rk4" or "euler".
@@ -306,7 +306,7 @@ def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarr
 ROUGH_SLOTS: dict[str, tuple[int, ...]] = {
     "force": (0, 1, 2), "torque": (3, 4, 5), "rotor": (6, 7, 8, 9),
 }
-"""Which normals of `rough_noise` drive each OU term of `qbjax.scenario.Rough`: a term's
+"""Which normals of `rough_noise` drive each OU term of `qbjax.core.scenario.Rough`: a term's
 draws do not depend on which other terms exist."""
 _ROUGH_STREAM = 1  # first counter word of the OU noise's per-period fold (sensors: 0)
 _GAIN_STREAM = 2  # first counter word of the per-rotor gain errors
@@ -567,7 +567,7 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
                 torque = rough.torque.sigma * ou["torque"]
             if "rotor" in ou:
                 eff = eff * thrust_factor(rough.rotor.sigma, ou["rotor"])
-            # The next period's unit states, by the exact OU step (`qbjax.scenario.OU`).
+            # The next period's unit states, by the exact OU step (`qbjax.core.scenario.OU`).
             nxt = split_ou(w_ou)
             ou = {t: ou_step(ou[t], nxt[t], ou_coef[t]) for t in ou}
         if gain is not None:

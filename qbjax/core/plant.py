@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qbjax.params import Params
+from qbjax.core.params import Params
 
 # Indices into the state vector, named as in the thesis.
 X, XD, Y, YD, Z, ZD, TH, THD, PH, PHD, PS, PSD = range(12)

@@ -12,8 +12,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from qbjax.params import Params
-from qbjax.plant import N_RIGID
+from qbjax.core.params import Params
+from qbjax.core.plant import N_RIGID
 
 ABRUPT, INCIPIENT, INTERMITTENT = 0, 1, 2
 EDGE_TOL = 1e-4  # s: resolution of an intermittent fault's edges (control period: 5 ms)
@@ -273,7 +273,7 @@ def thrust_factor(sigma, x):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class GroundEffect:
-    """Cheeseman-Bennett ground effect (`qbjax.plant.ground_effect`).
+    """Cheeseman-Bennett ground effect (`qbjax.core.plant.ground_effect`).
 
     Attributes:
         radius: rotor radius R [m]; 0 gives no effect.
@@ -384,7 +384,7 @@ class Scenario:
         dist: gyroscopic and wind disturbances.
         init: (12,) initial rigid-body state; zeros = resting on the ground at the origin.
         key: PRNG key data (2,) uint32 of the sensor noise; the rollout derives the
-            streams of `rough` from it too (separate streams, see `qbjax.rollout`).
+            streams of `rough` from it too (separate streams, see `qbjax.core.rollout`).
         rough: turbulence, rotor noise and gain errors, ground effect; None (or None
             terms) for none.
     """

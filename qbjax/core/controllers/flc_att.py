@@ -6,7 +6,7 @@ and an attitude loop inverts the diagonal attitude model ``G = diag(l, l, c)``, 
 no extension (eq. 4-9..4-11).
 
 Position loop. Eq. 4-13 reads ``p'' = u1 a(q) - D p' - g e_z`` with ``a`` the thrust
-direction (`qbjax.controllers.flc.thrust_direction`) and ``D = diag(dx, dy, dz)``. The law
+direction (`qbjax.core.controllers.flc.thrust_direction`) and ``D = diag(dx, dy, dz)``. The law
 cancels the modelled drag and gravity and places the poles of the error, per axis
 ``e = p_d - p``:
 
@@ -76,10 +76,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qbjax.controllers.base import Controller, desired_attitude, gyro_coupling
-from qbjax.controllers.flc import poly_gains, thrust_direction
-from qbjax.params import Params
-from qbjax.plant import mixer_inv
+from qbjax.core.controllers.base import Controller, desired_attitude, gyro_coupling
+from qbjax.core.controllers.flc import poly_gains, thrust_direction
+from qbjax.core.params import Params
+from qbjax.core.plant import mixer_inv
 
 TILT_CMD_MAX = 0.5  # rad; largest pitch/roll the position loop may ask for (as SMC, BSC)
 CC_FLOOR = 0.5  # floor of c(phi) c(theta) in the u1 divisor (60 deg of tilt)

@@ -2,7 +2,7 @@
 
 Two sliding-mode controllers and a switch on the fault knowledge:
 
-- before a fault is known: the nominal SMC of eq. 4-24 (`qbjax.controllers.smc`), its
+- before a fault is known: the nominal SMC of eq. 4-24 (`qbjax.core.controllers.smc`), its
   forces allocated by F = Gamma^-1 U;
 - once it is known: a reconfigured SMC with its own gains whose forces "eliminate the lost
   force": delivered forces are (I - K) F (eq. 5-9), so demanding
@@ -15,11 +15,12 @@ The knowledge K comes from one of two sources, chosen when the controller is bui
   ``init_state(gains, nominal, scenario)`` (``scenario.fault``), as in the thesis, which
   switches at the known time with the known magnitude. It switches at the onset of a
   non-zero fault and compensates the fault's true current loss k_i(t).
-- ``"fdd"`` (registered as ``aftc``): the effectiveness estimator of `qbjax.fdd`, fed only
-  the measured states and the commanded forces. It switches at the first detection and
-  from then on compensates the current estimated loss of the rotors flagged at that moment
-  (the flags follow the estimate; see `qbjax.fdd`), so an intermittent fault is compensated
-  while it is present and the reconfigured SMC alone rejects what is left.
+- ``"fdd"`` (registered as ``aftc``): the effectiveness estimator of
+  `qbjax.core.controllers.fdd`, fed only the measured states and the commanded forces. It
+  switches at the first detection and from then on compensates the current estimated loss of
+  the rotors flagged at that moment (the flags follow the estimate; see
+  `qbjax.core.controllers.fdd`), so an intermittent fault is compensated while it is present
+  and the reconfigured SMC alone rejects what is left.
 
 No Python branching on traced values: both controllers run every period and `jnp.where`
 picks one; they share one error integral (the reconfigured SMC takes over the nominal's
@@ -27,7 +28,7 @@ integral at the switch, a bumpless transfer).
 
 Gains. The nominal controller keeps SMC's defaults, so before a fault AFTC flies exactly
 like SMC. The reconfigured controller takes PFTC's loop shape and layer authority
-(`qbjax.controllers.pftc`, sized for 1.5 times a 25 % single-rotor loss): with the loss
+(`qbjax.core.controllers.pftc`, sized for 1.5 times a 25 % single-rotor loss): with the loss
 compensated only the knowledge error (FDD's estimate lags an abrupt fault for ~0.1 s and
 scatters by ~0.01 after it) is left to reject, and keeping PFTC's authority means a wrong
 estimate is rejected at least as well as PFTC rejects an unknown fault. Against PFTC the
@@ -42,13 +43,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qbjax import fdd
-from qbjax.controllers import pftc, smc
-from qbjax.controllers.base import Controller
-from qbjax.controllers.smc import SMCGains, smc_inputs
-from qbjax.params import Params
-from qbjax.plant import mixer_inv
-from qbjax.scenario import Fault, fault_profile, no_fault
+from qbjax.core.controllers import fdd, pftc, smc
+from qbjax.core.controllers.base import Controller
+from qbjax.core.controllers.smc import SMCGains, smc_inputs
+from qbjax.core.params import Params
+from qbjax.core.plant import mixer_inv
+from qbjax.core.scenario import Fault, fault_profile, no_fault
 
 SOURCES = ("fdd", "oracle")
 K_MAX = 0.9  # largest loss the allocation compensates: (1 - k)^-1 stays <= 10
@@ -63,7 +63,7 @@ class AFTCGains:
         nominal: SMC gains used before a fault is known (eq. 4-24, 4-25).
         reconf: SMC gains of the reconfigured controller (lambda_ai, k_api, k_asi of
             eq. 5-21), in SMC's form ``ks sat(s / delta)``.
-        fdd: the effectiveness estimator's tuning (`qbjax.fdd.FDDParams`).
+        fdd: the effectiveness estimator's tuning (`qbjax.core.controllers.fdd.FDDParams`).
         k_max: largest loss the allocation compensates, in [0, 1).
     """
 
@@ -210,8 +210,8 @@ def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, 
 
 
 def diagnostics(state: AFTCState) -> dict[str, jnp.ndarray]:
-    """FDD record (`qbjax.fdd.diagnostics`), its verdict against the true fault, and the
-    time the reconfigured SMC took over.
+    """FDD record (`qbjax.core.controllers.fdd.diagnostics`), its verdict against the true
+    fault, and the time the reconfigured SMC took over.
 
     Adds ``fdd_delay`` (detection - onset; NaN without a detection after the onset),
     ``fdd_false_alarm`` (a detection before the onset, or any detection in a fault-free

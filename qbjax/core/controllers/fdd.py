@@ -54,9 +54,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qbjax.controllers.base import gyro_coupling
-from qbjax.params import Params
-from qbjax.scenario import DEFAULT_SENSOR_SIGMA
+from qbjax.core.controllers.base import gyro_coupling
+from qbjax.core.params import Params
+from qbjax.core.scenario import DEFAULT_SENSOR_SIGMA
 
 VEL_IDX = (5, 7, 9, 11)  # zd, thetad, phid, psid in the 12-state measurement
 N_V = 4  # measured velocity channels
@@ -390,7 +390,7 @@ def detection_report(diag: dict[str, jnp.ndarray], fault) -> dict[str, jnp.ndarr
 
     Args:
         diag: the ``fdd_*`` entries of a rollout's ``out["ctrl"]``.
-        fault: the scenarios' `qbjax.scenario.Fault` (same batch shape).
+        fault: the scenarios' `qbjax.core.scenario.Fault` (same batch shape).
 
     Returns:
         ``delay`` (detection - onset, NaN without a detection after onset),
