@@ -4,7 +4,7 @@
 # calibration (or edit the preset and regenerate) rather than edit this file.
 name: fault15_flight
 seed: 2011
-rollouts: 200
+rollouts: 1000
 controllers: [flc, smc, bsc, pftc, aftc]
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:
@@ -45,3 +45,4 @@ success: {crash_free: true, max_err: 0.5}
 stats: {baseline: smc}
 record: {rollouts: 20, every: 0.1}
 output: results/fault15_flight
+gains_dir: gains_flight

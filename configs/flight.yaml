@@ -36,3 +36,4 @@ success: {crash_free: true, max_err: 0.5}
 stats: {baseline: smc}
 record: {rollouts: 20, every: 0.1}
 output: results/flight
+gains_dir: gains_flight

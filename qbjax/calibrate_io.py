@@ -428,6 +428,9 @@ def generate_study(gen: StudyGen, sections: Mapping[str, Any], preset_path: str,
     raw = dict(_read_yaml(Path(gen.base)) or {})
     raw["name"] = gen.name
     raw["output"] = f"results/{gen.name}"
+    # Gains per world: the study flies the gains tuned in its own world, gains_<preset>/
+    # beside it (a controller without them flies its hand-chosen defaults).
+    raw["gains_dir"] = f"gains_{Path(preset_path).stem}"
     if gen.controllers is not None:
         raw["controllers"] = list(gen.controllers)
     raw["noise"] = copy.deepcopy(dict(sections["noise"]))

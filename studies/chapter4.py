@@ -37,7 +37,13 @@ controller) and the figures ``tracking_<case>.png`` (x, y, z against time with t
 and ``error_<case>.png`` (position error against time); ``config.json`` holds the resolved
 settings.
 
-Usage: python studies/chapter4.py [--out results/chapter4] [--seeds 20]
+``--world flight`` flies the same cases in the calibrated world (`studies/flight_world.py`,
+``configs/presets/flight.yaml``): the two noisy cases get the fitted sensor noise in place of
+`default_noise()` and the fitted turbulence, thrust noise and gain errors and ground effect;
+the three deterministic cases stay as they are (their rough terms at zero intensity).
+Default output then results/chapter4_flight.
+
+Usage: python studies/chapter4.py [--out results/chapter4] [--seeds 20] [--world calm|flight]
 """
 
 from __future__ import annotations
@@ -63,13 +69,17 @@ from qbjax.core.reference import Square  # noqa: E402
 from qbjax.core.rollout import SimConfig, make_rollout, reference_rows  # noqa: E402
 from qbjax.core.scenario import (  # noqa: E402
     DEFAULT_SENSOR_SIGMA,
-    default_noise,
     make_scenario,
     no_disturbance,
     stack,
 )
 from qbjax.plotting import REF_STYLE, STYLE  # noqa: E402
 from qbjax.tables import to_markdown, window_table  # noqa: E402
+
+try:  # run as a script (studies/ on sys.path) or imported as studies.chapter4
+    from flight_world import World, add_world_args, load_world  # noqa: E402
+except ImportError:  # pragma: no cover
+    from studies.flight_world import World, add_world_args, load_world  # noqa: E402
 
 CONTROLLERS = ("flc", "flc_att", "smc", "bsc", "smc_ff", "bsc_ff", "smc_sign")
 # the thesis' order, the FLC variant by FLC; then the variants of SMC and BSC that track the
@@ -104,21 +114,25 @@ def gyro(phase: float):
     )
 
 
-def build_cases(seeds: int):
-    """Scenario batch and the case each entry belongs to (list of names, same length)."""
+def build_cases(seeds: int, world: World | None = None):
+    """Scenario batch and the case each entry belongs to (list of names, same length).
+
+    `world` (default: calm) sets the noisy cases' sensor noise and rough terms."""
+    world = world if world is not None else load_world("calm")
+    calm, noise, rough = world.calm_rough(), world.noise, world.rough
     p0 = nominal_params(drag=False)
     p1 = nominal_params(drag=True)
     # Gyro phase per seed: =U(0, 2 pi), one split for the whole draw.
     phases = np.asarray(jax.random.uniform(jax.random.key(4), (seeds,), maxval=2 * np.pi))
     scs, names = [], []
-    scs.append(make_scenario(p0)), names.append("nominal")
-    scs.append(make_scenario(p1)), names.append("drag")
-    scs.append(make_scenario(p1, dist=gyro(0.0))), names.append("drag+gyro")
+    scs.append(make_scenario(p0, rough=calm)), names.append("nominal")
+    scs.append(make_scenario(p1, rough=calm)), names.append("drag")
+    scs.append(make_scenario(p1, dist=gyro(0.0), rough=calm)), names.append("drag+gyro")
     for s in range(seeds):
-        scs.append(make_scenario(p0, noise=default_noise(), seed=s)), names.append("noise")
+        scs.append(make_scenario(p0, noise=noise, seed=s, rough=rough)), names.append("noise")
     for s in range(seeds):
-        scs.append(make_scenario(p1, noise=default_noise(), dist=gyro(float(phases[s])),
-                                 seed=s))
+        scs.append(make_scenario(p1, noise=noise, dist=gyro(float(phases[s])),
+                                 seed=s, rough=rough))
         names.append("drag+gyro+noise")
     return stack(scs), names
 
@@ -263,22 +277,27 @@ def command_variation(cfg: SimConfig, batch, names, cases=("nominal", "noise")):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results/chapter4")
+    ap.add_argument("--out", default=None,
+                    help="default results/chapter4 (calm), results/chapter4_flight (flight)")
     ap.add_argument("--seeds", type=int, default=20)
+    add_world_args(ap)
     args = ap.parse_args(argv)
-    out_dir = Path(args.out)
+    world = load_world(args.world, args.preset)
+    out_dir = Path(args.out or ("results/chapter4" if args.world == "calm"
+                                else f"results/chapter4_{args.world}"))
     out_dir.mkdir(parents=True, exist_ok=True)
 
     # noise=True everywhere: with sigma = 0 the measurement is exact, and one compiled
     # rollout per controller serves every case.
     cfg = SimConfig(square=Square(altitude=0.4), noise=True, record_every=RECORD_EVERY)
-    batch, names = build_cases(args.seeds)
+    batch, names = build_cases(args.seeds, world)
     outs, timing = run(cfg, batch, names)
     case_order = ("nominal", "drag", "drag+gyro", "noise", "drag+gyro+noise")
 
     resolved = {
         "sim": dataclasses.asdict(cfg),
         "seeds": args.seeds,
+        "world": world.describe(),
         "cases": list(case_order),
         "gyro": {"amp_rad_s": GYRO_AMP, "freq_hz": GYRO_FREQ, "phase": "U(0, 2 pi) per seed"},
         "noise_sigma": list(DEFAULT_SENSOR_SIGMA),

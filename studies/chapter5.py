@@ -36,8 +36,15 @@ candidates of `qbjax.core.controllers.pftc`), ``fdd_uncertainty.csv`` (the FDD o
 true plant off the model by up to 10 % in mass and inertias, 20 % in rotor bandwidth, the
 identified spread of the yaw gain, random gyroscopic disturbance) and ``config.json``.
 
+``--world flight`` flies the three cases in the calibrated world (`studies/flight_world.py`,
+``configs/presets/flight.yaml``): the fitted sensor noise in place of `default_noise()` and
+the fitted turbulence, thrust noise and gain errors and ground effect on every flight; the
+FDD check then samples configs/fault15_flight.yaml and the default output is
+results/chapter5_flight. The PFTC candidates (a design step) stay in the calm world.
+
 Usage: python studies/chapter5.py [--out results/chapter5] [--seeds 20] [--skip-design]
                                   [--uncertain 40] [--study configs/fault15.yaml]
+                                  [--world calm|flight]
 """
 
 from __future__ import annotations
@@ -76,6 +83,11 @@ from qbjax.core.scenario import (  # noqa: E402
 from qbjax.plotting import STYLE, flight_figures  # noqa: E402
 from qbjax.tables import fmt_sig, to_markdown, window_table  # noqa: E402
 
+try:  # run as a script (studies/ on sys.path) or imported as studies.chapter5
+    from flight_world import World, add_world_args, load_world  # noqa: E402
+except ImportError:  # pragma: no cover
+    from studies.flight_world import World, add_world_args, load_world  # noqa: E402
+
 CONTROLLERS = ("smc", "pftc", "aftc_oracle", "aftc")
 LABELS = {"smc": "SMC", "pftc": "PFTC", "aftc_oracle": "AFTC-oracle", "aftc": "AFTC-FDD"}
 FAULT = {"rotor": 4, "k": 0.15, "onset": 20.0}
@@ -112,20 +124,24 @@ def disturbed(key, nominal: Params, seed: int):
     return p, dist
 
 
-def build_cases(seeds: int):
+def build_cases(seeds: int, world: World | None = None):
+    """Scenario batch and case names; `world` (default: calm) sets every flight's sensor
+    noise and rough terms."""
+    world = world if world is not None else load_world("calm")
+    noise, rough = world.noise, world.rough
     nominal = nominal_params()
     fault = rotor_fault(FAULT["rotor"], FAULT["k"], FAULT["onset"])
     key = jax.random.key(5)
     scs, names = [], []
     for s in range(seeds):
-        scs.append(make_scenario(nominal, noise=default_noise(), seed=s))
+        scs.append(make_scenario(nominal, noise=noise, seed=s, rough=rough))
         names.append("healthy")
     for s in range(seeds):
-        scs.append(make_scenario(nominal, noise=default_noise(), seed=s, fault=fault))
+        scs.append(make_scenario(nominal, noise=noise, seed=s, fault=fault, rough=rough))
         names.append("fault")
     for s in range(seeds):
         p, dist = disturbed(key, nominal, s)
-        scs.append(make_scenario(p, noise=default_noise(), seed=s, fault=fault, dist=dist))
+        scs.append(make_scenario(p, noise=noise, seed=s, fault=fault, dist=dist, rough=rough))
         names.append("fault+dist")
     return stack(scs), names
 
@@ -362,23 +378,32 @@ def fdd_under_uncertainty(out_dir: Path, n: int, study_path: str) -> pd.DataFram
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results/chapter5")
+    ap.add_argument("--out", default=None,
+                    help="default results/chapter5 (calm), results/chapter5_flight (flight)")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--skip-design", action="store_true", help="skip the PFTC candidates")
     ap.add_argument("--uncertain", type=int, default=40,
                     help="flights of the FDD check under the uncertainty study (0: skip)")
-    ap.add_argument("--study", default="configs/fault15.yaml",
-                    help="the uncertainty study of that check")
+    ap.add_argument("--study", default=None,
+                    help="the uncertainty study of that check (default configs/fault15.yaml; "
+                    "configs/fault15_flight.yaml with --world flight)")
+    add_world_args(ap)
     args = ap.parse_args(argv)
-    out_dir = Path(args.out)
+    world = load_world(args.world, args.preset)
+    if args.study is None:
+        args.study = ("configs/fault15.yaml" if args.world == "calm"
+                      else f"configs/fault15_{args.world}.yaml")
+    out_dir = Path(args.out or ("results/chapter5" if args.world == "calm"
+                                else f"results/chapter5_{args.world}"))
     out_dir.mkdir(parents=True, exist_ok=True)
 
     cfg = SimConfig(square=Square(altitude=0.5), noise=True, record_every=RECORD_EVERY)
-    batch, names = build_cases(args.seeds)
+    batch, names = build_cases(args.seeds, world)
     outs, timing = run(cfg, batch)
 
     resolved = {
         "sim": dataclasses.asdict(cfg), "seeds": args.seeds, "cases": list(CASES),
+        "world": world.describe(),
         "fault": FAULT, "noise_sigma": list(DEFAULT_SENSOR_SIGMA),
         "fault+dist": {"param_spread": PARAM_SPREAD, "gyro_amp_rad_s": GYRO_AMP,
                        "gyro_freq_hz": GYRO_FREQ, "wind_mean_max": WIND_MEAN,

@@ -16,8 +16,12 @@ Writes under --out (default results/chapter5): ``envelope.csv`` (every flight),
 ``envelope.md`` (survivable loss per controller and rotor, both bounds) and
 ``envelope.png`` (peak error after the onset against k, worst over rotors and seeds).
 
+``--world flight`` flies the grid in the calibrated world (`studies/flight_world.py`,
+``configs/presets/flight.yaml``: the fitted sensor noise, turbulence, thrust noise and gain
+errors, ground effect); default output then results/chapter5_flight.
+
 Usage: python studies/fault_envelope.py [--out results/chapter5] [--seeds 2] [--step 0.02]
-                                        [--plot-only]
+                                        [--plot-only] [--world calm|flight]
 """
 
 from __future__ import annotations
@@ -38,9 +42,14 @@ from qbjax.core.controllers import get_controller  # noqa: E402
 from qbjax.core.params import nominal_params  # noqa: E402
 from qbjax.core.reference import Square  # noqa: E402
 from qbjax.core.rollout import SimConfig, make_rollout  # noqa: E402
-from qbjax.core.scenario import default_noise, make_scenario, rotor_fault, stack  # noqa: E402
+from qbjax.core.scenario import make_scenario, rotor_fault, stack  # noqa: E402
 from qbjax.plotting import STYLE  # noqa: E402
 from qbjax.tables import to_markdown  # noqa: E402
+
+try:  # run as a script (studies/ on sys.path) or imported as studies.fault_envelope
+    from flight_world import add_world_args, load_world  # noqa: E402
+except ImportError:  # pragma: no cover
+    from studies.flight_world import add_world_args, load_world  # noqa: E402
 
 CONTROLLERS = ("smc", "pftc", "aftc_oracle", "aftc")
 LABELS = {"smc": "SMC", "pftc": "PFTC", "aftc_oracle": "AFTC-oracle", "aftc": "AFTC-FDD"}
@@ -61,12 +70,15 @@ def survivable(df: pd.DataFrame, bound: float) -> float:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results/chapter5")
+    ap.add_argument("--out", default=None,
+                    help="default results/chapter5 (calm), results/chapter5_flight (flight)")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--step", type=float, default=0.02)
     ap.add_argument("--plot-only", action="store_true", help="redraw from envelope.csv")
+    add_world_args(ap)
     args = ap.parse_args(argv)
-    out_dir = Path(args.out)
+    out_dir = Path(args.out or ("results/chapter5" if args.world == "calm"
+                                else f"results/chapter5_{args.world}"))
     out_dir.mkdir(parents=True, exist_ok=True)
     if args.plot_only:
         figure(pd.read_csv(out_dir / "envelope.csv"), out_dir / "envelope.png")
@@ -75,8 +87,10 @@ def main(argv=None):
     nominal = nominal_params()
     ks = np.round(np.arange(0.0, K_MAX + 1e-9, args.step), 6)
     grid = [(r, float(k), s) for r in (1, 2, 3, 4) for k in ks for s in range(args.seeds)]
-    batch = stack([make_scenario(nominal, noise=default_noise(), seed=1000 * r + s,
-                                 fault=rotor_fault(r, k, ONSET)) for r, k, s in grid])
+    world = load_world(args.world, args.preset)
+    batch = stack([make_scenario(nominal, noise=world.noise, seed=1000 * r + s,
+                                 fault=rotor_fault(r, k, ONSET), rough=world.rough)
+                   for r, k, s in grid])
     cfg = SimConfig(square=Square(altitude=0.5))
     rows = []
     for c in CONTROLLERS:
@@ -108,8 +122,11 @@ def main(argv=None):
     tab = pd.DataFrame(table).set_index(["controller", "bound [m]"])
     md = ["# Survivable single-rotor loss on the square", "",
           f"Abrupt loss k of one rotor at {ONSET:g} s, k = 0 .. {K_MAX} in steps of "
-          f"{args.step}, {args.seeds} noise seeds per point, default sensor noise, 0.5 m "
-          "square. Survivable: the largest k such that every flight with a loss <= k (every "
+          f"{args.step}, {args.seeds} noise seeds per point, "
+          + ("default sensor noise" if args.world == "calm" else
+             f"the calibrated world ({Path(args.preset).name})")
+          + ", 0.5 m square. Survivable: the largest k such that every flight with a loss "
+          "<= k (every "
           "rotor and seed in the column) is crash-free with its position error under the "
           "bound for the whole flight.", "", to_markdown(tab, sig=3), ""]
     fdd_rows = df[(df.controller == "AFTC-FDD") & (df.k >= 0.1)]
