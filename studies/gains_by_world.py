@@ -153,9 +153,43 @@ def table() -> pd.DataFrame:
                   f"{_fmt_ci(a['diff'], a['diff_lo'], a['diff_hi'], 1e3, 2)} | "
                   f"{_fmt_ci(s['diff'], s['diff_lo'], s['diff_hi'], 100, 1)} | "
                   f"{int(s['a_only'])} / {int(s['b_only'])} | {s['p_value']:.3g} |")
+    md += ["", gains_side_by_side()]
     (OUT / "tables.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return df
+
+
+def _leaves(data, prefix=""):
+    """(dotted field, list of numbers) of a gains file's data, meta left out."""
+    for k, v in data.items():
+        if k == "meta":
+            continue
+        if isinstance(v, dict):
+            yield from _leaves(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", [float(x) for x in (v if isinstance(v, list) else [v])]
+
+
+def gains_side_by_side() -> str:
+    """Calm- and flight-tuned gains per field (per axis x, y, z, theta, phi, psi where the
+    field has six entries), and their ratio flight / calm."""
+    md = ["Tuned gains, calm (configs/gains/) and flight (configs/gains_flight/), per field "
+          "and axis (x, y, z, theta, phi, psi); ratio = flight / calm.", ""]
+    for f in sorted((CONFIGS / "gains_flight").glob("*.yaml")):
+        c = f.stem
+        calm = dict(_leaves(yaml.safe_load((CONFIGS / "gains" / f.name).read_text())))
+        rough = dict(_leaves(yaml.safe_load(f.read_text())))
+        md += [f"### {c.upper()}", "", "| field | calm | flight | ratio |", "|---|---|---|---|"]
+        for k, v in rough.items():
+            if k not in calm:
+                continue
+            a = calm[k]
+            ratio = [b / x if x else float("nan") for x, b in zip(a, v, strict=True)]
+            md.append(f"| {k} | {', '.join(f'{x:.4g}' for x in a)} | "
+                      f"{', '.join(f'{x:.4g}' for x in v)} | "
+                      f"{', '.join(f'{x:.2f}' for x in ratio)} |")
+        md.append("")
+    return "\n".join(md)
 
 
 def provenance() -> None:
