@@ -119,8 +119,9 @@ def table() -> pd.DataFrame:
             summ = pd.read_csv(folder / "summary.csv")
             summ = summ[summ["group"] == "all"]
             for _, r in summ.iterrows():
-                rows.append({"world": world, "kind": kind, "controller": c,
-                             "gains": r["controller"].split("_")[-1], **r.to_dict()})
+                rows.append({"world": world, "kind": kind, **r.to_dict(),
+                             "label": r["controller"], "controller": c,
+                             "gains": r["controller"].split("_")[-1]})
             pr = pd.read_csv(folder / "paired.csv")
             pr = pr[pr["group"] == "all"]
             for _, r in pr.iterrows():
