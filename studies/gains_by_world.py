@@ -56,31 +56,41 @@ def study_name(world: str, c: str) -> str:
     return f"{world}_{c}"
 
 
-def write(rollouts: int = ROLLOUTS) -> list[Path]:
-    """The paired studies: each base study with two entries of one controller."""
+def write(rollouts: int = ROLLOUTS, single: bool = False) -> list[Path]:
+    """The paired studies: each base study with two entries of one controller.
+
+    `single`: also, for a controller without flight gains, its calm gains alone in the
+    calibrated fault study (the world's effect on the calm gains, nothing paired)."""
     STUDY_DIR.mkdir(parents=True, exist_ok=True)
     written = []
     for world, (base, ctrls, kind) in WORLDS.items():
         raw = yaml.safe_load((CONFIGS / base).read_text())
         for c in ctrls:
             files = {k: CONFIGS / d / f"{c}.yaml" for k, d in GAINS.items()}
-            if not all(f.is_file() for f in files.values()):
-                missing = [str(f) for f in files.values() if not f.is_file()]
-                print(f"{world} {c}: skipped (missing {missing})")
+            have = [k for k, f in files.items() if f.is_file()]
+            if have != list(GAINS) and not (single and kind == "flight" and "calm" in have
+                                            and world.startswith("fault15")):
+                print(f"{world} {c}: skipped (no {' '.join(set(GAINS) - set(have))} gains)")
                 continue
             s = dict(raw)
             s.pop("gains_dir", None)  # explicit gains below
             s["name"] = study_name(world, c)
             s["rollouts"] = rollouts
             s["controllers"] = [{"name": c, "label": f"{c}_{k}", "gains": f"../{d}/{c}.yaml"}
-                                for k, d in GAINS.items()]
+                                for k, d in GAINS.items() if k in have]
             s["stats"] = {**(raw.get("stats") or {}), "baseline": f"{c}_calm"}
             s["record"] = {"rollouts": 0}
             s["output"] = f"results/gains_by_world/{study_name(world, c)}"
-            header = (f"# {c.upper()} with its calm-tuned (configs/gains/{c}.yaml) and its "
-                      f"flight-tuned (configs/gains_flight/{c}.yaml) gains,\n# paired on the "
-                      f"same {rollouts} scenarios of {base} ({kind} world).\n# Written by "
-                      "`python studies/gains_by_world.py write`.\n")
+            if have != list(GAINS):
+                header = (f"# {c.upper()} with its calm-tuned gains (configs/gains/{c}.yaml) "
+                          f"alone\n# (no flight-tuned ones), on {rollouts} scenarios of "
+                          f"{base}.\n# Written by `python studies/gains_by_world.py write "
+                          "--single`.\n")
+            else:
+                header = (f"# {c.upper()} with its calm-tuned (configs/gains/{c}.yaml) and its "
+                          f"flight-tuned (configs/gains_flight/{c}.yaml) gains,\n# paired on "
+                          f"the same {rollouts} scenarios of {base} ({kind} world).\n# "
+                          "Written by `python studies/gains_by_world.py write`.\n")
             path = STUDY_DIR / f"{study_name(world, c)}.yaml"
             path.write_text(header + yaml.safe_dump(s, sort_keys=False,
                                                     default_flow_style=None, width=96))
@@ -146,7 +156,8 @@ def table() -> pd.DataFrame:
            "b = flight; negative RMSE: the calm gains track better).", "",
            "| world | controller | dRMSE no crash [mm] | pairs | dRMSE all [mm] | dsuccess [pp] "
            "| calm only / flight only | McNemar p |", "|---|---|---|---:|---|---|---|---:|"]
-    for (world, c), g in pdf.groupby(["world", "controller"], sort=False):
+    for (world, c), g in (pdf.groupby(["world", "controller"], sort=False)
+                          if not pdf.empty else ()):
         m = g.set_index("metric")
         r, a, s = m.loc["rmse"], m.loc["rmse_all"], m.loc["success"]
         md.append(f"| {world} | {c} | {_fmt_ci(r['diff'], r['diff_lo'], r['diff_hi'], 1e3, 3)} "
@@ -235,9 +246,11 @@ def main(argv=None):
     ap.add_argument("what", choices=("write", "run", "table", "provenance"))
     ap.add_argument("--only", nargs="*", default=None, help="controllers or study names")
     ap.add_argument("--n", type=int, default=ROLLOUTS, help="rollouts per entry (write)")
+    ap.add_argument("--single", action="store_true",
+                    help="write: also the calm gains alone where no flight gains exist")
     args = ap.parse_args(argv)
     if args.what == "write":
-        for p in write(args.n):
+        for p in write(args.n, args.single):
             print(p.relative_to(REPO))
     elif args.what == "run":
         run(args.only)
