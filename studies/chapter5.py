@@ -422,7 +422,10 @@ def main(argv=None):
 
     md = ["# Chapter 5 scenario: summary", "",
           f"{int(100 * FAULT['k'])} % loss of rotor {FAULT['rotor']} at {FAULT['onset']:g} s, "
-          f"0.5 m square, default sensor noise, {args.seeds} seeds per case.", ""]
+          f"0.5 m square, "
+          + ("default sensor noise" if args.world == "calm" else
+             f"the calibrated world ({Path(args.preset).name})")
+          + f", {args.seeds} seeds per case.", ""]
     cols = ["case", "controller", "crashed", "rmse", "pf_rmse", "pf_rmse_ci95", "pf_z_rmse",
             "pf_max_err", "pf_max_err_ci95", "pf_max_err_worst", "recovery_time", "effort",
             "sat_time"]
