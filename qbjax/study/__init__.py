@@ -11,6 +11,7 @@ from qbjax.study.base import (
     Invalid,
     Number,
     Schema,
+    Section,
     String,
     Where,
     apply_overrides,
@@ -19,14 +20,16 @@ from qbjax.study.base import (
     count,
     did_you_mean,
     finite,
+    integer,
     load_yaml,
     parse_overrides,
     parse_yaml,
+    section,
     validate,
 )
 
 __all__ = [
-    "Bool", "Finite", "Integer", "Invalid", "Number", "Schema", "String", "Where",
+    "Bool", "Finite", "Integer", "Invalid", "Number", "Schema", "Section", "String", "Where",
     "apply_overrides", "blame_override", "config_error", "count", "did_you_mean", "finite",
-    "load_yaml", "parse_overrides", "parse_yaml", "validate",
+    "integer", "load_yaml", "parse_overrides", "parse_yaml", "section", "validate",
 ]

@@ -10,11 +10,14 @@ The API:
   UTF-8 and duplicate mapping keys at any depth (naming the key and both lines), and reads
   ``1e-3`` as the number it spells (YAML 1.2; YAML 1.1 makes it a string).
 - `Schema`: the base model: unknown keys are errors with a "did you mean" suggestion
-  (`difflib`), instances are frozen, a non-mapping section is named as such.
+  (`difflib`), instances are frozen, a non-mapping section is named as such. `Section`
+  (with the `section` decorator) is the same as a frozen pydantic dataclass, for a section
+  that callers also treat as a plain dataclass (``dataclasses.replace``).
 - Number types for fields: `Number` (may be infinite), `Finite`, `Integer`, and the
-  factories `finite(gt=, ge=, lt=, le=)` and `count(hi, what)`; every one accepts a
-  number-like string (``"1e-3"``, what other YAML readers hand over) and refuses booleans,
-  NaN and, except `Number`, infinities. `Bool` and `String` refuse what is not one.
+  factories `finite(gt=, ge=, lt=, le=)`, `integer(ge=, le=)` and `count(hi, what)`;
+  every one accepts a number-like string (``"1e-3"``, what other YAML readers hand over)
+  and refuses booleans, NaN and, except `Number`, infinities. `Bool` and `String` refuse
+  what is not one.
 - `Invalid(reason, *loc)`: raised inside a validator to point at a sub-field
   (``raise Invalid("must be >= low", "high")``).
 - `validate(model, data, file=..., overrides=...)`: the model instance, or `ConfigError`;
@@ -26,6 +29,7 @@ The API:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import functools
 import math
@@ -34,15 +38,24 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
+import pydantic.dataclasses
 import yaml
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    model_validator,
+)
 
 from qbjax.errors import ConfigError
 
 __all__ = [
-    "Bool", "Finite", "Integer", "Invalid", "Number", "Schema", "String", "Where",
+    "Bool", "Finite", "Integer", "Invalid", "Number", "Schema", "Section", "String", "Where",
     "apply_overrides", "blame_override", "config_error", "count", "did_you_mean", "finite",
-    "load_yaml", "parse_overrides", "parse_yaml", "validate",
+    "integer", "load_yaml", "parse_overrides", "parse_yaml", "section", "validate",
 ]
 
 
@@ -192,7 +205,7 @@ def _reason(err: Mapping[str, Any]) -> tuple[tuple, str]:
         return (), "required"
     if t == "extra_forbidden":
         return (), "unknown key"
-    if t in ("model_type", "model_attributes_type", "dict_type"):
+    if t in ("model_type", "model_attributes_type", "dict_type", "dataclass_type"):
         return (), f"expected a mapping, got {_show(got)}"
     if t in ("list_type", "tuple_type"):
         return (), f"expected a list, got {_show(got)}"
@@ -210,9 +223,10 @@ def _reason(err: Mapping[str, Any]) -> tuple[tuple, str]:
     if t == "union_tag_invalid":
         tags = ctx.get("expected_tags", "").replace("'", "").replace("dist:", "")
         tags = ", ".join(x.strip() for x in tags.split(",") if x.strip() != "number")
-        if not isinstance(got, Mapping):
-            return (), f"expected a number or a distribution, got {_show(got)}"
-        return ("dist",), f"must be one of {tags}; got {ctx.get('tag', '').removeprefix('dist:')!r}"
+        tag = str(ctx.get("tag", "")).removeprefix("dist:")
+        if tag == "missing":
+            return (), f"a distribution needs `dist:` (one of {tags})"
+        return ("dist",), f"must be one of {tags}; got {tag!r}"
     bounds = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
               "less_than_equal": "<="}
     if t in bounds:
@@ -231,7 +245,7 @@ def _loc_part(p) -> str | None:
     """A pydantic location element as a field name (None: a union's tag or a wrapper)."""
     if isinstance(p, int):
         return str(p)
-    return None if p.startswith("dist:") or "[" in p else p
+    return None if ":" in p or "[" in p else p
 
 
 def config_error(exc: ValidationError, file: str | None, *, prefix: Sequence[str] = (),
@@ -260,19 +274,22 @@ def config_error(exc: ValidationError, file: str | None, *, prefix: Sequence[str
     return blame_override(out, overrides, file) if overrides else out
 
 
-def validate(model: type[BaseModel], data: Any, *, file: str | None = None,
+def validate(model: Any, data: Any, *, file: str | None = None,
              prefix: Sequence[str] = (), overrides: Mapping[str, Any] | None = None,
              context: Mapping[str, Any] | None = None):
     """``model.model_validate(data)``, with its errors as `ConfigError` (`config_error`).
 
     Args:
-        model: the schema.
+        model: the schema: a `Schema` subclass, a `section` dataclass or any type pydantic
+            validates (through a `TypeAdapter`).
         data: the plain data (from `load_yaml`).
         file, prefix, overrides: as in `config_error`.
         context: pydantic validation context (validators read it from ``info.context``).
     """
     try:
-        return model.model_validate(data, context=dict(context or {}))
+        if isinstance(model, type) and issubclass(model, BaseModel):
+            return model.model_validate(data, context=dict(context or {}))
+        return TypeAdapter(model).validate_python(data, context=dict(context or {}))
     except ValidationError as exc:
         raise config_error(exc, file, prefix=prefix, overrides=overrides) from None
 
@@ -328,6 +345,11 @@ def finite(*, gt: float | None = None, ge: float | None = None, lt: float | None
                      BeforeValidator(functools.partial(_to_number, finite_only=True))]
 
 
+def integer(*, ge: int | None = None, le: int | None = None):
+    """An `Integer` type with bounds."""
+    return Annotated[int, Field(ge=ge, le=le), BeforeValidator(_to_int)]
+
+
 def count(hi: int, what: str, *, ge: int = 0):
     """An integer type in ``[ge, hi]``: a count such as rollouts, whose absurd values (``1e30``)
     are refused as ``at most <hi> <what>``."""
@@ -357,6 +379,21 @@ String = Annotated[str, BeforeValidator(_to_str)]
 # --- The base model --------------------------------------------------------------------
 
 
+def _known_keys(data: Any, allowed: Sequence[str]) -> Any:
+    """`data` as a mapping whose keys are all in `allowed` (else `Invalid`, with a suggestion)."""
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise Invalid(f"expected a mapping, got {_show(data)}")
+    for k in data:
+        if not isinstance(k, str):
+            raise Invalid(f"keys must be strings, got {k!r}")
+        if k not in allowed:
+            hint = did_you_mean(k, allowed)
+            raise Invalid(f"unknown key;{hint or ''} allowed: {', '.join(allowed)}", k)
+    return data
+
+
 class Schema(BaseModel):
     """Base of every config section: frozen, unknown keys refused with a suggestion.
 
@@ -372,24 +409,30 @@ class Schema(BaseModel):
     def _known_keys(cls, data: Any) -> Any:
         if isinstance(data, BaseModel):
             return data
-        if data is None:
-            return {}
-        if not isinstance(data, Mapping):
-            raise Invalid(f"expected a mapping, got {_show(data)}")
-        allowed = [n for n, f in cls.model_fields.items()]
-        allowed += [f.alias for f in cls.model_fields.values() if f.alias]
-        for k in data:
-            if not isinstance(k, str):
-                raise Invalid(f"keys must be strings, got {k!r}")
-            if k not in allowed:
-                names = [n for n in allowed if not n.startswith("_")]
-                hint = did_you_mean(k, names)
-                raise Invalid(f"unknown key;{hint or ''} allowed: {', '.join(names)}", k)
-        return data
+        allowed = [*cls.model_fields, *(f.alias for f in cls.model_fields.values() if f.alias)]
+        return _known_keys(data, allowed)
 
     def given(self) -> dict[str, Any]:
         """The fields the file gave (not the defaults), as attributes."""
         return {k: getattr(self, k) for k in self.model_fields_set}
+
+
+section = functools.partial(pydantic.dataclasses.dataclass, frozen=True,
+                            config=ConfigDict(extra="forbid"))
+"""Decorator of a config section that is also a plain frozen dataclass (``dataclasses.replace``
+and ``asdict`` work): a pydantic dataclass validated as `Schema` is. Subclass `Section`."""
+
+
+@section
+class Section:
+    """Base of `section` dataclasses: unknown keys refused with a suggestion."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data: Any) -> Any:
+        if dataclasses.is_dataclass(data) and not isinstance(data, Mapping):
+            return data
+        return _known_keys(data, [f.name for f in dataclasses.fields(cls)])
 
 
 # --- --set overrides -------------------------------------------------------------------
