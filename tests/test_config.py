@@ -8,7 +8,10 @@ import pytest
 import yaml
 
 from qbjax.cli.main import main
-from qbjax.config import (
+from qbjax.core.controllers import REGISTRY, get_controller
+from qbjax.core.params import IDENTIFIED, Params
+from qbjax.errors import ConfigError
+from qbjax.study import (
     DEFAULT_GAINS_DIR,
     load_gains,
     load_study,
@@ -17,9 +20,6 @@ from qbjax.config import (
     study_hashes,
     study_to_dict,
 )
-from qbjax.core.controllers import REGISTRY, get_controller
-from qbjax.core.params import IDENTIFIED, Params
-from qbjax.errors import ConfigError
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 GOOD = {

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from qbjax.config import parse_study
 from qbjax.core.params import Params
-from qbjax.sampling import factor_table, sample_scenarios
+from qbjax.study import parse_study
+from qbjax.study.sampling import factor_table, sample_scenarios
 
 N = 4000
 STUDY = {

@@ -174,6 +174,38 @@ those of a MEMS IMU after the usual complementary filtering.
 """
 
 
+CHANNELS: tuple[str, ...] = (
+    "x", "xd", "y", "yd", "z", "zd", "theta", "thetad", "phi", "phid", "psi", "psid",
+)
+"""Rigid-body state channels in the plant's order: what the sensors measure (`Noise`) and
+the initial state; a study file names them."""
+
+CHANNEL_GROUPS: dict[str, tuple[str, ...]] = {
+    "position": ("x", "y", "z"),
+    "velocity": ("xd", "yd", "zd"),
+    "attitude": ("theta", "phi", "psi"),
+    "rates": ("thetad", "phid", "psid"),
+    "all": CHANNELS,
+}
+"""Named groups of `CHANNELS` (a study's noise section sets a group at once)."""
+
+FAULT_SHAPE_NAMES: tuple[str, ...] = tuple(FAULT_SHAPES)
+"""The fault shapes by name, in the order of their codes (`Fault.shape`)."""
+
+DISTURBANCE_FIELDS: tuple[str, ...] = (
+    "gyro_mean", "gyro_amp", "gyro_freq", "gyro_phase",
+    "wind_x", "wind_y", "wind_z", "gust_x", "gust_y", "gust_z", "gust_freq", "gust_phase",
+    "turb_force_sigma_x", "turb_force_sigma_y", "turb_force_sigma_z", "turb_force_tau",
+    "turb_torque_sigma_theta", "turb_torque_sigma_phi", "turb_torque_sigma_psi",
+    "turb_torque_tau", "rotor_noise_sigma", "rotor_noise_tau", "rotor_gain_std",
+    "ground_effect_radius", "ground_effect_height",
+)
+"""The scalar disturbance factors by name: `Disturbance` with wind and gust split by axis,
+then the terms of a real indoor flight (`Rough`: turbulent force and torque per axis, rotor
+thrust noise, thrust-gain error, ground effect). Study files and the ``dist_*`` columns
+use these names."""
+
+
 def default_noise(scale: float = 1.0, dtype=jnp.float32) -> Noise:
     """`DEFAULT_SENSOR_SIGMA` times `scale`, no bias, no delay."""
     sigma = jnp.asarray(DEFAULT_SENSOR_SIGMA, dtype) * scale

@@ -49,6 +49,7 @@ from pydantic import (
     ValidationError,
     model_validator,
 )
+from pydantic_core import ArgsKwargs
 
 from qbjax.errors import ConfigError
 
@@ -430,9 +431,13 @@ class Section:
     @model_validator(mode="before")
     @classmethod
     def _known_keys(cls, data: Any) -> Any:
+        names = [f.name for f in dataclasses.fields(cls)]
+        if isinstance(data, ArgsKwargs):  # built in Python: Section(duration=2.0)
+            _known_keys(data.kwargs or {}, names)
+            return data
         if dataclasses.is_dataclass(data) and not isinstance(data, Mapping):
             return data
-        return _known_keys(data, [f.name for f in dataclasses.fields(cls)])
+        return _known_keys(data, names)
 
 
 # --- --set overrides -------------------------------------------------------------------

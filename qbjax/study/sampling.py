@@ -8,7 +8,7 @@ in, the device it runs on, the other factors of the study, nor the controller. E
 controller flies the same scenarios (common random numbers), so controller comparisons are
 paired, scenario by scenario.
 
-The distributions come from the study (`qbjax.config.Dist`); `draw` states each kind.
+The distributions come from the study (`qbjax.study.Distribution`); `draw` states each kind.
 """
 
 from __future__ import annotations
@@ -24,18 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
-from qbjax.config import (
+from qbjax.core.params import PARAM_NAMES, Params
+from qbjax.core.scenario import (
     CHANNELS,
     DISTURBANCE_FIELDS,
     FAULT_SHAPE_NAMES,
-    ROUGH_FIELDS,
-    SCENARIO_KEYS,
-    Dist,
-    Study,
-    study_to_dict,
-)
-from qbjax.core.params import PARAM_NAMES, Params
-from qbjax.core.scenario import (
     FAULT_SHAPES,
     OU,
     Disturbance,
@@ -45,6 +38,9 @@ from qbjax.core.scenario import (
     Rough,
     Scenario,
 )
+from qbjax.study.distribution import Distribution
+from qbjax.study.schema import ROUGH_FIELDS
+from qbjax.study.study import SCENARIO_KEYS, Study
 
 ROUGH_TERMS: dict[str, tuple[str, ...]] = {
     "force": ("turb_force_sigma_x", "turb_force_sigma_y", "turb_force_sigma_z"),
@@ -87,7 +83,7 @@ def _unit_uniform(keys: jax.Array, dtype) -> jax.Array:
     return jax.vmap(lambda k: jax.random.uniform(k, (), dtype))(keys) + half
 
 
-def _normal_bounds(dist: Dist) -> tuple[float, float] | None:
+def _normal_bounds(dist: Distribution) -> tuple[float, float] | None:
     """Standardised truncation [lo, hi] of a normal-based kind (None: not normal-based)."""
     if dist.kind == "normal":
         return -math.inf, math.inf
@@ -99,7 +95,7 @@ def _normal_bounds(dist: Dist) -> tuple[float, float] | None:
     return None
 
 
-def draw(dist: Dist, u: jax.Array, z: jax.Array | None = None) -> jax.Array:
+def draw(dist: Distribution, u: jax.Array, z: jax.Array | None = None) -> jax.Array:
     """The draw of `dist` for a unit uniform `u` in (0, 1), by inverse CDF.
 
     The kind is static (chosen while tracing). fixed: the value. uniform: ``U(low, high)``.
@@ -142,9 +138,9 @@ def draw(dist: Dist, u: jax.Array, z: jax.Array | None = None) -> jax.Array:
     raise AssertionError(k)
 
 
-def random_factors(study: Study) -> dict[str, Dist]:
+def random_factors(study: Study) -> dict[str, Distribution]:
     """Every random factor of the study, by stream name, with its distribution."""
-    f: dict[str, Dist] = {}
+    f: dict[str, Distribution] = {}
     for name, d in study.uncertainty.items():
         f[f"params.{name}"] = d
     for c in CHANNELS:
@@ -158,12 +154,13 @@ def random_factors(study: Study) -> dict[str, Dist]:
     if study.fault is not None:
         fs = study.fault
         n = len(fs.rotor)
-        f["fault.present"] = Dist("uniform", low=0.0, high=1.0)
-        f["fault.rotor"] = Dist("choice", values=tuple(float(r) for r in fs.rotor),
+        f["fault.present"] = Distribution("uniform", low=0.0, high=1.0)
+        f["fault.rotor"] = Distribution("choice", values=tuple(float(r) for r in fs.rotor),
                                 weights=(1.0,) * n)
         f["fault.magnitude"] = fs.magnitude
         f["fault.onset"] = fs.onset
-        f["fault.shape"] = Dist("choice", values=tuple(float(FAULT_SHAPES[s]) for s in fs.shape))
+        f["fault.shape"] = Distribution("choice",
+                                        values=tuple(float(FAULT_SHAPES[s]) for s in fs.shape))
         f["fault.ramp"] = fs.ramp
         f["fault.period"] = fs.period
         f["fault.duty"] = fs.duty
@@ -281,7 +278,7 @@ def make_sampler(study: Study):
 
     Compiled samplers are cached by the study's resolved config.
     """
-    r = study_to_dict(study)
+    r = study._plain  # the study's resolved form, computed once per study
     key = json.dumps({k: r[k] for k in SCENARIO_KEYS}, sort_keys=True, default=str)
     if key not in _SAMPLERS:
         if len(_SAMPLERS) >= 8:

@@ -1,0 +1,662 @@
+"""The schema of a study file: one pydantic model per section, defaults stated once.
+
+`StudyFile` is the file as written (every section optional except ``controllers``);
+`qbjax.study.resolve` turns it into the resolved `qbjax.study.Study`. The sections that
+mean the same before and after resolution (`Sim`, `Success`, `Stats`, `Record`,
+`Execution`) are frozen dataclasses validated by pydantic (`qbjax.study.base.Section`), and
+are the resolved study's parts as they are. Rules across fields are model validators; rules
+across sections (the fault's onset within the flight, the recording step a whole number of
+control periods, an uncertain parameter that must stay positive) are `StudyFile`'s.
+
+The JSON Schema of `StudyFile` (``qbjax schema``) lets an editor complete and check a study.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BeforeValidator,
+    Discriminator,
+    Field,
+    Tag,
+    WithJsonSchema,
+    create_model,
+    model_validator,
+)
+
+from qbjax.core.params import PARAM_NAMES, Params
+from qbjax.core.scenario import CHANNEL_GROUPS, CHANNELS, DISTURBANCE_FIELDS, FAULT_SHAPE_NAMES
+from qbjax.study.base import (
+    Bool,
+    Finite,
+    Invalid,
+    Schema,
+    Section,
+    String,
+    _to_int,
+    count,
+    finite,
+    integer,
+    section,
+)
+from qbjax.study.distribution import Distribution, DistributionInput, resolve
+
+MAX_ROLLOUTS = 100_000_000
+"""Most rollouts per controller one study may ask for (10^8 flights: hours on a GPU);
+``rollouts: 1e30`` is a typo, not a study."""
+
+DRAG_FIELDS: tuple[str, ...] = ("dx", "dy", "dz", "dtheta", "dphi", "dpsi")
+
+POSITIVE_PARAMS: tuple[str, ...] = ("m", "Jx", "Jy", "Jz", "l", "omega_act", "F_max", "Ka", "g")
+"""Params fields that must stay > 0 (the others >= 0)."""
+
+NOT_IN_MODEL: dict[str, str] = {
+    "Ka": "the plant takes rotor forces, not PWM (F = Ka * PWM is never formed), so an "
+          "uncertain Ka would change nothing; sample F_max (thrust limit) or omega_act "
+          "(rotor bandwidth) instead",
+}
+"""Params fields the plant never reads: the controllers command rotor forces F directly, so
+sampling one would silently change nothing."""
+
+ROUGH_FIELDS: dict[str, tuple[float, float, float]] = {
+    # field: (default, low, high) of every draw; units in qbjax.study's docstring.
+    "turb_force_sigma_x": (0.0, 0.0, 10.0),
+    "turb_force_sigma_y": (0.0, 0.0, 10.0),
+    "turb_force_sigma_z": (0.0, 0.0, 10.0),
+    "turb_force_tau": (0.5, 0.01, 10.0),
+    "turb_torque_sigma_theta": (0.0, 0.0, 100.0),
+    "turb_torque_sigma_phi": (0.0, 0.0, 100.0),
+    "turb_torque_sigma_psi": (0.0, 0.0, 100.0),
+    "turb_torque_tau": (0.1, 0.01, 10.0),
+    "rotor_noise_sigma": (0.0, 0.0, 1.0),
+    "rotor_noise_tau": (0.05, 0.01, 10.0),
+    "rotor_gain_std": (0.0, 0.0, 0.5),
+    "ground_effect_radius": (0.0, 0.0, 1.0),
+    "ground_effect_height": (0.15, 0.0, 2.0),
+}
+"""Disturbance factors of a real indoor flight (`qbjax.core.scenario.Rough`): default when not
+given, and the interval every draw must lie in (intensities >= 0, correlation times in
+0.01..10 s). The defaults of the correlation times and the rotor height are those of
+`qbjax.core.scenario.ROUGH_DEFAULTS`."""
+
+assert tuple(ROUGH_FIELDS) == DISTURBANCE_FIELDS[-len(ROUGH_FIELDS):]
+
+DISCRETE_COLUMNS: tuple[str, ...] = ("fault_rotor", "fault_shape", "noise_delay")
+"""Rollouts columns a group may split by value (others need bin edges)."""
+
+SUCCESS_METRICS: tuple[str, ...] = ("max_err", "rmse", "pf_rmse", "pf_max_err", "recovery_time")
+
+FACTOR_COLUMNS: tuple[str, ...] = (
+    *(f"p_{n}" for n in PARAM_NAMES),
+    *(f"noise_sigma_{c}" for c in CHANNELS), *(f"noise_bias_{c}" for c in CHANNELS),
+    "noise_delay",
+    *(f"dist_{f}" for f in DISTURBANCE_FIELDS),
+    *(f"init_{c}" for c in CHANNELS),
+    "fault_rotor", "fault_k", "fault_onset", "fault_shape", "fault_ramp", "fault_period",
+    "fault_duty",
+)
+"""The rollouts columns that describe a sampled scenario (what ``groups`` may use)."""
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def _checked(d: Any, lo: float, hi: float, what: str, *loc) -> Distribution:
+    """`d` resolved, every draw in [lo, hi] (else `Invalid` at `loc`)."""
+    dist = resolve(d)
+    try:
+        dist.within(lo, hi, what)
+    except Invalid as exc:
+        raise Invalid(exc.reason, *loc) from None
+    return dist
+
+
+# --- sim -------------------------------------------------------------------------------
+
+
+@section
+class Sim(Section):
+    """Rollout settings (`qbjax.core.rollout.SimConfig` is built from them, with the
+    reference: `qbjax.study.Study.sim_config`).
+
+    Attributes:
+        duration: flight [s].
+        physics_rate: integrator steps per second [Hz].
+        control_rate: controller rate [Hz]; divides physics_rate.
+        altitude: reference altitude z* [m].
+        drag: drag coefficients in the nominal model (and the truth).
+        dtype: float32 or float64.
+        integrator: rk4 or euler.
+        tilt_crash: |pitch| or |roll| beyond this is a crash [deg].
+        touchdown_crash: touching the ground faster than this is a crash [m/s].
+        flyaway: a position error beyond this is a crash [m].
+        recovery_tol: error a faulty flight must return under to count as recovered [m].
+    """
+
+    duration: finite(gt=0) = 84.0
+    physics_rate: finite(gt=0) = 400.0
+    control_rate: finite(gt=0) = 200.0
+    altitude: finite(gt=0, le=10) = 0.4
+    drag: Bool = True
+    dtype: Literal["float32", "float64"] = "float32"
+    integrator: Literal["rk4", "euler"] = "rk4"
+    tilt_crash: finite(gt=0, le=90) = 60.0
+    touchdown_crash: finite(gt=0) = 1.0
+    flyaway: finite(gt=0) = 3.0
+    recovery_tol: finite(gt=0) = 0.05
+
+    @model_validator(mode="after")
+    def _whole_periods(self):
+        ratio = self.physics_rate / self.control_rate
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise Invalid(f"must divide physics_rate ({self.physics_rate} Hz) a whole number "
+                          "of times", "control_rate")
+        nc = self.duration / self.dt_control
+        if abs(nc - round(nc)) > 1e-6:
+            raise Invalid(f"{self.duration} s is not a whole number of control periods "
+                          f"({self.dt_control} s)", "duration")
+        return self
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.physics_rate
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.physics_rate / self.control_rate))
+
+    @property
+    def dt_control(self) -> float:
+        return self.substeps / self.physics_rate
+
+    @property
+    def n_control(self) -> int:
+        return int(round(self.duration / self.dt_control))
+
+
+# --- controllers -----------------------------------------------------------------------
+
+
+class ControllerEntry(Schema):
+    """One controller: a registry name, ``module:attribute`` or an entry point name."""
+
+    name: String
+    label: String | None = None
+    knowledge: Literal["fdd", "oracle"] | None = None
+    gains: String | None = None
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.knowledge is not None and self.name not in ("aftc", "aftc_oracle"):
+            raise Invalid(f"only the aftc has a fault-knowledge source, not {self.name}",
+                          "knowledge")
+        if self.label is not None and not _NAME_RE.match(self.label):
+            raise Invalid("letters, digits, '_', '-' and '.' only", "label")
+        return self
+
+
+def _controller_tag(v: Any) -> str:
+    return "controller:name" if isinstance(v, str) else "controller:entry"
+
+
+ControllerInput = Annotated[
+    Annotated[String, Tag("controller:name")] | Annotated[ControllerEntry, Tag("controller:entry")],
+    Discriminator(_controller_tag),
+]
+
+
+def _listed(v: Any) -> Any:
+    return [v] if isinstance(v, str) else v
+
+
+Controllers = Annotated[list[ControllerInput], Field(min_length=1), BeforeValidator(_listed)]
+
+
+# --- model parameters and their uncertainty --------------------------------------------
+
+
+def _params_fields() -> dict[str, Any]:
+    return {n: (finite(gt=0) if n in POSITIVE_PARAMS else finite(ge=0)) | None
+            for n in PARAM_NAMES}
+
+
+ParamsSection = create_model(
+    "ParamsSection", __base__=Schema, __doc__="Nominal values that differ from "
+    "`qbjax.core.params.Params` (the controllers' model).",
+    **{n: (t, None) for n, t in _params_fields().items()},
+)
+
+
+class _Uncertainty(Schema):
+    @model_validator(mode="after")
+    def _check(self):
+        for k, why in NOT_IN_MODEL.items():
+            if getattr(self, k) is not None:
+                raise Invalid(f"not an uncertain parameter: {why}", k)
+        if self.drag is not None:
+            for f in DRAG_FIELDS:
+                if getattr(self, f) is not None:
+                    raise Invalid("given both on its own and through `drag`", f)
+        return self
+
+    def items(self) -> list[tuple[str, Any]]:
+        """(Params field, distribution as written), ``drag`` spread over its six fields."""
+        out = []
+        for k in type(self).model_fields:
+            v = getattr(self, k)
+            if v is None:
+                continue
+            out += [(f, v) for f in DRAG_FIELDS] if k == "drag" else [(k, v)]
+        return out
+
+
+Uncertainty = create_model(
+    "Uncertainty", __base__=_Uncertainty, __doc__="The true plant's parameters: per "
+    "`Params` field (or `drag`: all six drag coefficients) a distribution; pct is "
+    "relative to the nominal value.",
+    **{n: (DistributionInput | None, None) for n in (*PARAM_NAMES, "drag")},
+)
+
+
+def resolve_uncertainty(section: Any, nominal: Params) -> dict[str, Distribution]:
+    """The uncertainty as absolute distributions (raises `Invalid` naming the key).
+
+    Args:
+        section: a validated `Uncertainty`.
+        nominal: the nominal parameters pct is relative to.
+    """
+    out: dict[str, Distribution] = {}
+    for f, v in section.items():
+        key = "drag" if f in DRAG_FIELDS and section.drag is not None else f
+        try:
+            dist = resolve(v, float(getattr(nominal, f)), f)
+        except Invalid as exc:
+            raise Invalid(exc.reason, key, *exc.loc) from None
+        lo, _ = dist.support()
+        if f in POSITIVE_PARAMS and lo <= 0 and dist.kind != "normal":
+            raise Invalid(f"{f} must stay > 0; this distribution reaches {lo:g}", key)
+        if f not in POSITIVE_PARAMS and lo < 0 and dist.kind != "normal":
+            raise Invalid(f"{f} must stay >= 0; this distribution reaches {lo:g}", key)
+        out[f] = dist
+    return out
+
+
+# --- noise -----------------------------------------------------------------------------
+
+
+class ChannelNoiseInput(Schema):
+    """One channel's (or group's) noise: sigma [unit of the channel] and bias."""
+
+    sigma: DistributionInput | None = None
+    bias: DistributionInput | None = None
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.sigma is not None:
+            _checked(self.sigma, 0.0, math.inf, "sigma (a standard deviation)", "sigma")
+        return self
+
+
+class _Noise(Schema):
+    preset: Literal["default", "none"] = "none"
+    scale: finite(ge=0) | None = None
+    delay: DistributionInput = 0.0
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.scale is not None and self.preset == "none":
+            raise Invalid("scale multiplies a preset; set preset: default", "scale")
+        delay = resolve(self.delay)
+        lo, hi = delay.support()
+        if lo < 0 or not math.isfinite(hi):
+            raise Invalid(f"delay must lie in [0, inf) and be bounded; this distribution "
+                          f"reaches [{lo:g}, {hi:g}]", "delay")
+        if hi > 1.0:
+            raise Invalid(f"at most 1 s of sensor delay, got up to {hi:g} s", "delay")
+        return self
+
+
+NoiseSection = create_model(
+    "NoiseSection", __base__=_Noise, __doc__="Sensors: measured = true(t - delay) + bias + "
+    "sigma N(0, 1), per channel or group; a channel overrides its group.",
+    **{n: (ChannelNoiseInput | None, None) for n in (*CHANNEL_GROUPS, *CHANNELS)},
+)
+
+
+# --- disturbance, initial state --------------------------------------------------------
+
+
+class _Disturbance(Schema):
+    @model_validator(mode="after")
+    def _check(self):
+        for k in type(self).model_fields:
+            v = getattr(self, k)
+            if v is None:
+                continue
+            if k in ("gyro_amp", "gyro_freq", "gust_freq"):
+                _checked(v, 0.0, math.inf, k, k)
+            if k in ROUGH_FIELDS:
+                _, lo, hi = ROUGH_FIELDS[k]
+                what = ("the correlation time [s]" if k.endswith("_tau") else
+                        "the rotor height [m]" if k == "ground_effect_height" else
+                        f"{k} (an intensity, >= 0)")
+                _checked(v, lo, hi, what, k)
+        return self
+
+
+DisturbanceSection = create_model(
+    "DisturbanceSection", __base__=_Disturbance, __doc__="Disturbance factors "
+    "(`qbjax.core.scenario.DISTURBANCE_FIELDS`), each a distribution.",
+    **{n: (DistributionInput | None, None) for n in DISTURBANCE_FIELDS},
+)
+
+InitialSection = create_model(
+    "InitialSection", __base__=Schema, __doc__="Initial state per channel (at rest on the "
+    "ground otherwise).",
+    **{n: (DistributionInput | None, None) for n in CHANNELS},
+)
+
+
+def given_dists(section: Any) -> dict[str, Distribution]:
+    """The distributions a section of factors gives, resolved, in file order."""
+    return {k: resolve(getattr(section, k)) for k in type(section).model_fields
+            if getattr(section, k) is not None}
+
+
+# --- fault -----------------------------------------------------------------------------
+
+
+def _rotors(v: Any) -> Any:
+    if v == "random":
+        return (1, 2, 3, 4)
+    if isinstance(v, list):
+        if not v:
+            raise Invalid("expected 1..4, `random`, or a non-empty list")
+        return tuple(_rotor(r, i) for i, r in enumerate(v))
+    if isinstance(v, str) and not re.match(r"^\s*[+-]?\d+(\.0*)?\s*$", v):
+        raise Invalid(f"expected 1..4, `random`, or a list; got {v!r}")
+    return (_rotor(v),)
+
+
+def _rotor(v: Any, *loc) -> int:
+    try:
+        r = _to_int(v)
+    except Invalid as exc:
+        raise Invalid(exc.reason, *loc) from None
+    if not 1 <= r <= 4:
+        raise Invalid(f"must be {'>= 1' if r < 1 else '<= 4'}, got {r}", *loc)
+    return r
+
+
+_ROTOR_SCHEMA = {"anyOf": [{"type": "integer", "minimum": 1, "maximum": 4},
+                           {"const": "random"},
+                           {"type": "array", "minItems": 1,
+                            "items": {"type": "integer", "minimum": 1, "maximum": 4}}]}
+_SHAPES = Literal["abrupt", "incipient", "intermittent"]
+assert _SHAPES.__args__ == FAULT_SHAPE_NAMES
+
+
+class FaultSection(Schema):
+    """Loss of effectiveness of one rotor (`qbjax.core.scenario.Fault`).
+
+    Attributes:
+        rotor: 1..4, ``random`` (uniform), or a list to draw from.
+        magnitude: k in [0, 1]; a number or a distribution.
+        onset: [s], within the flight.
+        shape: abrupt | incipient | intermittent, or a list to draw from.
+        ramp: incipient ramp [s].
+        period: intermittent period [s].
+        duty: intermittent duty fraction.
+        probability: chance a rollout has the fault at all.
+    """
+
+    rotor: Annotated[tuple[int, ...], BeforeValidator(_rotors), WithJsonSchema(_ROTOR_SCHEMA)]
+    magnitude: DistributionInput
+    onset: DistributionInput
+    shape: Annotated[tuple[_SHAPES, ...], Field(min_length=1),
+                     BeforeValidator(lambda v: [v] if isinstance(v, str) else v)] = ("abrupt",)
+    ramp: DistributionInput = 1.0
+    period: DistributionInput = 1.0
+    duty: DistributionInput = 0.5
+    probability: finite(ge=0, le=1) = 1.0
+
+    @model_validator(mode="after")
+    def _check(self):
+        _checked(self.magnitude, 0.0, 1.0, "the loss of effectiveness k", "magnitude")
+        for k in ("ramp", "period"):
+            lo, hi = resolve(getattr(self, k)).support()
+            if lo <= 0 or not math.isfinite(hi):
+                raise Invalid(f"{k} must be > 0 and bounded; reaches [{lo:g}, {hi:g}]", k)
+        _checked(self.duty, 0.0, 1.0, "the duty fraction", "duty")
+        return self
+
+
+def _no_fault(v: Any) -> Any:
+    return None if v is False else v
+
+
+# --- success, groups, stats, record, execution -----------------------------------------
+
+
+@section
+class Success(Section):
+    """Bounds a rollout must meet to count as a success (None: not checked)."""
+
+    crash_free: Bool = True
+    max_err: finite(gt=0) | None = None
+    rmse: finite(gt=0) | None = None
+    pf_rmse: finite(gt=0) | None = None
+    pf_max_err: finite(gt=0) | None = None
+    recovery_time: finite(gt=0) | None = None
+
+
+def _columns(v: Any) -> list[str]:
+    v = [v] if isinstance(v, str) else v
+    if not isinstance(v, list) or not 1 <= len(v) <= 2:
+        raise Invalid("expected a column name or a list of two")
+    for c in v:
+        if c not in FACTOR_COLUMNS:
+            raise Invalid(f"must be one of {', '.join(FACTOR_COLUMNS)}; got {c!r}")
+    return v
+
+
+class GroupEntry(Schema):
+    """Summary rows per bin (or value) of one or two rollouts columns."""
+
+    by: Annotated[list[Literal[FACTOR_COLUMNS]], Field(min_length=1, max_length=2),
+                  BeforeValidator(_columns)]
+    bins: list[Any] | None = None
+
+    @model_validator(mode="after")
+    def _check(self):
+        bins = [self.bins] if len(self.by) == 1 else self.bins
+        if bins is None:
+            bins = [None, None]
+        elif len(self.by) == 2 and len(bins) != 2:
+            raise Invalid("two columns take a list of two bin-edge lists (or null)", "bins")
+        for j, b in enumerate(bins):
+            loc = ("bins",) if len(self.by) == 1 else ("bins", j)
+            if b is None:
+                if self.by[j] not in DISCRETE_COLUMNS:
+                    raise Invalid(f"{self.by[j]} takes bin edges (one row per value only for "
+                                  f"{', '.join(DISCRETE_COLUMNS)})", *loc)
+                continue
+            if not isinstance(b, list) or len(b) < 2:
+                raise Invalid("expected a list of at least two bin edges", *loc)
+            edges = []
+            for k, v in enumerate(b):
+                if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v):
+                    raise Invalid(f"expected a number, got {type(v).__name__} {v!r}", *loc, k)
+                edges.append(float(v))
+            if any(e2 <= e1 for e1, e2 in zip(edges, edges[1:], strict=False)):
+                raise Invalid("bin edges must increase", *loc)
+        return self
+
+
+@section
+class Stats(Section):
+    """Confidence level, bootstrap resamples and the baseline controller of paired tests."""
+
+    confidence: finite(gt=0, lt=1) = 0.95
+    bootstrap: count(10_000_000, "bootstrap resamples", ge=100) = 2000
+    baseline: String | None = None
+
+
+@section
+class Record(Section):
+    """Decimated trajectories of the first `rollouts` scenarios, every `every` seconds.
+
+    By default every rollout up to 1,000 is recorded: error envelopes drawn from a few tens
+    of traces put their 5-95 % band on two or three flights.
+    """
+
+    rollouts: count(1000, "recorded rollouts") = 1000
+    every: finite(gt=0) = 0.1
+
+
+@section
+class Execution(Section):
+    """How the sweep runs (not hashed): rollouts per compiled call (a memory bound)."""
+
+    chunk: count(MAX_ROLLOUTS, "rollouts per chunk", ge=1) = 1000
+
+
+# --- reference -------------------------------------------------------------------------
+
+_Times = tuple[finite(ge=0), finite(ge=0)]
+
+
+class _Ref(Schema):
+    takeoff: _Times | None = None
+    landing: _Times | None = None
+    smooth: finite(gt=0) | None = None
+
+
+class SquareRef(Schema):
+    """The thesis square (the default)."""
+
+    kind: Literal["square"]
+
+
+class _PeriodicRef(_Ref):
+    period: finite(gt=0) | None = None
+    laps: finite(gt=0) | None = None
+    start: finite(gt=0) | None = None
+    ramp: finite(gt=0) | None = None
+
+
+class CircleRef(_PeriodicRef):
+    """A circle of `radius` [m], `laps` laps of `period` [s] from `start` [s]."""
+
+    kind: Literal["circle"]
+    radius: finite(gt=0) | None = None
+
+
+class Figure8Ref(_PeriodicRef):
+    """A figure eight of `size` [m]."""
+
+    kind: Literal["figure8"]
+    size: finite(gt=0) | None = None
+
+
+def _point(v: Any) -> Any:
+    if not isinstance(v, list) or len(v) not in (3, 4):
+        raise Invalid(f"expected [t, x, y] or [t, x, y, z], got {v!r}")
+    return v
+
+
+class WaypointsRef(_Ref):
+    """Waypoints ``[t, x, y(, z)]`` joined by smooth steps."""
+
+    kind: Literal["waypoints"]
+    points: Annotated[list[Annotated[list[Finite], BeforeValidator(_point)]],
+                      Field(min_length=1)]
+
+
+class CsvRef(Schema):
+    """A trajectory from a CSV file (t, x, y, z[, psi]), relative to the study file."""
+
+    kind: Literal["csv"]
+    file: String
+    smoothing: finite(ge=0) | None = None
+    sha256: String | None = None
+
+
+REFERENCE_KINDS: dict[str, type[Schema]] = {
+    "square": SquareRef, "circle": CircleRef, "figure8": Figure8Ref,
+    "waypoints": WaypointsRef, "csv": CsvRef,
+}
+
+
+def _reference_tag(v: Any) -> str:
+    if isinstance(v, dict):
+        return f"kind:{v['kind']}" if "kind" in v else "kind:missing"
+    return "kind:name"
+
+
+def _bare_kind(v: Any) -> Any:
+    return {"kind": v} if isinstance(v, str) else v
+
+
+ReferenceInput = Annotated[
+    Annotated[SquareRef, Tag("kind:square")] | Annotated[CircleRef, Tag("kind:circle")]
+    | Annotated[Figure8Ref, Tag("kind:figure8")]
+    | Annotated[WaypointsRef, Tag("kind:waypoints")] | Annotated[CsvRef, Tag("kind:csv")],
+    Discriminator(_reference_tag), BeforeValidator(_bare_kind),
+]
+"""A ``reference:`` section: a kind's name (its defaults) or ``{kind: ..., ...}``."""
+
+
+# --- the file --------------------------------------------------------------------------
+
+
+class StudyFile(Schema):
+    """A study file as written (see `qbjax.study` for the layout)."""
+
+    name: String | None = None
+    seed: integer(ge=0, le=2**31 - 1) = 0
+    rollouts: count(MAX_ROLLOUTS, "rollouts per controller", ge=1) = 100
+    controllers: Controllers
+    sim: Sim = Sim()
+    params: ParamsSection = ParamsSection()
+    uncertainty: Uncertainty = Uncertainty()
+    noise: NoiseSection = NoiseSection()
+    disturbance: DisturbanceSection = DisturbanceSection()
+    initial: InitialSection = InitialSection()
+    fault: Annotated[FaultSection | None, BeforeValidator(_no_fault)] = None
+    success: Success = Success()
+    groups: list[GroupEntry] | None = None
+    stats: Stats = Stats()
+    record: Record = Record()
+    execution: Execution = Execution()
+    output: String | None = None
+    gains_dir: String | None = None
+    reference: ReferenceInput | None = None
+
+    @model_validator(mode="after")
+    def _across_sections(self):
+        if self.name is not None and not _NAME_RE.match(self.name):
+            raise Invalid("letters, digits, '_', '-' and '.' only", "name")
+        try:
+            resolve_uncertainty(self.uncertainty, self.nominal())
+        except Invalid as exc:
+            raise Invalid(exc.reason, "uncertainty", *exc.loc) from None
+        sim = self.sim
+        if self.fault is not None:
+            _checked(self.fault.onset, 0.0, sim.duration, "the onset (within the flight)",
+                     "fault", "onset")
+        k = self.record.every / sim.dt_control
+        if abs(k - round(k)) > 1e-6:
+            raise Invalid(f"must be a whole number of control periods ({sim.dt_control:g} s), "
+                          f"got {self.record.every}", "record", "every")
+        if sim.n_control % int(round(k)):
+            raise Invalid(f"{self.record.every} s does not divide the {sim.duration} s flight",
+                          "record", "every")
+        return self
+
+    def nominal(self) -> Params:
+        """The controllers' model: `Params` with the file's overrides (drag per sim.drag)."""
+        p = Params().replace(**{k: v for k, v in self.params.given().items() if v is not None})
+        return p if self.sim.drag else p.without_drag()
