@@ -61,13 +61,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from qbjax.config import CHANNELS
 from qbjax.core.params import Params
 from qbjax.core.reference import WINDOW_NAMES, WINDOWS
 from qbjax.core.rollout import SimConfig, make_rollout, reference_rows
 from qbjax.core.scenario import Scenario
 from qbjax.errors import ConfigError
 from qbjax.flight_tests import AXES, FAULT_ONSET, FlightTests, constant_windows
+from qbjax.study import CHANNELS
 
 KINDS = ("value", "std")
 POS_CHANNELS = (0, 2, 4)  # x, y, z in the 12 rigid-body channels

@@ -60,7 +60,6 @@ import pandas as pd
 import yaml
 
 from qbjax import calibrate as cal
-from qbjax.config import Study, _read_yaml, load_gains, parse_study
 from qbjax.core.controllers import get_controller
 from qbjax.core.reference import WINDOW_NAMES
 from qbjax.errors import ConfigError
@@ -72,7 +71,8 @@ from qbjax.flight_tests import (
     FlightTests,
     window_class,
 )
-from qbjax.sampling import make_sampler, sample_scenarios
+from qbjax.study import Study, load_gains, load_yaml, parse_study
+from qbjax.study.sampling import make_sampler, sample_scenarios
 
 CALIB_KEYS = ("controller", "gains", "tables", "duration", "steps", "batch", "seed", "lr",
               "warmup", "final_lr", "clip", "average", "weights", "params",
@@ -184,7 +184,7 @@ def load_calib_config(path: str | os.PathLike, *, steps: int | None = None,
     """Read and validate a calibration file (`steps`, `output` and `gains` override it;
     a `gains` file is relative to the working directory)."""
     path = Path(path)
-    raw = _read_yaml(path)
+    raw = load_yaml(path)
     if gains is not None and isinstance(raw, Mapping) and isinstance(raw.get("calibrate"),
                                                                      Mapping):
         raw = dict(raw)
@@ -269,7 +269,7 @@ def parse_calib_config(raw, *, file: str | None = None, base: Path | None = None
     s_raw = top["study"]
     if isinstance(s_raw, str):
         spath = (base / s_raw).resolve()
-        study_raw = _read_yaml(spath) or {}
+        study_raw = load_yaml(spath) or {}
         study_base = spath.parent
         sfile = str(spath)
     elif isinstance(s_raw, Mapping):
@@ -425,7 +425,7 @@ def generate_study(gen: StudyGen, sections: Mapping[str, Any], preset_path: str,
     """
     from qbjax.io import _atomic
 
-    raw = dict(_read_yaml(Path(gen.base)) or {})
+    raw = dict(load_yaml(Path(gen.base)) or {})
     raw["name"] = gen.name
     raw["output"] = f"results/{gen.name}"
     if gen.controllers is not None:
@@ -665,14 +665,14 @@ def report_worlds(cc: CalibConfig, sections: Mapping[str, Any] | None
                   ) -> list[tuple[Study, Study | None, tuple[str, ...]]]:
     """(today's study, calibrated study or None, flight-test controllers it flies) for each
     generated study; the controllers are those of the flight tables at its altitude."""
-    from qbjax.config import load_study
+    from qbjax.study import load_study
 
     out = []
     for g in cc.studies:
         today = load_study(g.base, check_registry=False)
         calib = None
         if sections is not None:
-            raw = dict(_read_yaml(Path(g.base)) or {})
+            raw = dict(load_yaml(Path(g.base)) or {})
             raw["noise"] = copy.deepcopy(dict(sections["noise"]))
             raw["disturbance"] = copy.deepcopy(dict(sections["disturbance"]))
             if g.controllers is not None:
@@ -691,7 +691,7 @@ def _cached_fly(cache: Path | None, study: Study, controller: str, n: int, durat
     """`fly_world`, kept in `cache` (one .npz per study, controller, n, duration, gains)."""
     if cache is None:
         return fly_world(study, controller, n, duration, gains)
-    from qbjax.config import SCENARIO_KEYS, study_to_dict
+    from qbjax.study import SCENARIO_KEYS, study_to_dict
 
     r = study_to_dict(study)
     blob = json.dumps({"s": {k: r[k] for k in SCENARIO_KEYS}, "c": controller, "n": n,

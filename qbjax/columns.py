@@ -30,8 +30,9 @@ _DIST_UNITS = {"gyro_mean": "rad/s", "gyro_amp": "rad/s", "gyro_freq": "Hz",
 
 def rollouts_columns() -> list[tuple[str, str, str]]:
     """(column or pattern, unit, meaning) of the rollouts table, in table order."""
-    from qbjax.config import CHANNELS, DISTURBANCE_FIELDS, PARAM_NAMES
+    from qbjax.core.params import PARAM_NAMES
     from qbjax.core.reference import WINDOW_NAMES
+    from qbjax.core.scenario import CHANNELS, DISTURBANCE_FIELDS
 
     rows = [("controller", "", "the controller's label in the study"),
             ("rollout", "", "scenario index; equal indices are the same scenario for every "
@@ -201,7 +202,7 @@ def paired_columns() -> list[tuple[str, str, str]]:
 
 def traces_columns() -> list[tuple[str, str, str]]:
     """(column or pattern, unit, meaning) of the traces table (`qbjax.sweep.trace_table`)."""
-    from qbjax.config import CHANNELS
+    from qbjax.study import CHANNELS
 
     rows = [("controller", "", "the controller's label in the study"),
             ("rollout", "", "scenario index (as in the rollouts table)"),

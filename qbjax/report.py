@@ -179,7 +179,7 @@ class SweepData:
     manifest: dict[str, Any]
     config: dict[str, Any]
     config_text: str
-    study: Any  # qbjax.config.Study
+    study: Any  # qbjax.study.Study
     labels: list[str]
 
 
@@ -204,7 +204,7 @@ def load_sweep(folder: str | os.PathLike) -> SweepData:
         ConfigError: naming the first file (or rollouts column) that is missing or
             unreadable; nothing has been written when it is raised.
     """
-    from qbjax.config import parse_study
+    from qbjax.study import parse_study
 
     folder = Path(folder)
     for name in SWEEP_FILES:
@@ -424,7 +424,7 @@ def spearman(x: np.ndarray, y: np.ndarray, confidence: float = 0.95
 
 def varied_factors(rollouts: pd.DataFrame, study) -> list[str]:
     """Scenario columns that take more than one value (the study's uncertain factors)."""
-    from qbjax.config import factor_columns
+    from qbjax.study import factor_columns
 
     first = rollouts[rollouts["controller"] == rollouts["controller"].iloc[0]]
     out = []
@@ -1141,8 +1141,8 @@ def _lead(study, labels, names, n) -> str:
 def gains_flown(s: SweepData) -> dict[str, str]:
     """Per controller: "default" when the gains it flew (the results folder's
     ``gains/<label>.yaml``) equal its ``default_gains()``, else the file they came from."""
-    from qbjax.config import gains_to_data
     from qbjax.core.controllers import get_controller
+    from qbjax.study import gains_to_data
 
     src = {c.get("label"): str(c.get("gains", "")) for c in s.manifest.get("controllers") or []}
     out = {}
@@ -1263,8 +1263,8 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
             cfg = yaml.safe_load(config_text) or {}
             start = ((cfg.get("tune") or {}).get("start")) or "default"
         try:
-            from qbjax.config import gains_to_data, load_gains
             from qbjax.core.controllers import get_controller
+            from qbjax.study import gains_to_data, load_gains
 
             g0 = (get_controller(controller).default_gains() if start == "default"
                   else load_gains(controller, start))

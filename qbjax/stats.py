@@ -634,7 +634,7 @@ RECOVERY_BY = (1.0, 5.0, 10.0)
 """Times after the fault onset [s] at which the fraction recovered is reported."""
 DEFAULT_CRASH_LOSS = 3.0
 """The RMSE a crash counts as when the caller states none [m] (the default fly-away
-distance, `qbjax.config.SimSpec.flyaway`: no flight that stays up has a larger error)."""
+distance, `qbjax.study.Sim.flyaway`: no flight that stays up has a larger error)."""
 RECOVERED_TOL = 1e-4
 """[s] Slack of the "error still above tolerance at the end" test when the control period
 is not known (the rollout's times are multiples of a control period of 1 ms or more)."""
@@ -828,7 +828,7 @@ def summarize(rollouts: pd.DataFrame, labels: Sequence[str], *, groups=(),
     Args:
         rollouts: the rollouts table (with its ``success`` column).
         labels: controllers in study order.
-        groups: `qbjax.config.GroupSpec` entries.
+        groups: `qbjax.study.GroupSpec` entries.
         confidence: interval level.
         n_resamples: bootstrap resamples.
         seed: seeds the bootstrap (each cell draws from its own seeded stream).

@@ -6,7 +6,7 @@
     result = qbjax.SweepResult.load("results/fault15")   # a finished folder, read back
 
 Execution. Rollout indices 0..n-1 are cut into chunks of `execution.chunk` rows. For each
-chunk the scenarios are sampled once (`qbjax.sampling`: they depend only on the seed and the
+chunk the scenarios are sampled once (`qbjax.study.sampling`: they depend only on the seed and the
 rollout index) and flown by each controller under one compiled jit + vmap call, sharded
 over all local devices along the batch axis (a `jax.sharding` mesh; each device flies its
 slice with the single-device program, see `_Runner`; a chunk is padded to a multiple of the
@@ -119,7 +119,11 @@ import pandas as pd
 
 from qbjax import io
 from qbjax.compile_cache import DiskCache, on_device
-from qbjax.config import (
+from qbjax.core.reference import WINDOW_NAMES
+from qbjax.core.rollout import CRASH_CAUSES, SimConfig, make_rollout
+from qbjax.errors import ConfigError
+from qbjax.stats import paired_table, summarize
+from qbjax.study import (
     CHANNELS,
     SCENARIO_KEYS,
     Study,
@@ -130,11 +134,7 @@ from qbjax.config import (
     study_hashes,
     study_to_dict,
 )
-from qbjax.core.reference import WINDOW_NAMES
-from qbjax.core.rollout import CRASH_CAUSES, SimConfig, make_rollout
-from qbjax.errors import ConfigError
-from qbjax.sampling import factor_table
-from qbjax.stats import paired_table, summarize
+from qbjax.study.sampling import factor_table
 
 FORMAT = 1
 OUTPUT_FILES = ("rollouts.parquet", "summary.parquet", "summary.csv", "paired.parquet",
@@ -427,13 +427,13 @@ def _cached_compile(key, lower, disk: DiskCache | None = None, device=None):
 def _sampler(study: Study, batch: int, disk: DiskCache | None):
     """The study's compiled sampler, ``indices (batch,) -> (scenarios, extra)``.
 
-    The same draws as `qbjax.sampling.make_sampler`, but the seed is an input of the
+    The same draws as `qbjax.study.sampling.make_sampler`, but the seed is an input of the
     program rather than a constant in it, and the number of rollouts is not part of it: a
     rerun with another seed or ``--n`` loads the program from the compile cache.
     """
     import functools
 
-    from qbjax import sampling
+    from qbjax.study import sampling
 
     r = study_to_dict(study)
     key = ("sampler", json.dumps({k: r[k] for k in SCENARIO_KEYS if k not in ("seed", "rollouts")},
@@ -635,7 +635,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     """Run (or resume) a study and return its results.
 
     Args:
-        config: a study file, a `qbjax.config.Study`, or the study as plain data.
+        config: a study file, a `qbjax.study.Study`, or the study as plain data.
         out: results folder (overrides the study's ``output``).
         n: rollouts per controller (overrides the study's ``rollouts``).
         chunk: rollouts per compiled call (overrides ``execution.chunk``; a resumed sweep
@@ -644,7 +644,7 @@ def sweep(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         progress: show a progress bar (chunks, rollouts per second, time left).
         shard: ``(i, n)``: fly only chunks ``c`` with ``c % n == i`` (no coordinator).
         devices: use the first this many local devices (default: all).
-        check_registry: see `qbjax.config.load_study`.
+        check_registry: see `qbjax.study.load_study`.
         stop_after: raise KeyboardInterrupt after this many parts are written (to test
             resumption).
         set: overrides of the study's fields, as ``qbjax sweep --set``: a mapping of dotted
@@ -1188,7 +1188,7 @@ def _gains_provenance(study: Study, spec, source: str, folder: Path) -> dict[str
     "defaults") and the SHA-256 of the gains' values (independent of the file's layout)."""
     import hashlib
 
-    from qbjax.config import gains_to_data
+    from qbjax.study import gains_to_data
 
     rel = "defaults"
     if source != "default_gains()":

@@ -63,19 +63,19 @@ import pandas as pd
 import yaml
 
 from qbjax import tune
-from qbjax.config import (
-    Study,
-    _Ctx,
-    _parse_uncertainty,
-    load_gains,
-    load_study,
-    parse_study,
-    save_gains,
-)
 from qbjax.core.controllers import get_controller
 from qbjax.core.rollout import SimConfig
 from qbjax.errors import ConfigError
-from qbjax.sampling import make_sampler
+from qbjax.study import (
+    Study,
+    Where,
+    load_gains,
+    load_study,
+    parse_study,
+    parse_uncertainty,
+    save_gains,
+)
+from qbjax.study.sampling import make_sampler
 
 TUNE_KEYS = (
     "controller", "duration", "steps", "batch", "seed", "lr", "warmup", "final_lr", "clip",
@@ -145,7 +145,7 @@ class TuneConfig:
 
     def resolved(self) -> dict[str, Any]:
         """Plain data of every setting (saved beside the results; hashed for resume)."""
-        from qbjax.config import study_to_dict
+        from qbjax.study import study_to_dict
 
         s = self.schedule
         b = self.baseline
@@ -368,7 +368,7 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
         raise _err(file, "tune.remat", f"expected true or false, got {remat!r}")
     if remat and "remat" not in {f.name for f in dataclasses.fields(SimConfig)}:
         raise _err(file, "tune.remat", "this qbjax's rollout has no remat option")
-    train_unc = _parse_uncertainty(t.get("uncertainty"), _Ctx(file, "tune.uncertainty"),
+    train_unc = parse_uncertainty(t.get("uncertainty"), Where(file, "tune.uncertainty"),
                                    study.nominal())
     tc = TuneConfig(controller=controller, remat=remat, study=study, duration=duration,
                     batch=batch, seed=seed, schedule=sched, objective=objective, ratio=ratio,

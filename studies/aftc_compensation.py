@@ -36,11 +36,11 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from qbjax.config import load_study
 from qbjax.core.controllers import get_controller
 from qbjax.core.reference import Square
 from qbjax.core.rollout import SimConfig, make_rollout
-from qbjax.sampling import sample_scenarios
+from qbjax.study import load_study
+from qbjax.study.sampling import sample_scenarios
 
 STUDY = "configs/fault15.yaml"
 DURATION = 30.0

@@ -64,7 +64,7 @@ t0 = time.perf_counter()
 import jax
 jax.config.update("jax_num_cpu_devices", min(os.cpu_count() or 1, 8))
 import inspect
-from qbjax.config import load_study
+from qbjax.study import load_study
 from qbjax.sweep import sweep
 a = json.loads(sys.argv[1])
 study = load_study(a["config"], rollouts=a["n"], output=a["out"]).replace(seed=a["seed"])
@@ -181,9 +181,9 @@ def main(argv=None) -> int:
     if args.host_devices:
         jax.config.update("jax_num_cpu_devices", args.host_devices)
 
-    from qbjax.config import load_gains, load_study
     from qbjax.core.rollout import make_rollout
-    from qbjax.sampling import sample_scenarios
+    from qbjax.study import load_gains, load_study
+    from qbjax.study.sampling import sample_scenarios
     from qbjax.sweep import format_summary, sim_config, sweep
 
     study = load_study(args.config, rollouts=args.n, output=args.out)

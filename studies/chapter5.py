@@ -328,9 +328,9 @@ def pftc_design(out_dir: Path) -> pd.DataFrame:
 def fdd_under_uncertainty(out_dir: Path, n: int, study_path: str) -> pd.DataFrame:
     """The FDD in the study `study_path` (configs/fault15.yaml: parameter uncertainty, noise,
     gyroscopic disturbance), its first n sampled flights with their fault and without."""
-    from qbjax.config import load_study
     from qbjax.core.scenario import no_fault
-    from qbjax.sampling import sample_scenarios
+    from qbjax.study import load_study
+    from qbjax.study.sampling import sample_scenarios
 
     study = load_study(study_path)
     faulty, _ = sample_scenarios(study, np.arange(n))

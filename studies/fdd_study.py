@@ -46,7 +46,6 @@ import yaml
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from qbjax.config import parse_study  # noqa: E402
 from qbjax.core.controllers import (
     fdd,  # noqa: E402
     get_controller,  # noqa: E402
@@ -54,7 +53,8 @@ from qbjax.core.controllers import (
 from qbjax.core.reference import Square  # noqa: E402
 from qbjax.core.rollout import SimConfig, make_rollout  # noqa: E402
 from qbjax.core.scenario import make_fault, no_fault  # noqa: E402
-from qbjax.sampling import sample_scenarios  # noqa: E402
+from qbjax.study import parse_study  # noqa: E402
+from qbjax.study.sampling import sample_scenarios  # noqa: E402
 
 STUDY = "configs/fault15.yaml"
 WIND = {

@@ -59,8 +59,8 @@ def default_gains_files(folder: Path) -> dict[str, str]:
     A study controller without a gains file of its own falls back to ``configs/gains``, so
     flying the defaults whatever has been tuned takes a file that holds them.
     """
-    from qbjax.config import save_gains
     from qbjax.core.controllers import REGISTRY, get_controller
+    from qbjax.study import save_gains
 
     out = {}
     for name in REGISTRY:
@@ -77,7 +77,7 @@ def prepare(name: str, n: int, gains: dict[str, str] | None = None):
     (each flying the gains file `gains` names for it, if given)."""
     import dataclasses
 
-    from qbjax.config import load_study
+    from qbjax.study import load_study
 
     study = load_study(ROOT / "configs" / f"{name}.yaml", check_registry=False)
     if gains is not None:

@@ -33,11 +33,11 @@ sys.path.insert(0, str(ROOT))
 
 from qbjax import tune  # noqa: E402
 from qbjax import tune_io as tio  # noqa: E402
-from qbjax.config import Dist, load_gains  # noqa: E402
 from qbjax.core.rollout import make_rollout  # noqa: E402
 from qbjax.io import write_csv  # noqa: E402
-from qbjax.sampling import make_sampler  # noqa: E402
 from qbjax.stats import wilson_interval  # noqa: E402
+from qbjax.study import Distribution, load_gains  # noqa: E402
+from qbjax.study.sampling import make_sampler  # noqa: E402
 
 OUT = ROOT / "results" / "tuning"
 WIDTHS = (None, 25, 30)  # None: the study's own omega_act distribution
@@ -51,8 +51,8 @@ def scenario_sets(tc, n: int):
         label = "study"
         if pct is not None:
             lo, hi = nom * (1 - pct / 100), nom * (1 + pct / 100)
-            study = study.replace(uncertainty={**study.uncertainty,
-                                               "omega_act": Dist("uniform", low=lo, high=hi)})
+            wide = Distribution("uniform", low=lo, high=hi)
+            study = study.replace(uncertainty={**study.uncertainty, "omega_act": wide})
             label = f"omega_act +-{pct} %"
         yield label, make_sampler(study)(jnp.arange(n, dtype=jnp.int32))[0]
 

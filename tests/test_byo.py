@@ -24,9 +24,9 @@ sys.path.insert(0, str(ROOT / "examples" / "mylab"))
 from mylab import lqr  # noqa: E402
 
 from qbjax.cli.main import main  # noqa: E402
-from qbjax.config import gains_to_data, load_gains, load_study, parse_study  # noqa: E402
 from qbjax.core import controllers  # noqa: E402
 from qbjax.errors import ConfigError  # noqa: E402
+from qbjax.study import gains_to_data, load_gains, load_study, parse_study  # noqa: E402
 
 LQR = "mylab.lqr:CONTROLLER"
 FAULT15 = str(ROOT / "configs" / "fault15.yaml")
@@ -140,7 +140,7 @@ def test_own_controller_sweeps_against_smc_on_fault15(swept):
     again = load_study(swept / "config.resolved.yaml")
     assert again.trajectory() == load_study(FAULT15, overrides=TINY).trajectory()
     assert again.fault.onset.value == 3.0 and again.rollouts == 2
-    from qbjax.config import study_hashes
+    from qbjax.study import study_hashes
 
     gains = {c.label: load_gains(c.name, again.gains_path(c)) for c in again.controllers}
     assert study_hashes(again, gains)["scenario"] == man["scenario_hash"]

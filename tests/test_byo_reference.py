@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.config import parse_study
 from qbjax.core.reference import (
     WINDOWS,
     Circle,
@@ -22,6 +21,7 @@ from qbjax.core.reference import (
     window_masks,
 )
 from qbjax.errors import ConfigError
+from qbjax.study import parse_study
 
 NAN = math.nan
 
@@ -250,7 +250,7 @@ def test_bad_reference_sections_are_named(ref, match):
 
 
 def test_a_reference_section_is_resolved_and_hashed():
-    from qbjax.config import study_hashes, study_to_dict
+    from qbjax.study import study_hashes, study_to_dict
 
     plain = parse_study({"controllers": ["smc"]})
     circ = parse_study({"controllers": ["smc"], "reference": {"kind": "circle", "radius": 1}})

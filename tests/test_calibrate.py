@@ -102,7 +102,7 @@ def test_preset_study_flies_the_calibrations_scenarios(ft, tmp_path):
     vals = {"sensor_xy": 0.004, "sensor_z": 0.003, "bias_xy": 0.007}
     unit = pb.sampler(0, 3)
     got = pb.space.apply(jnp.asarray([vals[n] for n in pb.space.names]), unit)
-    from qbjax.sampling import make_sampler
+    from qbjax.study.sampling import make_sampler
 
     st = cio.calibrated_study(cc, vals).replace(seed=cc.seed)
     direct = make_sampler(st)(jnp.arange(3, dtype=jnp.int32))[0]

@@ -20,8 +20,8 @@ import pytest
 
 from qbjax.cli.main import main
 from qbjax.columns import TABLES, _pattern, describe, markdown, undocumented
-from qbjax.config import CHANNELS, GroupSpec
 from qbjax.stats import paired_table, summarize
+from qbjax.study import CHANNELS, GroupSpec
 from qbjax.sweep import trace_table
 
 ROOT = Path(__file__).resolve().parent.parent

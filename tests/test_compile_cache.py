@@ -18,8 +18,8 @@ from test_sweep import STUDY
 import qbjax.sweep as qsweep
 from qbjax.cli.main import main
 from qbjax.compile_cache import ENV, DiskCache, default_folder
-from qbjax.config import parse_study
-from qbjax.sampling import sample_scenarios
+from qbjax.study import parse_study
+from qbjax.study.sampling import sample_scenarios
 from qbjax.sweep import _sampler, sweep
 
 STUDY1 = {**copy.deepcopy(STUDY), "rollouts": 6, "execution": {"chunk": 1000},

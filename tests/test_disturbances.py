@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.config import parse_study
 from qbjax.core import plant
 from qbjax.core.controllers import get_controller
 from qbjax.core.params import Params
@@ -33,7 +32,8 @@ from qbjax.core.scenario import (
     thrust_factor,
 )
 from qbjax.errors import ConfigError
-from qbjax.sampling import rough_terms, sample_scenarios
+from qbjax.study import parse_study
+from qbjax.study.sampling import rough_terms, sample_scenarios
 from qbjax.sweep import sim_config
 
 DTC = 0.005  # control period [s]: the OU processes are sampled at this rate
@@ -293,7 +293,7 @@ def test_gradient_of_window_variance_matches_central_differences():
 def test_bad_disturbance_config_is_refused(tmp_path, key, value, match):
     import yaml
 
-    from qbjax.config import load_study
+    from qbjax.study import load_study
 
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump({"controllers": ["smc"], "disturbance": {key: value}}))

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import yaml
 
-from qbjax.config import NOT_IN_MODEL, load_study
 from qbjax.core import plant
 from qbjax.core.params import PARAM_NAMES, nominal_params
 from qbjax.errors import ConfigError
+from qbjax.study import NOT_IN_MODEL, load_study
 
 P = nominal_params()
 

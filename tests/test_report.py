@@ -12,9 +12,9 @@ import yaml
 
 from qbjax import tables as T
 from qbjax.cli.main import main
-from qbjax.config import parse_study
 from qbjax.core.rollout import reference_rows
 from qbjax.report import build_report, spearman
+from qbjax.study import parse_study
 from qbjax.sweep import sim_config, sweep
 
 TINY = {
@@ -297,9 +297,9 @@ def test_tuning_folder_gives_history_and_before_after(tmp_path):
 
 
 def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
-    from qbjax.config import save_gains
     from qbjax.core.controllers import get_controller
     from qbjax.report import gains_flown, load_sweep
+    from qbjax.study import save_gains
 
     res = tmp_path / "res"
     shutil.copytree(results, res, ignore=shutil.ignore_patterns("parts"))

@@ -7,7 +7,6 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
-from qbjax.config import GroupSpec
 from qbjax.stats import (
     bca_mean_diff,
     benjamini_hochberg,
@@ -27,6 +26,7 @@ from qbjax.stats import (
     summarize,
     wilson_interval,
 )
+from qbjax.study import GroupSpec
 
 
 @pytest.mark.parametrize("k,n", [(0, 10), (1, 10), (9, 10), (10, 10), (37, 200), (500, 1000),

@@ -577,7 +577,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
     import pandas as pd
 
     from qbjax.cli.main import main
-    from qbjax.config import load_gains
+    from qbjax.study import load_gains
 
     cfg = _tiny_config(tmp_path)
     assert main(["tune", str(cfg), "--quiet", "--baseline", "--install"]) == 0
@@ -614,7 +614,7 @@ def test_cli_tune_end_to_end(tmp_path, capsys):
 def test_shipped_tuning_configs_load_and_their_installed_gains_respect_the_bounds(path):
     """Every shipped tuning file validates; a training uncertainty only widens the study's
     own ranges; gains installed from it lie inside its bounds (float32 rounding apart)."""
-    from qbjax.config import load_gains
+    from qbjax.study import load_gains
     from qbjax.tune_io import load_tune_config, start_gains
 
     tc = load_tune_config(path)

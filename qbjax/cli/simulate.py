@@ -81,7 +81,7 @@ def _reference(args):
         return Square(altitude=args.altitude, duration=args.duration)
     import yaml
 
-    from qbjax.config import SimSpec, _Ctx, parse_reference
+    from qbjax.study import Sim, Where, parse_reference
 
     if text.lower().endswith(".csv"):
         raw = {"kind": "csv", "file": text}
@@ -90,19 +90,19 @@ def _reference(args):
             raw = yaml.safe_load(text)
         except yaml.YAMLError as exc:
             raise ConfigError(f"--reference: not YAML: {exc}") from None
-    sim = SimSpec(altitude=args.altitude, duration=args.duration)
-    traj = parse_reference(raw, _Ctx(None, "--reference"), Path.cwd(), sim)
+    sim = Sim(altitude=args.altitude, duration=args.duration)
+    traj = parse_reference(raw, Where(None, "--reference"), Path.cwd(), sim)
     return traj if traj is not None else Square(altitude=args.altitude, duration=args.duration)
 
 
 def _parse_rough(items: list[str]):
     """`qbjax.core.scenario.Rough` from ``--disturbance KEY=VALUE`` items (None: none given).
 
-    The keys and bounds are the study's (`qbjax.config.ROUGH_FIELDS`); as in a study, a
+    The keys and bounds are the study's (`qbjax.study.ROUGH_FIELDS`); as in a study, a
     term exists only when its intensity is given and not 0.
     """
-    from qbjax.config import ROUGH_FIELDS
     from qbjax.core.scenario import make_rough
+    from qbjax.study import ROUGH_FIELDS
 
     vals: dict[str, float] = {}
     for item in items:
@@ -135,10 +135,10 @@ def _parse_rough(items: list[str]):
 
 def _load_gains(controller: str, path: str | None):
     try:
-        from qbjax.config import load_gains
+        from qbjax.study import load_gains
     except ImportError:  # gains files need the config module; defaults otherwise
         if path:
-            raise ConfigError("--gains: gains files need qbjax.config") from None
+            raise ConfigError("--gains: gains files need qbjax.study") from None
         return get_controller(controller).default_gains()
     return load_gains(controller, path)
 

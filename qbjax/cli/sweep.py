@@ -69,7 +69,7 @@ def add_parser(sub) -> None:
 
 
 def _arguments(p) -> None:
-    p.add_argument("config", help="study YAML file (see qbjax.config)")
+    p.add_argument("config", help="study YAML file (see qbjax.study)")
     p.add_argument("--out", default=None, help="results folder (overrides `output`)")
     p.add_argument("--n", type=int, default=None, help="rollouts per controller")
     p.add_argument("--chunk", type=int, default=None,
@@ -229,7 +229,7 @@ def run(args) -> int:
     _setup_backend(args)
     if args.no_compile_cache and args.compile_cache:
         raise ConfigError("--compile-cache and --no-compile-cache: choose one")
-    from qbjax.config import load_study
+    from qbjax.study import load_study
 
     if args.n is not None and args.n < 1:
         raise ConfigError(f"--n: must be >= 1, got {args.n}")

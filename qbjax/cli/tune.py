@@ -95,10 +95,10 @@ def load_config(args):
 
     if not args.set:
         return tio.load_tune_config(args.config, steps=args.steps, output=args.out)
-    from qbjax.config import _blame_override, _read_yaml, apply_overrides, parse_overrides
+    from qbjax.study import apply_overrides, blame_override, load_yaml, parse_overrides
 
     path = Path(args.config)
-    raw = _read_yaml(path) or {}
+    raw = load_yaml(path) or {}
     ov = parse_overrides(args.set)
     if (isinstance(raw, dict) and isinstance(raw.get("study"), str)
             and any(k.startswith("study.") for k in ov)):
@@ -108,7 +108,7 @@ def load_config(args):
             raise ConfigError(f"--set {next(k for k in ov if k.startswith('study.'))}: the "
                               f"study {spath} lies in another folder than {path}; inline it "
                               "or copy it beside the tuning file")
-        sraw = _read_yaml(spath) or {}
+        sraw = load_yaml(spath) or {}
         if isinstance(sraw, dict):
             sraw.setdefault("name", spath.stem)
         raw["study"] = sraw
@@ -117,7 +117,7 @@ def load_config(args):
                                      base=path.parent, steps=args.steps, output=args.out)
     except ConfigError as exc:
         msg = str(exc).replace(f"{path}: study: ", f"{path}: study.", 1)
-        raise _blame_override(ConfigError(msg), ov, str(path)) from None
+        raise blame_override(ConfigError(msg), ov, str(path)) from None
 
 
 def _fmt(x: float) -> str:

@@ -222,12 +222,16 @@ def _reason(err: Mapping[str, Any]) -> tuple[tuple, str]:
         choices = str(ctx.get("expected", "")).replace("'", "").replace(" or ", ", ")
         return (), f"must be one of {choices}; got {got!r}"
     if t == "union_tag_invalid":
-        tags = ctx.get("expected_tags", "").replace("'", "").replace("dist:", "")
-        tags = ", ".join(x.strip() for x in tags.split(",") if x.strip() != "number")
-        tag = str(ctx.get("tag", "")).removeprefix("dist:")
+        # Tags are "<key>:<value>" (`qbjax.study.distribution`): the key names the field.
+        key, _, tag = str(ctx.get("tag", "")).partition(":")
+        tags = [x.strip().strip("'").partition(":")[2]
+                for x in str(ctx.get("expected_tags", "")).split(",")]
+        tags = ", ".join(x for x in tags if x not in ("number", "name", "missing"))
         if tag == "missing":
-            return (), f"a distribution needs `dist:` (one of {tags})"
-        return ("dist",), f"must be one of {tags}; got {tag!r}"
+            if key == "dist":
+                return (), f"a distribution needs `dist:` (one of {tags})"
+            return (key,), f"required: one of {tags}"
+        return (key,), f"must be one of {tags}; got {tag!r}"
     bounds = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
               "less_than_equal": "<="}
     if t in bounds:
