@@ -12,7 +12,8 @@ import sys
 
 from qbjax.errors import ConfigError
 
-COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report", "calibrate", "columns")
+COMMANDS: tuple[str, ...] = ("simulate", "sweep", "tune", "report", "calibrate", "columns",
+                             "schema")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -347,8 +347,3 @@ def resolve(value: float | _Spec, nominal: float | None = None,
         return value.resolve(nominal, param)
     return Distribution.fixed(value)
 
-
-def spec_of(dist: Distribution) -> float | _Spec:
-    """The file form of a resolved `Distribution` (what `Distribution.to_yaml` writes)."""
-    data = dist.to_yaml()
-    return data if not isinstance(data, dict) else SPECS[data["dist"]].model_validate(data)

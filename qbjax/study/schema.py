@@ -211,7 +211,9 @@ def _listed(v: Any) -> Any:
     return [v] if isinstance(v, str) else v
 
 
-Controllers = Annotated[list[ControllerInput], Field(min_length=1), BeforeValidator(_listed)]
+Controllers = Annotated[list[ControllerInput], Field(min_length=1),
+                        BeforeValidator(_listed, json_schema_input_type=String
+                                        | Annotated[list[ControllerInput], Field(min_length=1)])]
 
 
 # --- model parameters and their uncertainty --------------------------------------------
@@ -416,7 +418,9 @@ class FaultSection(Schema):
     magnitude: DistributionInput
     onset: DistributionInput
     shape: Annotated[tuple[_SHAPES, ...], Field(min_length=1),
-                     BeforeValidator(lambda v: [v] if isinstance(v, str) else v)] = ("abrupt",)
+                     BeforeValidator(_listed, json_schema_input_type=_SHAPES
+                                     | Annotated[list[_SHAPES], Field(min_length=1)])
+                     ] = ("abrupt",)
     ramp: DistributionInput = 1.0
     period: DistributionInput = 1.0
     duty: DistributionInput = 0.5
@@ -452,6 +456,9 @@ class Success(Section):
     recovery_time: finite(gt=0) | None = None
 
 
+_Column = Literal[FACTOR_COLUMNS]
+
+
 def _columns(v: Any) -> list[str]:
     v = [v] if isinstance(v, str) else v
     if not isinstance(v, list) or not 1 <= len(v) <= 2:
@@ -465,8 +472,9 @@ def _columns(v: Any) -> list[str]:
 class GroupEntry(Schema):
     """Summary rows per bin (or value) of one or two rollouts columns."""
 
-    by: Annotated[list[Literal[FACTOR_COLUMNS]], Field(min_length=1, max_length=2),
-                  BeforeValidator(_columns)]
+    by: Annotated[list[_Column], Field(min_length=1, max_length=2),
+                  BeforeValidator(_columns, json_schema_input_type=_Column | Annotated[
+                      list[_Column], Field(min_length=1, max_length=2)])]
     bins: list[Any] | None = None
 
     @model_validator(mode="after")
@@ -600,11 +608,16 @@ def _bare_kind(v: Any) -> Any:
     return {"kind": v} if isinstance(v, str) else v
 
 
-ReferenceInput = Annotated[
+_ReferenceMapping = Annotated[
     Annotated[SquareRef, Tag("kind:square")] | Annotated[CircleRef, Tag("kind:circle")]
     | Annotated[Figure8Ref, Tag("kind:figure8")]
     | Annotated[WaypointsRef, Tag("kind:waypoints")] | Annotated[CsvRef, Tag("kind:csv")],
-    Discriminator(_reference_tag), BeforeValidator(_bare_kind),
+    Discriminator(_reference_tag),
+]
+ReferenceInput = Annotated[
+    _ReferenceMapping,
+    BeforeValidator(_bare_kind, json_schema_input_type=Literal[
+        "square", "circle", "figure8", "waypoints", "csv"] | _ReferenceMapping),
 ]
 """A ``reference:`` section: a kind's name (its defaults) or ``{kind: ..., ...}``."""
 
@@ -625,7 +638,8 @@ class StudyFile(Schema):
     noise: NoiseSection = NoiseSection()
     disturbance: DisturbanceSection = DisturbanceSection()
     initial: InitialSection = InitialSection()
-    fault: Annotated[FaultSection | None, BeforeValidator(_no_fault)] = None
+    fault: Annotated[FaultSection | None, BeforeValidator(
+        _no_fault, json_schema_input_type=FaultSection | Literal[False] | None)] = None
     success: Success = Success()
     groups: list[GroupEntry] | None = None
     stats: Stats = Stats()
