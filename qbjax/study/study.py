@@ -519,7 +519,9 @@ trajectories are parts of their own (named by what they record): a rerun with th
 changed reuses every flown chunk."""
 
 
-def _digest(data) -> str:
+def digest(data) -> str:
+    """The project's config hash: sha256 of the canonical JSON of plain `data`, 16 hex digits
+    (the study's hashes, and any other config's run hash)."""
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -541,7 +543,7 @@ def study_hashes(study: Study, gains: Mapping[str, Any]) -> dict[str, str]:
     scen["controllers"] = ctrl
     full = {k: v for k, v in r.items() if k not in ("execution", "output", "gains_dir", "name")}
     full["controllers"] = ctrl
-    return {"scenario": _digest(scen), "config": _digest(full)}
+    return {"scenario": digest(scen), "config": digest(full)}
 
 
 def dump_yaml(data, path: str | os.PathLike) -> None:
