@@ -81,7 +81,7 @@ def _reference(args):
         return Square(altitude=args.altitude, duration=args.duration)
     import yaml
 
-    from qbjax.study import Sim, Where, parse_reference
+    from qbjax.study import Sim, Where, parse_reference, validate
 
     if text.lower().endswith(".csv"):
         raw = {"kind": "csv", "file": text}
@@ -90,7 +90,7 @@ def _reference(args):
             raw = yaml.safe_load(text)
         except yaml.YAMLError as exc:
             raise ConfigError(f"--reference: not YAML: {exc}") from None
-    sim = Sim(altitude=args.altitude, duration=args.duration)
+    sim = validate(Sim, {"altitude": args.altitude, "duration": args.duration})
     traj = parse_reference(raw, Where(None, "--reference"), Path.cwd(), sim)
     return traj if traj is not None else Square(altitude=args.altitude, duration=args.duration)
 

@@ -146,6 +146,7 @@ from qbjax.study.gains import (
     load_gains,
     save_gains,
 )
+from qbjax.study.reference import parse_reference
 from qbjax.study.schema import (
     DISCRETE_COLUMNS,
     DRAG_FIELDS,
@@ -173,7 +174,6 @@ from qbjax.study.study import (
     dump_yaml,
     factor_columns,
     load_study,
-    parse_reference,
     parse_study,
     parse_uncertainty,
     resolve_study,

@@ -24,6 +24,9 @@ The API:
   `config_error(exc, file)` turns a pydantic `ValidationError` into one.
 - `Where(file, field)`: builds the same messages by hand (``Where(f)["sim"].error(...)``).
 - `parse_overrides`, `apply_overrides`, `blame_override`: ``--set key.path=value``.
+
+One module (a little over 500 lines) because it is one kit: the loader, the error messages
+and the types that produce them belong together.
 """
 
 from __future__ import annotations

@@ -9,6 +9,10 @@ across sections (the fault's onset within the flight, the recording step a whole
 control periods, an uncertain parameter that must stay positive) are `StudyFile`'s.
 
 The JSON Schema of `StudyFile` (``qbjax schema``) lets an editor complete and check a study.
+
+One module over 500 lines because it is one thing: the study file's sections, each beside
+its rules, in the order a study file lists them (the ``reference`` section is
+`qbjax.study.reference`).
 """
 
 from __future__ import annotations
@@ -31,7 +35,6 @@ from qbjax.core.params import PARAM_NAMES, Params
 from qbjax.core.scenario import CHANNEL_GROUPS, CHANNELS, DISTURBANCE_FIELDS, FAULT_SHAPE_NAMES
 from qbjax.study.base import (
     Bool,
-    Finite,
     Invalid,
     Schema,
     Section,
@@ -43,6 +46,7 @@ from qbjax.study.base import (
     section,
 )
 from qbjax.study.distribution import Distribution, DistributionInput, resolve
+from qbjax.study.reference import ReferenceInput
 
 MAX_ROLLOUTS = 100_000_000
 """Most rollouts per controller one study may ask for (10^8 flights: hours on a GPU);
@@ -529,97 +533,6 @@ class Execution(Section):
     """How the sweep runs (not hashed): rollouts per compiled call (a memory bound)."""
 
     chunk: count(MAX_ROLLOUTS, "rollouts per chunk", ge=1) = 1000
-
-
-# --- reference -------------------------------------------------------------------------
-
-_Times = tuple[finite(ge=0), finite(ge=0)]
-
-
-class _Ref(Schema):
-    takeoff: _Times | None = None
-    landing: _Times | None = None
-    smooth: finite(gt=0) | None = None
-
-
-class SquareRef(Schema):
-    """The thesis square (the default)."""
-
-    kind: Literal["square"]
-
-
-class _PeriodicRef(_Ref):
-    period: finite(gt=0) | None = None
-    laps: finite(gt=0) | None = None
-    start: finite(gt=0) | None = None
-    ramp: finite(gt=0) | None = None
-
-
-class CircleRef(_PeriodicRef):
-    """A circle of `radius` [m], `laps` laps of `period` [s] from `start` [s]."""
-
-    kind: Literal["circle"]
-    radius: finite(gt=0) | None = None
-
-
-class Figure8Ref(_PeriodicRef):
-    """A figure eight of `size` [m]."""
-
-    kind: Literal["figure8"]
-    size: finite(gt=0) | None = None
-
-
-def _point(v: Any) -> Any:
-    if not isinstance(v, list) or len(v) not in (3, 4):
-        raise Invalid(f"expected [t, x, y] or [t, x, y, z], got {v!r}")
-    return v
-
-
-class WaypointsRef(_Ref):
-    """Waypoints ``[t, x, y(, z)]`` joined by smooth steps."""
-
-    kind: Literal["waypoints"]
-    points: Annotated[list[Annotated[list[Finite], BeforeValidator(_point)]],
-                      Field(min_length=1)]
-
-
-class CsvRef(Schema):
-    """A trajectory from a CSV file (t, x, y, z[, psi]), relative to the study file."""
-
-    kind: Literal["csv"]
-    file: String
-    smoothing: finite(ge=0) | None = None
-    sha256: String | None = None
-
-
-REFERENCE_KINDS: dict[str, type[Schema]] = {
-    "square": SquareRef, "circle": CircleRef, "figure8": Figure8Ref,
-    "waypoints": WaypointsRef, "csv": CsvRef,
-}
-
-
-def _reference_tag(v: Any) -> str:
-    if isinstance(v, dict):
-        return f"kind:{v['kind']}" if "kind" in v else "kind:missing"
-    return "kind:name"
-
-
-def _bare_kind(v: Any) -> Any:
-    return {"kind": v} if isinstance(v, str) else v
-
-
-_ReferenceMapping = Annotated[
-    Annotated[SquareRef, Tag("kind:square")] | Annotated[CircleRef, Tag("kind:circle")]
-    | Annotated[Figure8Ref, Tag("kind:figure8")]
-    | Annotated[WaypointsRef, Tag("kind:waypoints")] | Annotated[CsvRef, Tag("kind:csv")],
-    Discriminator(_reference_tag),
-]
-ReferenceInput = Annotated[
-    _ReferenceMapping,
-    BeforeValidator(_bare_kind, json_schema_input_type=Literal[
-        "square", "circle", "figure8", "waypoints", "csv"] | _ReferenceMapping),
-]
-"""A ``reference:`` section: a kind's name (its defaults) or ``{kind: ..., ...}``."""
 
 
 # --- the file --------------------------------------------------------------------------

@@ -32,7 +32,6 @@ from qbjax.core.scenario import CHANNEL_GROUPS, CHANNELS, DEFAULT_SENSOR_SIGMA
 from qbjax.errors import ConfigError
 from qbjax.study.base import (
     Invalid,
-    Schema,
     Where,
     apply_overrides,
     blame_override,
@@ -43,13 +42,13 @@ from qbjax.study.base import (
 )
 from qbjax.study.distribution import Distribution, resolve
 from qbjax.study.gains import DEFAULT_GAINS_DIR, gains_to_data
+from qbjax.study.reference import parse_reference
 from qbjax.study.schema import (
     FACTOR_COLUMNS,
     MAX_ROLLOUTS,
     ControllerEntry,
     Execution,
     Record,
-    ReferenceInput,
     Sim,
     Stats,
     StudyFile,
@@ -363,52 +362,6 @@ def _group(g) -> GroupSpec:
     bins = [g.bins] if len(g.by) == 1 else (g.bins or [None, None])
     return GroupSpec(by=tuple(g.by), bins=tuple(None if b is None else tuple(float(x) for x in b)
                                                  for b in bins))
-
-
-def parse_reference(raw, where: Where, base: Path, sim: Sim):
-    """The ``reference:`` section as a `qbjax.core.reference` trajectory (None: the square).
-
-    Args:
-        raw: the section as written (a kind's name, or a mapping), or validated.
-        where: where it sits (``reference`` in a study, ``--reference`` on the CLI).
-        base: the folder a CSV file is relative to.
-        sim: the flight's altitude and duration.
-    """
-    from qbjax.core import reference as refmod
-
-    if raw is None:
-        return None
-    if not isinstance(raw, Schema):
-        raw = validate(ReferenceInput, raw, file=where.file,
-                       prefix=[p for p in where.field.split(".") if p])
-    kind = raw.kind
-    if kind == "square":
-        return None
-    kw: dict[str, Any] = {k: v for k, v in raw.given().items() if k != "kind" and v is not None}
-    if "points" in kw:
-        kw["points"] = tuple(tuple(p) if len(p) == 4 else (*p, math.nan) for p in kw["points"])
-    try:
-        if kind == "csv":
-            path = base / kw["file"]
-            try:
-                traj = refmod.CsvTrajectory.from_csv(path, kw.get("smoothing", 0.0),
-                                                     duration=sim.duration,
-                                                     altitude=sim.altitude)
-            except ConfigError as exc:
-                raise where["file"].error(str(exc)) from None
-            if "sha256" in kw and kw["sha256"] != traj.sha256:
-                raise where["sha256"].error(f"{path} changed since this config was resolved "
-                                            f"(content hash {traj.sha256[:12]}..., expected "
-                                            f"{kw['sha256'][:12]}...)")
-            return traj
-        return refmod.TRAJECTORIES[kind](altitude=sim.altitude, duration=sim.duration, **kw)
-    except ConfigError as exc:
-        msg = str(exc)
-        if msg.startswith("reference") and where.field != "reference":
-            msg = where.field + msg[len("reference"):]  # e.g. --reference on the CLI
-        if where.file and not msg.startswith(str(where.file)):
-            msg = f"{where.file}: {msg}"
-        raise ConfigError(msg) from None
 
 
 def parse_uncertainty(raw, where: Where, nominal: Params) -> dict[str, Distribution]:
