@@ -68,8 +68,8 @@ from qbjax.core.scenario import (  # noqa: E402
     no_disturbance,
     stack,
 )
-from qbjax.plotting import REF_STYLE, STYLE  # noqa: E402
-from qbjax.tables import to_markdown, window_table  # noqa: E402
+from qbjax.report.figures import REF_STYLE, STYLE  # noqa: E402
+from qbjax.report.tables import to_markdown, window_table  # noqa: E402
 
 CONTROLLERS = ("flc", "flc_att", "smc", "bsc", "smc_ff", "bsc_ff", "smc_sign")
 # the thesis' order, the FLC variant by FLC; then the variants of SMC and BSC that track the

@@ -73,8 +73,8 @@ from qbjax.core.scenario import (  # noqa: E402
     rotor_fault,
     stack,
 )
-from qbjax.plotting import STYLE, flight_figures  # noqa: E402
-from qbjax.tables import fmt_sig, to_markdown, window_table  # noqa: E402
+from qbjax.report.figures import STYLE, flight_figures  # noqa: E402
+from qbjax.report.tables import fmt_sig, to_markdown, window_table  # noqa: E402
 
 CONTROLLERS = ("smc", "pftc", "aftc_oracle", "aftc")
 LABELS = {"smc": "SMC", "pftc": "PFTC", "aftc_oracle": "AFTC-oracle", "aftc": "AFTC-FDD"}

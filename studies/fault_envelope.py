@@ -39,8 +39,8 @@ from qbjax.core.params import nominal_params  # noqa: E402
 from qbjax.core.reference import Square  # noqa: E402
 from qbjax.core.rollout import SimConfig, make_rollout  # noqa: E402
 from qbjax.core.scenario import default_noise, make_scenario, rotor_fault, stack  # noqa: E402
-from qbjax.plotting import STYLE  # noqa: E402
-from qbjax.tables import to_markdown  # noqa: E402
+from qbjax.report.figures import STYLE  # noqa: E402
+from qbjax.report.tables import to_markdown  # noqa: E402
 
 CONTROLLERS = ("smc", "pftc", "aftc_oracle", "aftc")
 LABELS = {"smc": "SMC", "pftc": "PFTC", "aftc_oracle": "AFTC-oracle", "aftc": "AFTC-FDD"}

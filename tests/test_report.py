@@ -10,11 +10,11 @@ import pandas as pd
 import pytest
 import yaml
 
-from qbjax import tables as T
 from qbjax.cli.main import main
 from qbjax.config import parse_study
 from qbjax.core.rollout import reference_rows
 from qbjax.report import build_report, spearman
+from qbjax.report import tables as T
 from qbjax.sweep import sim_config, sweep
 
 TINY = {
@@ -342,7 +342,7 @@ def test_sensitivity_enters_phases_as_sine_and_cosine_and_corrects_for_many_test
 
 
 def test_heatmap_prints_n_in_every_cell_and_greys_small_cells():
-    from qbjax import report_figures as rf
+    from qbjax.report.figures import sweep as rf
 
     xe, ye = np.array([0.0, 0.3, 0.6]), np.array([10.0, 40.0, 70.0])
     n = np.array([[25, 5], [0, 40]])

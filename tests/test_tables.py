@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from qbjax import tables as T
 from qbjax.core.reference import WINDOW_NAMES
+from qbjax.report import tables as T
 from qbjax.stats import paired_table, summarize
 
 

@@ -198,8 +198,8 @@ def run(args) -> int:
 
 
 def _write(folder: Path, args, cfg, out, wall, formats, fault) -> None:
-    from qbjax.plotting import flight_figures
-    from qbjax.tables import AXES, to_markdown, window_table
+    from qbjax.report.figures import flight_figures
+    from qbjax.report.tables import AXES, to_markdown, window_table
 
     ref_mean, _ = reference_rows(cfg)
     onset = float(fault.onset) if fault is not None else None

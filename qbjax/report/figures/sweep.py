@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
 
-from qbjax.plotting import STYLE  # noqa: E402
+from qbjax.report.figures.flight import STYLE  # noqa: E402
 
 REPORT_STYLE = {
     **STYLE,
@@ -42,7 +42,7 @@ REPORT_STYLE = {
     "savefig.bbox": "tight",
     "savefig.pad_inches": 0.03,
 }
-"""`qbjax.plotting.STYLE` with print sizes: 8-9 pt at a 6.5 in text width."""
+"""`qbjax.report.figures.flight.STYLE` with print sizes: 8-9 pt at a 6.5 in text width."""
 
 WIDTH = 6.5
 """Full text width of a page [in]."""
