@@ -1,12 +1,12 @@
-"""`qbjax report RESULTS_DIR`: figures and tables for papers from a sweep or tuning folder."""
+"""`qbjax report RESULTS_DIR`: figures and tables for papers from a sweep or tuning folder.
+
+A thin layer over `qbjax.report.build_report`, which checks the arguments."""
 
 from __future__ import annotations
 
 import argparse
 import os
 from pathlib import Path
-
-from qbjax.errors import ConfigError
 
 
 def add_parser(sub) -> None:
@@ -35,13 +35,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from qbjax.report import build_report
 
-    formats = [f.strip() for f in args.format.split(",") if f.strip()]
-    bad = sorted(set(formats) - {"png", "pdf"})
-    if bad or not formats:
-        raise ConfigError(f"--format (--formats): choose from png, pdf; got {args.format!r}")
-    if args.min_n < 1:
-        raise ConfigError(f"--min-n: must be >= 1, got {args.min_n}")
-    rep = build_report(args.results, args.out, formats, min_n=args.min_n)
+    rep = build_report(args.results, args.out, args.format.split(","), min_n=args.min_n)
     out = rep.folder
     try:
         shown = Path(os.path.relpath(out))

@@ -53,42 +53,44 @@ the new one replaces it. A results folder that lacks a file the report needs is 
 `ConfigError` naming the file, raised before anything is written.
 """
 
-from qbjax.report.driver import (  # noqa: F401 - the package's API
+# The package's API: the names below are what callers import from `qbjax.report`.
+from qbjax.report.analysis import (  # noqa: F401
     CIRCULAR_SUFFIX,
-    FACTOR_NAMES,
     FDD_ROTOR,
     FDD_TIME,
-    FIGURE_FORMATS,
-    FIGURE_TITLES,
-    MIN_CELL_N,
-    NAMES,
-    ROLLOUT_COLUMNS,
     SENSITIVITY_EXCLUDE,
-    SWEEP_FILES,
-    TUNING_HISTORY,
-    Report,
-    SweepData,
-    TuningData,
     binned_success,
-    build_report,
-    default_out,
-    display_names,
     envelope_table,
     error_traces,
     fault_rows,
-    fdd_display,
     fdd_tables,
-    gains_flown,
     gains_table,
-    load_sweep,
-    load_tuning,
     mask_after_crash,
-    result_kind,
     sensitivity_table,
     sensitivity_terms,
     spearman,
     spearman_p,
     success_grid,
-    time_to_event_table,
     varied_factors,
 )
+from qbjax.report.driver import (  # noqa: F401
+    FIGURE_FORMATS,
+    MIN_CELL_N,
+    Report,
+    build_report,
+    default_out,
+)
+from qbjax.report.load import (  # noqa: F401
+    ROLLOUT_COLUMNS,
+    SWEEP_FILES,
+    TUNING_HISTORY,
+    SweepData,
+    TuningData,
+    gains_flown,
+    load_sweep,
+    load_tuning,
+    result_kind,
+)
+from qbjax.report.names import FACTOR_NAMES, NAMES, display_names  # noqa: F401
+from qbjax.report.page import FIGURE_TITLES  # noqa: F401
+from qbjax.report.tables import fdd_display, time_to_event_table  # noqa: F401

@@ -352,7 +352,7 @@ def paired_display(paired: pd.DataFrame, group: str = "all",
 # --- Output formats ----------------------------------------------------------------------
 
 
-def _cell(v, sig: int, number=None) -> str:
+def format_cell(v, sig: int, number=None) -> str:
     if isinstance(v, int | float | np.floating | np.integer) and not isinstance(v, bool):
         return (number or fmt)(v, sig)
     return str(v)
@@ -396,7 +396,7 @@ def to_markdown(df: pd.DataFrame, sig: int = 4, title: str | None = None,
     lines.append("|" + "|".join(["---"] * len(idx_names) + ["---:"] * len(df.columns)) + "|")
     for keys, (_, row) in zip(_index_cells(df, sparse), df.iterrows(), strict=True):
         cells = ([k.replace("|", "\\|") for k in keys]
-                 + [_cell(v, sig, number).replace("|", "\\|") for v in row.to_numpy()])
+                 + [format_cell(v, sig, number).replace("|", "\\|") for v in row.to_numpy()])
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -429,7 +429,7 @@ def to_latex(df: pd.DataFrame, sig: int = 4, caption: str | None = None,
     out.append(" & ".join(names + [esc(str(c)) for c in df.columns]) + " \\\\")
     out.append("\\midrule")
     for keys, (_, row) in zip(_index_cells(df, sparse), df.iterrows(), strict=True):
-        cells = [esc(k) for k in keys] + [_latex_number(esc(_cell(v, sig, number)))
+        cells = [esc(k) for k in keys] + [_latex_number(esc(format_cell(v, sig, number)))
                                           for v in row.to_numpy()]
         out.append(" & ".join(cells) + " \\\\")
     out += ["\\bottomrule", "\\end{tabular}", "\\end{table}"]
@@ -463,3 +463,75 @@ def _latex_escape(s: str) -> str:
     for a, b in _LATEX_UNICODE:
         s = s.replace(a, b)
     return s
+
+
+def fdd_display(fdd: pd.DataFrame, names: Mapping[str, str]) -> pd.DataFrame:
+    rows = []
+    for _, r in fdd.iterrows():
+        rows.append({
+            "faulty flights": str(int(r["n_fault"])),
+            "detected [%]": fmt_ci(r["detection_rate"], r["detection_lo"], r["detection_hi"],
+                                     scale=100, decimals=1),
+            "never detected": str(int(r["never_detected"])),
+            "delay KM median [s]": fmt_ci(r["delay_km_median"], r["delay_km_median_lo"],
+                                            r["delay_km_median_hi"]),
+            "delay p95 | detected [s]": fmt_num(r["delay_p95_detected"]),
+            "false alarms [%]": fmt_ci(r["false_alarm_rate"], r["false_alarm_lo"],
+                                         r["false_alarm_hi"], scale=100, decimals=1),
+            "correct rotor [%]": fmt_fixed(100 * r["isolation_rate"], 1),
+        })
+    return pd.DataFrame(rows, index=pd.Index([names.get(c, c) for c in fdd["controller"]],
+                                             name="controller"))
+
+
+def time_to_event_table(summary: pd.DataFrame, labels: Sequence[str],
+                        names: Mapping[str, str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Recovery, crash and detection as times to an event (the "all" summary rows).
+
+    Returns:
+        ``(display, numeric)``: per controller the faulty crash-free flights, how many
+        recovered and how many did not (censored at the end of the flight), the
+        Kaplan-Meier median recovery time with its Brookmeyer-Crowley interval and the
+        fraction recovered by each of `qbjax.stats.RECOVERY_BY` (pointwise log-log
+        intervals), the crashes and the median time to crash, and the detection counts
+        where there is an FDD. Empty when the summary has no such columns.
+    """
+    from qbjax.stats import RECOVERY_BY
+
+    s = summary[(summary["group"] == "all") & summary["controller"].isin(labels)]
+    if s.empty or "n_recovered" not in s.columns:
+        return pd.DataFrame(), pd.DataFrame()
+    s = s.set_index("controller").loc[[lab for lab in labels if lab in set(s["controller"])]]
+    disp, num = [], []
+    for _lab, r in s.iterrows():
+        nf = int(r["n_recovered"] + r["n_not_recovered"])
+        row = {"faulty, no crash": str(nf), "recovered": str(int(r["n_recovered"])),
+               "not recovered": str(int(r["n_not_recovered"])),
+               "recovery KM median [s]": fmt_ci(r["recovery_km_median"],
+                                                  r["recovery_km_median_lo"],
+                                                  r["recovery_km_median_hi"])}
+        cols = ["n_recovered", "n_not_recovered", "recovery_km_median",
+                "recovery_km_median_lo", "recovery_km_median_hi"]
+        for t in RECOVERY_BY:
+            k = f"recovery_by_{t:g}s"
+            if k in r.index:
+                row[f"recovered by {t:g} s [%]"] = fmt_ci(r[k], r[k + "_lo"], r[k + "_hi"],
+                                                           scale=100, decimals=1)
+                cols += [k, k + "_lo", k + "_hi"]
+        row["crashed"] = str(int(r["n_crash"]))
+        row["time to crash KM median [s]"] = fmt_ci(r["crash_km_median"],
+                                                      r["crash_km_median_lo"],
+                                                      r["crash_km_median_hi"])
+        cols += ["n_crash", "crash_km_median", "crash_km_median_lo", "crash_km_median_hi"]
+        if "n_detected" in r.index and r["n_detected"] == r["n_detected"]:
+            row["detected"] = str(int(r["n_detected"]))
+            row["never detected"] = str(int(r["n_never_detected"]))
+            row["detection KM median [s]"] = fmt_ci(r["detect_km_median"],
+                                                      r["detect_km_median_lo"],
+                                                      r["detect_km_median_hi"])
+            cols += ["n_detected", "n_never_detected", "detect_km_median",
+                     "detect_km_median_lo", "detect_km_median_hi"]
+        disp.append(row)
+        num.append({c: r[c] for c in cols})
+    idx = pd.Index([names.get(lab, lab) for lab in s.index], name="controller")
+    return pd.DataFrame(disp, index=idx).fillna("–"), pd.DataFrame(num, index=idx)

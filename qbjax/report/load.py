@@ -1,0 +1,236 @@
+"""Reading a results folder for a report: a sweep's (`load_sweep` -> `SweepData`) or a tuning
+run's (`load_tuning` -> `TuningData`), checked before anything is written: a missing or
+unreadable file is a `ConfigError` naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from qbjax import io
+from qbjax.errors import ConfigError
+
+SWEEP_FILES = ("config.resolved.yaml", "manifest.json", "rollouts.parquet", "summary.parquet",
+               "paired.parquet")
+"""Files every sweep report reads (``traces.parquet`` too when the study recorded any)."""
+
+
+ROLLOUT_COLUMNS = ("controller", "rollout", "crashed", "crash_time", "rmse", "max_err",
+                   "success", "fault_rotor", "fault_k", "fault_onset")
+"""Rollouts columns the report cannot do without."""
+
+
+TUNING_HISTORY = ("history.parquet", "history.csv")
+
+
+def missing(folder: Path, name: str, what: str) -> ConfigError:
+    return ConfigError(f"{folder / name}: missing; {folder} is not a complete {what} results "
+                       f"folder (a report needs {name})")
+
+
+def read_table(path: Path) -> pd.DataFrame:
+    try:
+        return io.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    except Exception as exc:  # noqa: BLE001 - any reader failure is a bad input file
+        raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
+
+
+def read_text(path: Path, parse):
+    try:
+        return parse(path.read_text())
+    except Exception as exc:  # noqa: BLE001
+        raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
+
+
+def result_kind(folder: str | os.PathLike) -> str:
+    """``"sweep"`` or ``"tuning"``: what a results folder holds (ConfigError if neither)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: no such results folder")
+    if any((folder / n).is_file() for n in TUNING_HISTORY):
+        return "tuning"
+    if any((folder / n).exists() for n in SWEEP_FILES):
+        return "sweep"
+    raise ConfigError(f"{folder}: neither a sweep results folder (no "
+                      f"{', '.join(SWEEP_FILES)}) nor a tuning one (no "
+                      f"{' or '.join(TUNING_HISTORY)})")
+
+
+@dataclasses.dataclass
+class SweepData:
+    """A sweep results folder, read and checked."""
+
+    folder: Path
+    rollouts: pd.DataFrame
+    summary: pd.DataFrame
+    paired: pd.DataFrame
+    traces: pd.DataFrame | None
+    manifest: dict[str, Any]
+    config: dict[str, Any]
+    config_text: str
+    study: Any  # qbjax.config.Study
+    labels: list[str]
+
+
+def load_sweep(folder: str | os.PathLike) -> SweepData:
+    """Read a sweep results folder for a report.
+
+    Raises:
+        ConfigError: naming the first file (or rollouts column) that is missing or
+            unreadable; nothing has been written when it is raised.
+    """
+    from qbjax.config import parse_study
+
+    folder = Path(folder)
+    for name in SWEEP_FILES:
+        if not (folder / name).is_file():
+            raise missing(folder, name, "sweep")
+    cfg_path = folder / "config.resolved.yaml"
+    config_text = cfg_path.read_text()
+    config = read_text(cfg_path, yaml.safe_load)
+    if not isinstance(config, Mapping):
+        raise ConfigError(f"{cfg_path}: not a study config")
+    study = parse_study(config, file=str(cfg_path), base=folder, check_registry=False)
+    manifest = read_text(folder / "manifest.json", json.loads)
+    rollouts = read_table(folder / "rollouts.parquet")
+    for c in ROLLOUT_COLUMNS:
+        if c not in rollouts.columns:
+            raise ConfigError(f"{folder / 'rollouts.parquet'}: no column {c!r}; written by "
+                              "another qbjax version? rerun the sweep")
+    summary = read_table(folder / "summary.parquet")
+    paired = read_table(folder / "paired.parquet")
+    traces = None
+    if study.record.rollouts > 0:
+        if not (folder / "traces.parquet").is_file():
+            raise missing(folder, "traces.parquet", "sweep")
+        traces = read_table(folder / "traces.parquet")
+    labels = [c.label for c in study.controllers if (rollouts["controller"] == c.label).any()]
+    if not labels:
+        raise ConfigError(f"{folder / 'rollouts.parquet'}: no rows of the study's controllers")
+    return SweepData(folder, rollouts, summary, paired, traces, manifest, config, config_text,
+                     study, labels)
+
+
+def gains_flown(s: SweepData) -> dict[str, str]:
+    """Per controller: "default" when the gains it flew (the results folder's
+    ``gains/<label>.yaml``) equal its ``default_gains()``, else the file they came from."""
+    from qbjax.config import gains_to_data
+    from qbjax.core.controllers import get_controller
+
+    src = {c.get("label"): str(c.get("gains", "")) for c in s.manifest.get("controllers") or []}
+    out = {}
+    for spec in s.study.controllers:
+        if spec.label not in s.labels:
+            continue
+        path = s.folder / "gains" / f"{spec.label}.yaml"
+        try:
+            flown = read_text(path, yaml.safe_load) if path.is_file() else None
+            default = gains_to_data(get_controller(spec.name).default_gains())
+        except (ConfigError, ImportError):
+            flown, default = None, None
+        if flown is not None and default is not None and _same_gains(flown, default):
+            out[spec.label] = "default"
+        else:
+            out[spec.label] = src.get(spec.label) or (str(path) if flown else "unknown")
+    return out
+
+
+def _same_gains(a: Mapping, b: Mapping) -> bool:
+    for k, v in b.items():
+        if isinstance(v, Mapping):
+            if not isinstance(a.get(k), Mapping) or not _same_gains(a[k], v):
+                return False
+        elif k not in a or np.shape(a[k]) != np.shape(v) or not np.allclose(
+                np.asarray(a[k], float), np.asarray(v, float), rtol=1e-6, atol=0):
+            return False
+    return True
+
+
+@dataclasses.dataclass
+class TuningData:
+    folder: Path
+    histories: dict[str, pd.DataFrame]
+    heldout: pd.DataFrame | None
+    heldout_summary: pd.DataFrame | None
+    gains: dict[str, dict[str, Any]]
+    controller: str | None
+    config_text: str
+    manifest: dict[str, Any]
+
+
+def load_tuning(folder: str | os.PathLike) -> TuningData:
+    """Read a tuning results folder (the layout `qbjax tune` writes).
+
+    Reads ``history.parquet`` (or ``.csv``: one row per gradient step) and, when present,
+    ``baseline_history.*`` (the gradient-free baseline, one row per generation),
+    ``heldout.parquet`` (per-scenario metrics of each candidate's gains on the held-out
+    test set: gains, scenario, rmse, crashed, cost, ...), ``heldout_summary.csv``
+    (`qbjax.tune_io.compare` of each candidate against the default gains), the gains
+    files ``gains.yaml`` and ``baseline_gains.yaml``, and the settings ``resolved.yaml``.
+
+    Raises:
+        ConfigError: the history is missing or a file is unreadable (named).
+    """
+    folder = Path(folder)
+
+    def first(stem, exts=(".parquet", ".csv")):
+        for ext in exts:
+            if (folder / f"{stem}{ext}").is_file():
+                return read_table(folder / f"{stem}{ext}")
+        return None
+
+    hist = first("history")
+    if hist is None:
+        raise missing(folder, "history.parquet", "tuning")
+    method = str(hist["method"].iloc[0]) if "method" in hist and len(hist) else "gradient"
+    histories = {method: hist}
+    b = first("baseline_history")
+    if b is not None:
+        m = str(b["method"].iloc[0]) if "method" in b and len(b) else "baseline"
+        histories[m if m != method else f"{m} baseline"] = b
+    heldout = first("heldout")
+    if heldout is not None:
+        for c in ("gains", "scenario", "rmse", "crashed"):
+            if c not in heldout.columns:
+                raise ConfigError(f"{folder / 'heldout.parquet'}: no column {c!r}")
+    summary = first("heldout_summary", (".csv", ".parquet"))
+    controller = str(hist["controller"].iloc[0]) if "controller" in hist and len(hist) else None
+    config_text = ""
+    for name in ("resolved.yaml", "config.resolved.yaml"):
+        if (folder / name).is_file():
+            config_text = (folder / name).read_text()
+            break
+    gains = {}
+    for label, name in (("tuned", "gains.yaml"), ("baseline", "baseline_gains.yaml")):
+        if (folder / name).is_file():
+            g = read_text(folder / name, yaml.safe_load)
+            if isinstance(g, Mapping):
+                gains[label] = {k: v for k, v in g.items() if k != "meta"}
+                controller = controller or (g.get("meta") or {}).get("controller")
+    if gains and controller is not None:
+        start = "default"
+        if config_text:
+            cfg = yaml.safe_load(config_text) or {}
+            start = ((cfg.get("tune") or {}).get("start")) or "default"
+        try:
+            from qbjax.config import gains_to_data, load_gains
+            from qbjax.core.controllers import get_controller
+
+            g0 = (get_controller(controller).default_gains() if start == "default"
+                  else load_gains(controller, start))
+            gains = {"default" if start == "default" else "start": gains_to_data(g0), **gains}
+        except (ConfigError, ImportError):
+            pass  # the starting gains are unknown here; the table shows what was tuned
+    man = folder / "manifest.json"
+    manifest = read_text(man, json.loads) if man.is_file() else {}
+    return TuningData(folder, histories, heldout, summary, gains, controller, config_text,
+                      manifest)
