@@ -16,6 +16,19 @@ import numpy as np
 import pandas as pd
 
 from qbjax.errors import ConfigError
+from qbjax.stats import (
+    detection_sample,
+    holm,
+    kaplan_meier,
+    km_median,
+    paired_bootstrap,
+    sobol_first_order,
+    spearman,
+    spearman_p,
+    wilson_interval,
+)
+from qbjax.stats.sensitivity import average_ranks
+from qbjax.stats.summary import bin_masks, stream_seed
 
 
 def _quantiles(g: pd.core.groupby.DataFrameGroupBy, col: str) -> pd.DataFrame:
@@ -101,16 +114,11 @@ def binned_success(rollouts: pd.DataFrame, labels: Sequence[str], column: str,
     Returns:
         One row per (controller, bin): controller, lo, hi, n, k, rate, rate_lo, rate_hi.
     """
-    from qbjax.stats import wilson_interval
-
     rows = []
     for lab in labels:
         d = rollouts[rollouts["controller"] == lab]
-        for j in range(len(edges) - 1):
+        for j, m in enumerate(bin_masks(d[column].to_numpy(float), edges)):
             lo, hi = float(edges[j]), float(edges[j + 1])
-            v = d[column].to_numpy(float)
-            last = j == len(edges) - 2
-            m = (v >= lo) & ((v <= hi) if last else (v < hi))
             n = int(m.sum())
             k = int(d["success"].to_numpy(bool)[m].sum())
             wl, wh = wilson_interval(k, n, confidence)
@@ -129,22 +137,13 @@ def success_grid(rollouts: pd.DataFrame, labels: Sequence[str], xcol: str,
         `qbjax.report.figures.sweep.heatmap_figure`, and the long table (one row per cell, with
         Wilson intervals).
     """
-    from qbjax.stats import wilson_interval
-
-    def masks(v, edges):
-        out = []
-        for j in range(len(edges) - 1):
-            last = j == len(edges) - 2
-            out.append((v >= edges[j]) & ((v <= edges[j + 1]) if last else (v < edges[j + 1])))
-        return out
-
     grids, rows = {}, []
     for lab in labels:
         d = rollouts[rollouts["controller"] == lab]
         if d.empty:
             continue
-        mx = masks(d[xcol].to_numpy(float), xedges)
-        my = masks(d[ycol].to_numpy(float), yedges)
+        mx = bin_masks(d[xcol].to_numpy(float), xedges)
+        my = bin_masks(d[ycol].to_numpy(float), yedges)
         succ = d["success"].to_numpy(bool)
         rate = np.full((len(mx), len(my)), np.nan)
         n = np.zeros((len(mx), len(my)), int)
@@ -181,58 +180,6 @@ def group_edges(study, by: tuple[str, ...]):
 
 SENSITIVITY_EXCLUDE = ("fault_rotor", "fault_shape")
 """Categorical factors: a rank correlation with them means nothing."""
-
-
-def _ranks(x: np.ndarray) -> np.ndarray:
-    """Average ranks (ties share their mean rank); +inf ranks above every finite value."""
-    return pd.Series(x).rank(method="average").to_numpy(float)
-
-
-def spearman(x: np.ndarray, y: np.ndarray, confidence: float = 0.95
-             ) -> tuple[float, float, float]:
-    """Spearman's rank correlation with a Fisher-z interval.
-
-    The interval uses the Bonett-Wright standard error ``sqrt((1 + rho^2 / 2) / (n - 3))``
-    of ``atanh(rho)``.
-
-    References:
-        D. G. Bonett and T. A. Wright, "Sample size requirements for estimating Pearson,
-        Kendall and Spearman correlations", Psychometrika 65 (2000) 23-28.
-
-    Returns:
-        ``(rho, lo, hi)``; NaN when either sample is constant or n < 4.
-    """
-    from statistics import NormalDist
-
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    n = x.size
-    if n < 4:
-        return math.nan, math.nan, math.nan
-    rx, ry = _ranks(x), _ranks(y)
-    sx, sy = rx.std(), ry.std()
-    if sx == 0 or sy == 0:
-        return math.nan, math.nan, math.nan
-    rho = float(np.mean((rx - rx.mean()) * (ry - ry.mean())) / (sx * sy))
-    rho = min(max(rho, -1.0), 1.0)
-    z = NormalDist().inv_cdf(0.5 + confidence / 2)
-    se = math.sqrt((1 + rho * rho / 2) / (n - 3))
-    a = math.atanh(min(max(rho, -0.999999), 0.999999))
-    # At |rho| = 1 the clipped atanh can put a bound a rounding step inside rho.
-    return rho, min(math.tanh(a - z * se), rho), max(math.tanh(a + z * se), rho)
-
-
-def spearman_p(rho: float, n: int) -> float:
-    """Two-sided p-value of a rank correlation against 0: the t approximation
-    ``t = rho sqrt((n - 2) / (1 - rho^2))`` on n - 2 degrees of freedom (as
-    `scipy.stats.spearmanr`)."""
-    from scipy import stats as sps
-
-    if not math.isfinite(rho) or n < 4:
-        return math.nan
-    if abs(rho) >= 1.0:
-        return 0.0
-    t = rho * math.sqrt((n - 2) / (1.0 - rho * rho))
-    return float(2.0 * sps.t.sf(abs(t), n - 2))
 
 
 def varied_factors(rollouts: pd.DataFrame, study) -> list[str]:
@@ -298,19 +245,17 @@ def sensitivity_table(rollouts: pd.DataFrame, labels: Sequence[str], factors: Se
         sobol, sobol_lo, sobol_hi (the same for both terms of a circular factor), n,
         crashed.
     """
-    from qbjax.stats import _seed, holm, sobol_first_order
-
     terms = sensitivity_terms(factors)
     rows = []
     for lab in labels:
         d = rollouts[rollouts["controller"] == lab]
         y = _outcome(d, metric)
-        yr = _ranks(y) / max(len(y), 1)
+        yr = average_ranks(y) / max(len(y), 1)
         crashed = int(d["crashed"].to_numpy(bool).sum())
         sob = {}
         for f in factors:
             sob[f] = sobol_first_order(d[f].to_numpy(float), yr, confidence=confidence,
-                                       n_resamples=n_resamples, rng=_seed(seed, lab, f))
+                                       n_resamples=n_resamples, rng=stream_seed(seed, lab, f))
         for term, f, tf in terms:
             x = d[f].to_numpy(float)
             x = tf(x) if tf is not None else x
@@ -351,8 +296,6 @@ def fdd_tables(rollouts: pd.DataFrame, labels: Sequence[str], confidence: float 
         false alarms (count, rate, Wilson interval), correct isolation rate; and one row
         per detected faulty rollout (controller, rollout, delay, fault_k, fault_onset).
     """
-    from qbjax.stats import detection_sample, kaplan_meier, km_median, wilson_interval
-
     rows, delays = [], []
     if FDD_TIME not in rollouts.columns:
         return pd.DataFrame(rows), pd.DataFrame(delays)
@@ -415,7 +358,6 @@ def gains_table(gains: Mapping[str, Mapping[str, Any]]) -> pd.DataFrame:
 def compare_heldout(heldout: pd.DataFrame, a: str, b: str) -> dict[str, Any]:
     """`qbjax.tune_io.compare` when its `cost` column is there, else the RMSE and crash
     figures by the same conventions."""
-    from qbjax.stats import paired_bootstrap, wilson_interval
 
     A = heldout[heldout["gains"] == a].sort_values("scenario")
     B = heldout[heldout["gains"] == b].sort_values("scenario")
