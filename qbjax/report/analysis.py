@@ -356,7 +356,7 @@ def gains_table(gains: Mapping[str, Mapping[str, Any]]) -> pd.DataFrame:
 
 
 def compare_heldout(heldout: pd.DataFrame, a: str, b: str) -> dict[str, Any]:
-    """`qbjax.tune_io.compare` when its `cost` column is there, else the RMSE and crash
+    """`qbjax.tune.compare` when its `cost` column is there, else the RMSE and crash
     figures by the same conventions."""
 
     A = heldout[heldout["gains"] == a].sort_values("scenario")

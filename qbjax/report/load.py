@@ -174,7 +174,7 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
     ``baseline_history.*`` (the gradient-free baseline, one row per generation),
     ``heldout.parquet`` (per-scenario metrics of each candidate's gains on the held-out
     test set: gains, scenario, rmse, crashed, cost, ...), ``heldout_summary.csv``
-    (`qbjax.tune_io.compare` of each candidate against the default gains), the gains
+    (`qbjax.tune.compare` of each candidate against the default gains), the gains
     files ``gains.yaml`` and ``baseline_gains.yaml``, and the settings ``resolved.yaml``.
 
     Raises:

@@ -16,7 +16,7 @@ import pandas as pd
 
 from qbjax import io
 from qbjax.report import tables as T
-from qbjax.report.figures import sweep as rf
+from qbjax.report.figures.style import NothingToDraw, png_bytes, save
 
 
 class Writer:
@@ -41,12 +41,12 @@ class Writer:
         """Draw a figure (``make()`` returns it) or note why it could not be drawn."""
         try:
             fig = make()
-        except rf.NothingToDraw as exc:
+        except NothingToDraw as exc:
             self.note(name, str(exc))
             return
         if "png" not in self.formats:  # the page embeds a PNG even when none is written
-            self.png[name] = rf.png_bytes(fig)
-        paths = rf.save(fig, self.root / "figures" / name, self.formats)
+            self.png[name] = png_bytes(fig)
+        paths = save(fig, self.root / "figures" / name, self.formats)
         self.files += [self._rel(p) for p in paths]
         self.figures[name] = caption
         self.order.append(("figure", name))

@@ -33,6 +33,7 @@ from qbjax.report.analysis import (
     varied_factors,
 )
 from qbjax.report.figures import sweep as rf
+from qbjax.report.figures.tuning import tuning_history_figure
 from qbjax.report.load import SweepData, TuningData, gains_flown
 from qbjax.report.names import FACTOR_NAMES, NAMES, display_names
 from qbjax.report.page import Writer
@@ -410,7 +411,7 @@ def tuning_sections(t: TuningData, w: Writer) -> dict[str, Any]:
              "(thin line; for the gradient-free baseline, the mean over its population) and "
              "the validated loss on the held-out validation set with the true control laws "
              "(dots).",
-             lambda: rf.tuning_history_figure(t.histories))
+             lambda: tuning_history_figure(t.histories))
     for m, h in t.histories.items():
         w.data(f"history_{slug(m)}", h)
     if t.heldout is None and t.heldout_summary is None:

@@ -5,11 +5,14 @@ Host side: uses pandas. Two kinds of table come out of here:
 
 * numeric tables (`window_table`): cells are numbers, printed with `fmt` to a number of
   significant figures;
-* display tables (`robustness_table`, `paired_display`): cells are already formatted
-  strings such as ``"0.0123 [0.0119, 0.0127]"`` (`fmt_ci`), beside a numeric twin that
-  holds the same numbers at full precision for CSV.
+* display tables (`robustness_table`, `paired_display`, `fdd_display`,
+  `time_to_event_table`): cells are already formatted strings such as
+  ``"0.0123 [0.0119, 0.0127]"`` (`fmt_ci`), beside a numeric twin that holds the same
+  numbers at full precision for CSV.
 
-`to_markdown` and `to_latex` take either kind.
+`to_markdown` and `to_latex` take either kind. One module, a little over 500 lines: the
+cell formats, the tables built from them and their two writers are read together (a
+display table's cells are the strings `parse_ci` reads back).
 """
 
 from __future__ import annotations

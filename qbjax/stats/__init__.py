@@ -52,7 +52,6 @@ from qbjax.stats.summary import (
     DEFAULT_CRASH_LOSS,
     PAIRED_METRICS,
     RECOVERY_BY,
-    TRACKING,
     cvar,
     group_bins,
     paired_table,
@@ -72,7 +71,7 @@ from qbjax.stats.survival import (
 )
 
 __all__ = [
-    "DEFAULT_CRASH_LOSS", "PAIRED_METRICS", "RECOVERED_TOL", "RECOVERY_BY", "TRACKING",
+    "DEFAULT_CRASH_LOSS", "PAIRED_METRICS", "RECOVERED_TOL", "RECOVERY_BY",
     "KaplanMeier", "bca_mean_diff", "benjamini_hochberg", "bootstrap_ci", "clopper_pearson",
     "crash_sample", "cvar", "detection_sample", "group_bins", "holm", "kaplan_meier", "km_at",
     "km_median", "mcnemar_exact", "newcombe_paired", "paired_bootstrap", "paired_success",

@@ -28,10 +28,6 @@ from qbjax.stats.survival import (
     recovery_sample,
 )
 
-TRACKING = ("rmse", "max_err", "pf_rmse", "pf_max_err", "effort", "sat_time")
-"""Tracking metrics: their summary statistics are conditional on no crash (``_nocrash``)."""
-
-
 PAIRED_METRICS = ("success", "rmse", "max_err", "pf_rmse", "effort", "rmse_all")
 """Metrics of the paired table: success over all scenarios; the tracking metrics over the
 scenarios both controllers flew crash-free; ``rmse_all`` over all, a crash = crash_loss."""

@@ -15,18 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-STYLE = {
-    "figure.dpi": 110,
-    "savefig.dpi": 150,
-    "font.size": 9,
-    "axes.grid": True,
-    "grid.alpha": 0.3,
-    "axes.spines.top": False,
-    "axes.spines.right": False,
-    "legend.frameon": False,
-    "lines.linewidth": 1.2,
-}
-REF_STYLE = {"color": "k", "linestyle": "--", "linewidth": 1.0, "label": "reference"}
+from qbjax.report.figures.style import REF_STYLE, STYLE  # noqa: E402
 
 
 def _save(fig, path: Path, formats=("png",)) -> list[Path]:

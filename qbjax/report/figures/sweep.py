@@ -1,20 +1,21 @@
-"""Figures of a Monte Carlo study (host side, matplotlib): one style, readable in print.
+"""Figures of a Monte Carlo sweep (host side, matplotlib): one style, readable in print.
 
-Every function takes tables prepared by `qbjax.report` (pandas DataFrames, NumPy arrays)
-and returns a `matplotlib.figure.Figure`; `save` writes it as PNG and/or PDF. A function
-with nothing to draw raises `NothingToDraw` with the reason, which the report prints in
-place of the figure: a figure is never drawn empty.
+Every function takes tables prepared by `qbjax.report.analysis` (pandas DataFrames, NumPy
+arrays) and returns a `matplotlib.figure.Figure`; `qbjax.report.figures.style.save` writes
+it as PNG and/or PDF. A function with nothing to draw raises `NothingToDraw` with the
+reason, which the report prints in place of the figure: a figure is never drawn empty.
 
-Style: the Okabe-Ito colour-blind-safe palette with one fixed colour per controller across
-every figure (`controller_color`), 8-9 pt text at a 6.5 in page width, light grids, no top
-or right spines; the fault onset is a red dotted line (a shaded span when onsets vary).
+Style (`qbjax.report.figures.style`): the Okabe-Ito colour-blind-safe palette with one
+fixed colour per controller across every figure, 8-9 pt text at a 6.5 in page width, light
+grids, no top or right spines; the fault onset is a red dotted line (a shaded span when
+onsets vary). One module for the seven figures of a sweep page: they share their helpers
+(onset marks, error bars, panel grids, dodged markers).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 import matplotlib
 
@@ -24,76 +25,14 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
 
-from qbjax.report.figures.flight import STYLE  # noqa: E402
-
-REPORT_STYLE = {
-    **STYLE,
-    "figure.dpi": 100,
-    "savefig.dpi": 160,
-    "font.size": 9,
-    "axes.titlesize": 9,
-    "axes.labelsize": 9,
-    "legend.fontsize": 8,
-    "xtick.labelsize": 8,
-    "ytick.labelsize": 8,
-    "axes.titleweight": "bold",
-    "pdf.fonttype": 42,  # TrueType in PDFs: editable text, accepted by journals
-    "ps.fonttype": 42,
-    "savefig.bbox": "tight",
-    "savefig.pad_inches": 0.03,
-}
-"""`qbjax.report.figures.flight.STYLE` with print sizes: 8-9 pt at a 6.5 in text width."""
-
-WIDTH = 6.5
-"""Full text width of a page [in]."""
-
-OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#D55E00", "#56B4E9", "#000000",
-             "#F0E442")
-CONTROLLER_COLORS = {"smc": "#0072B2", "flc": "#E69F00", "bsc": "#009E73",
-                     "pftc": "#CC79A7", "aftc": "#D55E00", "aftc_oracle": "#56B4E9",
-                     "flc_att": "#000000"}
-FAULT_COLOR = "#C0392B"
-SUCCESS_CMAP = LinearSegmentedColormap.from_list(
-    "success", ["#B2182B", "#F4A582", "#F7F7F7", "#92C5DE", "#2166AC"])
-"""Diverging red (failure) to blue (success), readable in grey scale and by the colour-blind."""
-
-
-class NothingToDraw(Exception):  # noqa: N818 - the reason is the message, not an error
-    """The data hold nothing this figure could show; the message says why."""
-
-
-def controller_color(label: str, labels: Sequence[str]) -> str:
-    """The colour of a controller: fixed for the thesis' controllers, else by position."""
-    name = label.lower()
-    if name in CONTROLLER_COLORS:
-        return CONTROLLER_COLORS[name]
-    used = {CONTROLLER_COLORS[x.lower()] for x in labels if x.lower() in CONTROLLER_COLORS}
-    free = [c for c in OKABE_ITO if c not in used]
-    return free[list(labels).index(label) % len(free)]
-
-
-def save(fig, path: str | Path, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
-    """Write `fig` as ``path.<format>`` for each format and close it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    out = []
-    with plt.rc_context(REPORT_STYLE):
-        for ext in formats:
-            p = path.with_suffix("." + ext)
-            fig.savefig(p, metadata={"Creator": "qbjax report"} if ext == "pdf" else None)
-            out.append(p)
-    plt.close(fig)
-    return out
-
-
-def png_bytes(fig) -> bytes:
-    """`fig` as PNG bytes (for a page that embeds it), leaving the figure open."""
-    import io as _io
-
-    buf = _io.BytesIO()
-    with plt.rc_context(REPORT_STYLE):
-        fig.savefig(buf, format="png")
-    return buf.getvalue()
+from qbjax.report.figures.style import (  # noqa: E402
+    FAULT_COLOR,
+    REPORT_STYLE,
+    SUCCESS_CMAP,
+    WIDTH,
+    NothingToDraw,
+    controller_color,
+)
 
 
 def _mark_onset(ax, onset: tuple[float, float] | None, label: bool = True) -> None:
@@ -575,43 +514,5 @@ def fdd_delay_figure(delays: pd.DataFrame, labels: Sequence[str], names: Mapping
             ax.set_title("Delay against fault magnitude", loc="left")
             if len(keep) > 1:
                 ax.legend(loc="upper right")
-        fig.tight_layout()
-    return fig
-
-
-# --- Tuning ------------------------------------------------------------------------------
-
-
-def tuning_history_figure(histories: Mapping[str, pd.DataFrame]):
-    """Training and validated loss of each tuning method against training rollouts.
-
-    Args:
-        histories: method -> history dataframe (columns rollouts, loss, val_loss, and
-            best_val when present).
-    """
-    hs = {m: h for m, h in histories.items() if len(h) and "rollouts" in h and "loss" in h}
-    if not hs:
-        raise NothingToDraw("no history rows")
-    with plt.rc_context(REPORT_STYLE):
-        fig, ax = plt.subplots(figsize=(WIDTH * 0.8, 3.0))
-        for j, (m, h) in enumerate(hs.items()):
-            c = OKABE_ITO[j % len(OKABE_ITO)]
-            loss = h["loss"].to_numpy(float)
-            ok = np.isfinite(loss)
-            ax.plot(h["rollouts"][ok], loss[ok], color=c, alpha=0.45, linewidth=0.9,
-                    marker="." if ok.sum() < 30 else None, label=f"{m}: training batch")
-            v = h.dropna(subset=["val_loss"]) if "val_loss" in h else h.iloc[:0]
-            if len(v):
-                ax.plot(v["rollouts"], v["val_loss"], "o-", color=c, markersize=3.5,
-                        linewidth=1.3, label=f"{m}: validation")
-        vals = np.concatenate([h[c].to_numpy(float) for h in hs.values()
-                               for c in ("loss", "val_loss") if c in h])
-        vals = vals[np.isfinite(vals)]
-        if vals.size and vals.min() > 0 and vals.max() / vals.min() > 10:
-            ax.set_yscale("log")
-        ax.set_xlabel("training rollouts flown")
-        ax.set_ylabel("loss (robust tracking cost)")
-        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5))
-        ax.set_title("Gain tuning history", loc="left")
         fig.tight_layout()
     return fig
