@@ -474,3 +474,19 @@ def test_sobol_first_order_of_a_known_function():
     ph = rng.uniform(0, 2 * np.pi, 4000)
     s, _, _ = sobol_first_order(ph, np.cos(ph) + 0.1 * rng.normal(size=4000), rng=2)
     assert s > 0.9 and abs(sps.spearmanr(ph, np.cos(ph)).statistic) < 0.05
+
+
+def test_stats_imports_nothing_of_the_packages_that_use_it():
+    # The sweep writes its tables with qbjax.stats and the report reads the sweep's folder:
+    # stats must sit below both (no import of sweep, report or tune), and need no JAX or
+    # matplotlib to compute a table.
+    import json
+    import subprocess
+    import sys
+
+    code = "import json, sys, qbjax.stats; print(json.dumps(sorted(sys.modules)))"
+    loaded = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True,
+                                       text=True, check=True).stdout)
+    host = {m for m in loaded if m.startswith("qbjax.") and not m.startswith("qbjax.stats")}
+    assert host <= {"qbjax.errors"}, sorted(host)
+    assert not {m for m in loaded if m.split(".")[0] in ("jax", "matplotlib")}

@@ -1,6 +1,6 @@
 """Reports for papers: the figures and tables of a sweep or tuning results folder.
 
-    qbjax report results/fault15                  # -> results/reports/fault15/
+    qbjax report results/fault15                  # -> results/fault15/report/
     report = qbjax.report.build_report("results/fault15", formats=("png",))
 
 A report folder holds::
@@ -46,6 +46,16 @@ A tuning folder (what `qbjax tune` writes: ``history.parquet``, and with ``--bas
 ``--test`` also ``baseline_history.parquet``, ``heldout.parquet`` and
 ``heldout_summary.csv``) gives the history figure (``tuning_history``), the before/after
 table on the held-out test set (``before_after``) and the gains side by side (``gains``).
+
+Where each part lives: `load` (reading and checking a results folder), `analysis` (what
+the report computes from the rollouts: envelopes, binned success, sensitivity, FDD, the
+held-out comparison; the statistical methods are `qbjax.stats`), `tables` (every table's
+content and its Markdown/LaTeX form), `figures` (`figures.flight`: one flight;
+`figures.sweep`: a sweep; `figures.tuning`; `figures.style`), `sections` (what a sweep or
+tuning page shows, one function per section), `page` (the writer of report.md, .html and
+.json), `names` (display names) and `driver` (`build_report`, which `qbjax report` calls).
+A new figure: a function in `figures.sweep` drawing a table from `analysis`, and one
+``w.figure(...)`` call in the section of `sections` where it belongs.
 
 Writing is atomic: the report is built in a temporary folder beside the target and moved
 into place, so a failed report leaves nothing behind and an old report stays whole until
