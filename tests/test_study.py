@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from qbjax.cli.main import main
-from qbjax.cli.schema import schema
+from qbjax.cli.schema import SCHEMAS, schema
 from qbjax.errors import ConfigError
 from qbjax.study import load_study, parse_study
 
@@ -142,6 +142,14 @@ def test_the_json_schema_refuses_what_the_loader_refuses(study_schema, change):
         parse_study(data)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(data, study_schema, cls=jsonschema.Draft202012Validator)
+
+
+@pytest.mark.parametrize("kind", sorted(SCHEMAS))
+def test_every_config_kind_has_a_valid_json_schema(kind):
+    pytest.importorskip(SCHEMAS[kind].partition(":")[0])
+    s = schema(kind)
+    jsonschema.Draft202012Validator.check_schema(s)
+    assert s["type"] == "object" and s["additionalProperties"] is False
 
 
 def test_cli_schema_writes_the_schema(tmp_path, capsys):

@@ -16,6 +16,8 @@ from pathlib import Path
 
 SCHEMAS: dict[str, str] = {
     "study": "qbjax.study.schema:StudyFile",
+    "tune": "qbjax.tune.schema:TuneFile",
+    "calibrate": "qbjax.calibrate.schema:CalibFile",
 }
 """Config kind -> ``module:model`` of its schema (a `qbjax.study.base.Schema`)."""
 
