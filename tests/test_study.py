@@ -115,15 +115,16 @@ def test_an_override_that_is_not_finite_names_its_set(tmp_path):
 
 @pytest.fixture(scope="module")
 def study_schema():
+    """A validator of the study file's JSON Schema (the schema itself checked once)."""
     s = schema("study")
     jsonschema.Draft202012Validator.check_schema(s)
-    return s
+    return jsonschema.Draft202012Validator(s)
 
 
 @pytest.mark.parametrize("name", ["fault15", "nominal", "noise", "envelope"])
 def test_shipped_studies_satisfy_the_json_schema(study_schema, name):
     data = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
-    jsonschema.validate(data, study_schema, cls=jsonschema.Draft202012Validator)
+    study_schema.validate(data)
 
 
 @pytest.mark.parametrize("change", [
@@ -141,7 +142,7 @@ def test_the_json_schema_refuses_what_the_loader_refuses(study_schema, change):
     with pytest.raises(ConfigError):
         parse_study(data)
     with pytest.raises(jsonschema.ValidationError):
-        jsonschema.validate(data, study_schema, cls=jsonschema.Draft202012Validator)
+        study_schema.validate(data)
 
 
 @pytest.mark.parametrize("kind", sorted(SCHEMAS))
