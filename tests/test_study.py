@@ -95,6 +95,13 @@ def test_bad_input_exits_2_naming_file_and_field_and_writes_nothing(cli_runs, tm
      "s.yaml: record.rollouts: at most 1,000 recorded rollouts"),
     ({"controllers": ["smc"], "execution": {"chunk": 1e30}},
      "s.yaml: execution.chunk: at most 100,000,000 rollouts per chunk"),
+    ({"controllers": ["smc"], "disturbance": {"wind_x": {"dist": "uniform", "pct": 5}}},
+     "s.yaml: disturbance.wind_x.pct: pct (relative to the nominal value) is only for "
+     "uncertainty"),
+    ({"controllers": ["smc"], "initial": {"x": {"dist": "identified"}}},
+     "s.yaml: initial.x.dist: identified spreads exist for"),
+    ({"controllers": ["smc"], "noise": {"z": {"bias": {"dist": "normal", "pct": 5}}}},
+     "s.yaml: noise.z.bias.pct: pct"),
     ({"controllers": ["smc"], "reference": {"radius": 1}},
      "s.yaml: reference.kind: required: one of square, circle"),
 ])

@@ -35,9 +35,11 @@ def gains_to_data(gains) -> dict[str, Any]:
 
 
 def _mapping(data, where: Where, allowed=None) -> dict:
+    """`data` as a dict (keys in `allowed` when given), else a `ConfigError` at `where`."""
+    if allowed is None:
+        allowed = list(data) if isinstance(data, Mapping) else []
     try:
-        return dict(_known_keys(data, allowed) if allowed is not None else
-                    _known_keys(data, list(data) if isinstance(data, Mapping) else []))
+        return dict(_known_keys(data, allowed))
     except Invalid as exc:
         raise (where[exc.loc[0]] if exc.loc else where).error(exc.reason) from None
 

@@ -107,14 +107,34 @@ FACTOR_COLUMNS: tuple[str, ...] = (
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
+def _dist(d: Any, *loc) -> Distribution:
+    """`d` resolved outside ``uncertainty`` (no nominal value), errors named at `loc`."""
+    try:
+        return resolve(d)
+    except Invalid as exc:
+        raise Invalid(exc.reason, *loc, *exc.loc) from None
+
+
 def _checked(d: Any, lo: float, hi: float, what: str, *loc) -> Distribution:
     """`d` resolved, every draw in [lo, hi] (else `Invalid` at `loc`)."""
-    dist = resolve(d)
+    dist = _dist(d, *loc)
     try:
         dist.within(lo, hi, what)
     except Invalid as exc:
         raise Invalid(exc.reason, *loc) from None
     return dist
+
+
+class _Factors(Schema):
+    """A section of random factors, one optional distribution per field."""
+
+    @model_validator(mode="after")
+    def _resolvable(self):
+        for k in type(self).model_fields:
+            v = getattr(self, k)
+            if v is not None:
+                _dist(v, k)
+        return self
 
 
 # --- sim -------------------------------------------------------------------------------
@@ -302,6 +322,8 @@ class ChannelNoiseInput(Schema):
     def _check(self):
         if self.sigma is not None:
             _checked(self.sigma, 0.0, math.inf, "sigma (a standard deviation)", "sigma")
+        if self.bias is not None:
+            _dist(self.bias, "bias")
         return self
 
 
@@ -314,8 +336,7 @@ class _Noise(Schema):
     def _check(self):
         if self.scale is not None and self.preset == "none":
             raise Invalid("scale multiplies a preset; set preset: default", "scale")
-        delay = resolve(self.delay)
-        lo, hi = delay.support()
+        lo, hi = _dist(self.delay, "delay").support()
         if lo < 0 or not math.isfinite(hi):
             raise Invalid(f"delay must lie in [0, inf) and be bounded; this distribution "
                           f"reaches [{lo:g}, {hi:g}]", "delay")
@@ -334,7 +355,7 @@ NoiseSection = create_model(
 # --- disturbance, initial state --------------------------------------------------------
 
 
-class _Disturbance(Schema):
+class _Disturbance(_Factors):
     @model_validator(mode="after")
     def _check(self):
         for k in type(self).model_fields:
@@ -359,7 +380,7 @@ DisturbanceSection = create_model(
 )
 
 InitialSection = create_model(
-    "InitialSection", __base__=Schema, __doc__="Initial state per channel (at rest on the "
+    "InitialSection", __base__=_Factors, __doc__="Initial state per channel (at rest on the "
     "ground otherwise).",
     **{n: (DistributionInput | None, None) for n in CHANNELS},
 )
@@ -434,7 +455,7 @@ class FaultSection(Schema):
     def _check(self):
         _checked(self.magnitude, 0.0, 1.0, "the loss of effectiveness k", "magnitude")
         for k in ("ramp", "period"):
-            lo, hi = resolve(getattr(self, k)).support()
+            lo, hi = _dist(getattr(self, k), k).support()
             if lo <= 0 or not math.isfinite(hi):
                 raise Invalid(f"{k} must be > 0 and bounded; reaches [{lo:g}, {hi:g}]", k)
         _checked(self.duty, 0.0, 1.0, "the duty fraction", "duty")

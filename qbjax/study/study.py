@@ -244,6 +244,9 @@ def parse_study(raw: Mapping[str, Any], *, file: str | None = None, base: Path |
                              rollouts=rollouts, output=output, check_registry=check_registry)
     except ConfigError as exc:
         raise blame_override(exc, ov, file) from None
+    except Invalid as exc:  # a rule a validator should have caught: still name the field
+        raise blame_override(Where(file, ".".join(map(str, exc.loc))).error(exc.reason), ov,
+                             file) from None
 
 
 _ROLLOUTS = count(MAX_ROLLOUTS, "rollouts per controller", ge=1)
