@@ -224,6 +224,8 @@ def _reason(err: Mapping[str, Any]) -> tuple[tuple, str]:
     if t == "literal_error":
         choices = str(ctx.get("expected", "")).replace("'", "").replace(" or ", ", ")
         return (), f"must be one of {choices}; got {got!r}"
+    if t == "union_tag_not_found":
+        return (), f"expected a name or a mapping, got {_show(got)}"
     if t == "union_tag_invalid":
         # Tags are "<key>:<value>" (`qbjax.study.distribution`): the key names the field.
         key, _, tag = str(ctx.get("tag", "")).partition(":")

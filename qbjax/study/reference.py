@@ -82,10 +82,12 @@ REFERENCE_KINDS: dict[str, type[Schema]] = {
 }
 
 
-def _reference_tag(v: Any) -> str:
+def _reference_tag(v: Any) -> str | None:
     if isinstance(v, dict):
         return f"kind:{v['kind']}" if "kind" in v else "kind:missing"
-    return "kind:name"
+    if isinstance(v, Schema):
+        return f"kind:{v.kind}"
+    return None  # neither a kind's name nor a mapping
 
 
 def _bare_kind(v: Any) -> Any:
