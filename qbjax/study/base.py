@@ -407,12 +407,14 @@ def _known_keys(data: Any, allowed: Sequence[str]) -> Any:
 class Schema(BaseModel):
     """Base of every config section: frozen, unknown keys refused with a suggestion.
 
-    A subclass lists its fields with types and defaults (stated once, here); a
+    A subclass lists its fields with types and defaults (stated once, here), each with a
+    docstring (the JSON Schema's description, what an editor shows); a
     ``model_validator(mode="after")`` checks rules across fields and raises `Invalid` to
     name the field at fault.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True,
+                              use_attribute_docstrings=True)
 
     @model_validator(mode="before")
     @classmethod
@@ -428,7 +430,7 @@ class Schema(BaseModel):
 
 
 section = functools.partial(pydantic.dataclasses.dataclass, frozen=True,
-                            config=ConfigDict(extra="forbid"))
+                            config=ConfigDict(extra="forbid", use_attribute_docstrings=True))
 """Decorator of a config section that is also a plain frozen dataclass (``dataclasses.replace``
 and ``asdict`` work): a pydantic dataclass validated as `Schema` is. Subclass `Section`."""
 

@@ -143,33 +143,30 @@ class _Factors(Schema):
 @section
 class Sim(Section):
     """Rollout settings (`qbjax.core.rollout.SimConfig` is built from them, with the
-    reference: `qbjax.study.Study.sim_config`).
-
-    Attributes:
-        duration: flight [s].
-        physics_rate: integrator steps per second [Hz].
-        control_rate: controller rate [Hz]; divides physics_rate.
-        altitude: reference altitude z* [m].
-        drag: drag coefficients in the nominal model (and the truth).
-        dtype: float32 or float64.
-        integrator: rk4 or euler.
-        tilt_crash: |pitch| or |roll| beyond this is a crash [deg].
-        touchdown_crash: touching the ground faster than this is a crash [m/s].
-        flyaway: a position error beyond this is a crash [m].
-        recovery_tol: error a faulty flight must return under to count as recovered [m].
-    """
+    reference: `qbjax.study.Study.sim_config`)."""
 
     duration: finite(gt=0) = 84.0
+    """Flight [s]."""
     physics_rate: finite(gt=0) = 400.0
+    """Integrator steps per second [Hz]."""
     control_rate: finite(gt=0) = 200.0
+    """Controller rate [Hz]; divides physics_rate."""
     altitude: finite(gt=0, le=10) = 0.4
+    """Reference altitude z* [m]."""
     drag: Bool = True
+    """Drag coefficients in the nominal model (and the truth)."""
     dtype: Literal["float32", "float64"] = "float32"
+    """Floating-point precision of the rollouts."""
     integrator: Literal["rk4", "euler"] = "rk4"
+    """Integrator of the plant."""
     tilt_crash: finite(gt=0, le=90) = 60.0
+    """|pitch| or |roll| beyond this is a crash [deg]."""
     touchdown_crash: finite(gt=0) = 1.0
+    """Touching the ground faster than this is a crash [m/s]."""
     flyaway: finite(gt=0) = 3.0
+    """A position error beyond this is a crash (a lost vehicle) [m]."""
     recovery_tol: finite(gt=0) = 0.05
+    """Error a faulty flight must return under to count as recovered [m]."""
 
     @model_validator(mode="after")
     def _whole_periods(self):
@@ -563,25 +560,44 @@ class StudyFile(Schema):
     """A study file as written (see `qbjax.study` for the layout)."""
 
     name: String | None = None
+    """Study name (default: the file's stem); letters, digits, '_', '-', '.'."""
     seed: integer(ge=0, le=2**31 - 1) = 0
+    """One seed for every random factor."""
     rollouts: count(MAX_ROLLOUTS, "rollouts per controller", ge=1) = 100
+    """Scenarios per controller (the CLI's --n overrides)."""
     controllers: Controllers
+    """Names (built-in, module:attribute, entry point) or {name, label, knowledge, gains}."""
     sim: Sim = Sim()
+    """Flight length, rates, altitude, precision, crash limits."""
     params: ParamsSection = ParamsSection()
+    """Nominal values that differ from qbjax.core.params.Params (the controllers' model)."""
     uncertainty: Uncertainty = Uncertainty()
+    """The true plant: per Params field (or drag: all six) a distribution."""
     noise: NoiseSection = NoiseSection()
+    """Sensors: preset, scale, delay, per channel or group sigma and bias."""
     disturbance: DisturbanceSection = DisturbanceSection()
+    """Gyroscopic, wind, gust and real-flight (turbulence, rotor noise, ground effect) factors."""
     initial: InitialSection = InitialSection()
+    """Initial state per channel."""
     fault: Annotated[FaultSection | None, BeforeValidator(
         _no_fault, json_schema_input_type=FaultSection | Literal[False] | None)] = None
+    """Loss of effectiveness of one rotor (none by default)."""
     success: Success = Success()
+    """Bounds a rollout must meet to count as a success."""
     groups: list[GroupEntry] | None = None
+    """Summary rows per bin (or value) of rollouts columns."""
     stats: Stats = Stats()
+    """Confidence level, bootstrap resamples, baseline of the paired comparisons."""
     record: Record = Record()
+    """Decimated trajectories of the first rollouts."""
     execution: Execution = Execution()
+    """Rollouts per compiled call (a memory bound; not hashed)."""
     output: String | None = None
+    """Results folder, relative to the working directory (default results/<name>)."""
     gains_dir: String | None = None
+    """Folder of tuned gains <controller>.yaml, relative to the study file."""
     reference: ReferenceInput | None = None
+    """The trajectory flown (default: the thesis square)."""
 
     @model_validator(mode="after")
     def _across_sections(self):
