@@ -6,6 +6,7 @@ reason (``study.yaml: fault.onset: must lie in [0, 2] ...``), before anything is
 
 The API:
 
+- `plain(x)`: data as plain YAML/JSON (what is written beside results).
 - `load_yaml(path)` / `parse_yaml(text, source)`: YAML that refuses a file that is not
   UTF-8 and duplicate mapping keys at any depth (naming the key and both lines), and reads
   ``1e-3`` as the number it spells (YAML 1.2; YAML 1.1 makes it a string).
@@ -59,7 +60,7 @@ from qbjax.errors import ConfigError
 __all__ = [
     "Bool", "Finite", "Integer", "Invalid", "Number", "Schema", "Section", "String", "Where",
     "apply_overrides", "blame_override", "config_error", "count", "did_you_mean", "finite",
-    "integer", "load_yaml", "parse_overrides", "parse_yaml", "section", "validate",
+    "integer", "load_yaml", "parse_overrides", "parse_yaml", "plain", "section", "validate",
 ]
 
 
@@ -124,6 +125,18 @@ def parse_yaml(text: str, source: str | None = None) -> Any:
         raise ConfigError(f"{prefix}malformed YAML: {where}{problem}") from None
     finally:
         loader.dispose()
+
+
+def plain(x: Any) -> Any:
+    """`x` as plain YAML/JSON data: mappings to dicts with string keys, tuples to lists,
+    numpy scalars to Python numbers."""
+    if isinstance(x, Mapping):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [plain(v) for v in x]
+    if hasattr(x, "item") and hasattr(x, "dtype") and getattr(x, "shape", None) == ():
+        return x.item()
+    return x
 
 
 def load_yaml(path: str | Path) -> Any:

@@ -310,12 +310,6 @@ def _need(spec: _Spec, *keys: str) -> None:
         raise Invalid(f"{spec.dist} needs {', '.join(keys)}; missing {', '.join(missing)}")
 
 
-SPECS: dict[str, type[_Spec]] = {
-    "fixed": Fixed, "uniform": Uniform, "normal": Normal, "truncnormal": TruncNormal,
-    "lognormal": LogNormal, "identified": Identified, "choice": Choice, "randint": RandInt,
-}
-
-
 def _tag(v: Any) -> str:
     """The union branch of a value: a number, or the mapping's ``dist`` (missing: none)."""
     if isinstance(v, dict):

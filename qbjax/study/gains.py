@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from qbjax.study.base import Invalid, Where, _known_keys, load_yaml
+from qbjax.study.base import Invalid, Where, _known_keys, load_yaml, plain
 
 DEFAULT_GAINS_DIR = Path(__file__).resolve().parent.parent.parent / "configs" / "gains"
 """Where tuned gains live in a qbjax checkout: ``configs/gains/<controller>.yaml``."""
@@ -116,16 +116,6 @@ def save_gains(controller: str, gains, path: str | os.PathLike,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(yaml.safe_dump(_plain(data), sort_keys=False, default_flow_style=None))
+    tmp.write_text(yaml.safe_dump(plain(data), sort_keys=False, default_flow_style=None))
     os.replace(tmp, path)
     return path
-
-
-def _plain(x):
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x

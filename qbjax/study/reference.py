@@ -76,12 +76,6 @@ class CsvRef(Schema):
     sha256: String | None = None
 
 
-REFERENCE_KINDS: dict[str, type[Schema]] = {
-    "square": SquareRef, "circle": CircleRef, "figure8": Figure8Ref,
-    "waypoints": WaypointsRef, "csv": CsvRef,
-}
-
-
 def _reference_tag(v: Any) -> str | None:
     if isinstance(v, dict):
         return f"kind:{v['kind']}" if "kind" in v else "kind:missing"

@@ -24,7 +24,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 from qbjax.core.params import Params
@@ -38,6 +37,7 @@ from qbjax.study.base import (
     count,
     load_yaml,
     parse_overrides,
+    plain,
     validate,
 )
 from qbjax.study.distribution import Distribution, resolve
@@ -396,17 +396,6 @@ def factor_columns(study: Study | None = None) -> list[str]:
 # --- Resolved form and hashes ----------------------------------------------------------
 
 
-def _plain(x):
-    """Plain YAML/JSON data: tuples to lists, numpy scalars to Python numbers."""
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
 def study_to_dict(study: Study, *, gains_paths: Mapping[str, str] | None = None) -> dict:
     """The resolved config (loadable by `parse_study`, giving the same study).
 
@@ -463,7 +452,7 @@ def study_to_dict(study: Study, *, gains_paths: Mapping[str, str] | None = None)
     }
     if study.reference is not None:  # absent for the square: its hashes stay as they were
         out["reference"] = study.reference.as_dict()
-    return _plain(out)
+    return plain(out)
 
 
 SCENARIO_KEYS = ("seed", "rollouts", "sim", "params", "uncertainty", "noise", "disturbance",
@@ -506,5 +495,5 @@ def dump_yaml(data, path: str | os.PathLike) -> None:
     """Write plain data as YAML atomically."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(yaml.safe_dump(_plain(data), sort_keys=False, default_flow_style=None))
+    tmp.write_text(yaml.safe_dump(plain(data), sort_keys=False, default_flow_style=None))
     os.replace(tmp, path)
