@@ -4,8 +4,8 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name):
-    # `qbjax.sweep(...)` and `qbjax.SweepResult` without importing JAX or pandas at
-    # `import qbjax`: the sweep machinery loads on first use.
+    # `qbjax.sweep.run(...)` and `qbjax.SweepResult` without importing JAX or pandas at
+    # `import qbjax`: the sweep package, and its machinery, load on first use.
     if name in ("sweep", "SweepResult"):
         import importlib
 

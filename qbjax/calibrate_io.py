@@ -412,7 +412,7 @@ def _dump(data, header: str) -> str:
 
 
 def write_preset(path: str | os.PathLike, sections: Mapping[str, Any], header: str) -> None:
-    from qbjax.io import _atomic
+    from qbjax.atomic import write as _atomic
 
     text = _dump(dict(sections), header)
     _atomic(path, lambda p: Path(p).write_text(text))
@@ -423,7 +423,7 @@ def generate_study(gen: StudyGen, sections: Mapping[str, Any], preset_path: str,
     """`gen`'s base study with its noise and disturbance sections replaced by the preset's;
     written to ``gen.file`` and returned (validated first: nothing is written if it fails).
     """
-    from qbjax.io import _atomic
+    from qbjax.atomic import write as _atomic
 
     raw = dict(_read_yaml(Path(gen.base)) or {})
     raw["name"] = gen.name

@@ -72,7 +72,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from qbjax import io
+from qbjax import atomic
 from qbjax import report_figures as rf
 from qbjax import tables as T
 from qbjax.errors import ConfigError
@@ -155,7 +155,7 @@ def _missing(folder: Path, name: str, what: str) -> ConfigError:
 
 def _read_table(path: Path) -> pd.DataFrame:
     try:
-        return io.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+        return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a bad input file
         raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
@@ -1488,4 +1488,4 @@ def _write_pages(w: _Writer, meta: Mapping[str, Any], kind: str) -> None:
              "created": created, "formats": list(w.formats),
              "figures": w.figures, "tables": w.tables, "notes": w.notes,
              "files": sorted(w.files)}
-    io.write_json(index, root / "report.json")
+    atomic.write_json(index, root / "report.json")

@@ -474,7 +474,7 @@ def history_frame(history: Sequence[Mapping[str, Any]], controller: str,
 
 
 def write_history(df: pd.DataFrame, folder: str | os.PathLike, stem: str) -> None:
-    from qbjax.io import write_csv, write_parquet
+    from qbjax.atomic import write_csv, write_parquet
 
     folder = Path(folder)
     write_parquet(df, folder / f"{stem}.parquet")

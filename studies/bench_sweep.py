@@ -65,7 +65,7 @@ import jax
 jax.config.update("jax_num_cpu_devices", min(os.cpu_count() or 1, 8))
 import inspect
 from qbjax.config import load_study
-from qbjax.sweep import sweep
+from qbjax.sweep import run as sweep
 a = json.loads(sys.argv[1])
 study = load_study(a["config"], rollouts=a["n"], output=a["out"]).replace(seed=a["seed"])
 kw = {}
@@ -184,7 +184,8 @@ def main(argv=None) -> int:
     from qbjax.config import load_gains, load_study
     from qbjax.core.rollout import make_rollout
     from qbjax.sampling import sample_scenarios
-    from qbjax.sweep import format_summary, sim_config, sweep
+    from qbjax.sweep import format_summary, sim_config
+    from qbjax.sweep import run as sweep
 
     study = load_study(args.config, rollouts=args.n, output=args.out)
     if args.controllers:
@@ -271,7 +272,7 @@ def main(argv=None) -> int:
 
 
 def _peak() -> float:
-    from qbjax.io import peak_rss_mib
+    from qbjax.sweep.manifest import peak_rss_mib
 
     return peak_rss_mib()
 

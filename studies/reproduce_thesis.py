@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     import tempfile
 
     from qbjax.report import build_report
-    from qbjax.sweep import sweep
+    from qbjax.sweep import run as sweep
 
     tmp = tempfile.TemporaryDirectory(prefix="qbjax-")
     gains = None

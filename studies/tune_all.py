@@ -37,10 +37,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from qbjax import tune_io as tio  # noqa: E402
+from qbjax.atomic import write_csv  # noqa: E402
 from qbjax.cli.main import main as cli  # noqa: E402
 from qbjax.config import load_gains  # noqa: E402
 from qbjax.core.rollout import rollout_one  # noqa: E402
-from qbjax.io import write_csv  # noqa: E402
 
 CONTROLLERS = ("smc", "flc", "bsc", "pftc", "aftc")
 OUT = ROOT / "results" / "tuning"

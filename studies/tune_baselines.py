@@ -52,7 +52,7 @@ sys.path.insert(0, str(ROOT))
 
 from qbjax import tune  # noqa: E402
 from qbjax import tune_io as tio  # noqa: E402
-from qbjax.io import write_csv  # noqa: E402
+from qbjax.atomic import write_csv  # noqa: E402
 
 CONTROLLERS = ("smc", "bsc", "aftc", "flc", "pftc")  # in order of priority
 METHODS = ("gradient", "cmaes", "random")

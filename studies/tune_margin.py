@@ -33,9 +33,9 @@ sys.path.insert(0, str(ROOT))
 
 from qbjax import tune  # noqa: E402
 from qbjax import tune_io as tio  # noqa: E402
+from qbjax.atomic import write_csv  # noqa: E402
 from qbjax.config import Dist, load_gains  # noqa: E402
 from qbjax.core.rollout import make_rollout  # noqa: E402
-from qbjax.io import write_csv  # noqa: E402
 from qbjax.sampling import make_sampler  # noqa: E402
 from qbjax.stats import wilson_interval  # noqa: E402
 

@@ -250,7 +250,7 @@ def test_bad_overrides_and_flags_fail_under_check(capsys, args, match):
 
 
 def test_the_api_mirrors_set(tmp_path):
-    from qbjax.sweep import _as_study
+    from qbjax.sweep.loop import _as_study
 
     study = _as_study(FAULT15, None, None, True, {"fault.magnitude": 0.3, "seed": 7})
     assert study.fault.magnitude.value == 0.3 and study.seed == 7
@@ -295,7 +295,7 @@ def test_the_compile_phase_has_a_progress_bar_that_quiet_silences(swept, tmp_pat
 
 
 def test_the_compile_bar_ticks_per_program_and_raises_the_first_failure(capsys):
-    from qbjax.sweep import _compile_all, _compile_bar
+    from qbjax.sweep.loop import _compile_all, _compile_bar
 
     done = []
     with _compile_bar(3, True, "study") as bar:
@@ -323,7 +323,7 @@ def test_every_column_of_the_written_tables_is_documented(swept):
     the tables a sweep writes; the committed docs are the generated ones."""
     import pandas as pd
 
-    from qbjax.columns import markdown, undocumented
+    from qbjax.sweep.columns import markdown, undocumented
 
     table = pd.read_parquet(swept / "rollouts.parquet")
     cols = list(table.columns)

@@ -1,7 +1,7 @@
-"""The column documentation of the summary, paired and traces tables (`qbjax.columns`).
+"""The column documentation of the summary, paired and traces tables (`qbjax.sweep.columns`).
 
 The tables are built by the functions a sweep writes them with (`qbjax.stats.summarize`,
-`qbjax.stats.paired_table`, `qbjax.sweep.trace_table`) from small synthetic inputs that
+`qbjax.stats.paired_table`, `qbjax.sweep.columns.trace_table`) from small synthetic inputs that
 exercise every family of columns: group bounds of a numeric and a value group, the recovery,
 crash and detection Kaplan-Meier columns, numeric and boolean diagnostics, the paired
 differences. No rollout is flown; test_byo.py checks the tables of a real sweep.
@@ -19,10 +19,9 @@ import pandas as pd
 import pytest
 
 from qbjax.cli.main import main
-from qbjax.columns import TABLES, _pattern, describe, markdown, undocumented
 from qbjax.config import CHANNELS, GroupSpec
 from qbjax.stats import paired_table, summarize
-from qbjax.sweep import trace_table
+from qbjax.sweep.columns import TABLES, _pattern, describe, markdown, trace_table, undocumented
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUPS = (GroupSpec(by=("fault_k",), bins=((0.0, 0.3, 0.6),)),
@@ -127,11 +126,11 @@ def test_cli_prints_one_table_or_all_and_the_committed_docs_are_generated(capsys
 
 def test_the_metadata_a_sweep_writes_reads_back(tables, tmp_path):
     """pandas keeps a frame's attrs in the Parquet schema; the sweep writes them this way."""
-    from qbjax import io
+    from qbjax import atomic
 
     s = tables["summary"].copy()
     s.attrs = {"columns": json.dumps(describe(s.columns, "summary"))}
-    io.write_parquet(s, tmp_path / "summary.parquet")
+    atomic.write_parquet(s, tmp_path / "summary.parquet")
     back = json.loads(pd.read_parquet(tmp_path / "summary.parquet").attrs["columns"])
     assert set(back) == set(s.columns)
     assert back["crash_loss"]["unit"] == "m"

@@ -17,10 +17,12 @@ from test_sweep import STUDY
 
 import qbjax.sweep as qsweep
 from qbjax.cli.main import main
-from qbjax.compile_cache import ENV, DiskCache, default_folder
 from qbjax.config import parse_study
 from qbjax.sampling import sample_scenarios
-from qbjax.sweep import _sampler, sweep
+from qbjax.sweep import compile_cache
+from qbjax.sweep import run as sweep
+from qbjax.sweep.compile_cache import ENV, DiskCache, default_folder
+from qbjax.sweep.loop import _sampler
 
 STUDY1 = {**copy.deepcopy(STUDY), "rollouts": 6, "execution": {"chunk": 1000},
           "record": {"rollouts": 0}}  # two programs: the sampler and the SMC rollout
@@ -32,7 +34,7 @@ def entries(folder):
 
 def forget_compiled():
     """Drop this process's compiled programs, as a fresh process would start."""
-    qsweep._COMPILED.clear()
+    compile_cache.forget()
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,8 @@ from qbjax.cli.main import main
 from qbjax.config import parse_study
 from qbjax.core.rollout import reference_rows
 from qbjax.report import build_report, spearman
-from qbjax.sweep import sim_config, sweep
+from qbjax.sweep import run as sweep
+from qbjax.sweep import sim_config
 
 TINY = {
     "name": "tiny",

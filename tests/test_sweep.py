@@ -5,6 +5,7 @@ not depend on the integrator, and Euler halves compilation); the physics is test
 test_rollout.py.
 """
 
+import dataclasses
 import json
 import os
 import signal
@@ -21,7 +22,8 @@ import yaml
 import qbjax
 from qbjax.cli.main import main
 from qbjax.errors import ConfigError
-from qbjax.sweep import SweepResult, sweep
+from qbjax.sweep import SweepResult
+from qbjax.sweep import run as sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 SIM = {"duration": 20.0, "integrator": "euler", "physics_rate": 200.0, "control_rate": 200.0}
@@ -94,7 +96,7 @@ def test_result_tables_and_layout(reference):
 
 
 def test_same_seed_same_tables_whatever_the_chunk(reference, tmp_path):
-    again = qbjax.sweep(STUDY, out=tmp_path / "again")  # the package-level API
+    again = qbjax.sweep.run(STUDY, out=tmp_path / "again")  # the package-level API
     frames_equal(again, reference)
     big = sweep(STUDY, out=tmp_path / "big", chunk=64)
     assert big.manifest["execution"]["chunk"] == 20
@@ -119,6 +121,39 @@ def test_interrupted_sweep_resumes_to_the_same_result(reference, tmp_path):
     frames_equal(done, reference)
     runs = done.manifest["runs"]
     assert [r["units_run"] for r in runs] == [2, 1] and runs[1]["units_skipped"] == 2
+
+
+def test_one_model_of_a_results_folder_finished_or_partial(reference, tmp_path):
+    """What a sweep returns is what loading its folder gives, field by field; a folder whose
+    sweep was cut short is refused as unfinished, or loads as the rows flown so far."""
+    back = SweepResult.load(reference.folder)
+    for field in dataclasses.fields(SweepResult):
+        a, b = getattr(back, field.name), getattr(reference, field.name)
+        if isinstance(a, pd.DataFrame):
+            pd.testing.assert_frame_equal(a, b)
+        elif field.name == "study":
+            assert (a.name, a.seed, a.rollouts) == (b.name, b.seed, b.rollouts) == ("tiny", 5, 20)
+        else:
+            assert a == b, field.name
+    text = (reference.folder / "config.resolved.yaml").read_text()
+    assert back.config_text == text and back.config == yaml.safe_load(text)
+    assert back.manifest == json.loads((reference.folder / "manifest.json").read_text())
+    assert back.labels == ["smc"] and back.complete and back.traces is None
+
+    out = tmp_path / "cut"
+    with pytest.raises(KeyboardInterrupt):
+        sweep(STUDY, out=out, stop_after=2)  # chunks 0 and 1 of 3
+    for kind in (FileNotFoundError, ConfigError):  # the report's exit status 2
+        with pytest.raises(kind, match="manifest.json: missing"):
+            SweepResult.load(out)
+    damaged = out / "parts" / "smc" / "c000001.parquet"
+    damaged.write_bytes(damaged.read_bytes()[:200])
+    part = SweepResult.load(out, partial=True)
+    assert not part.complete and part.summary is None and part.manifest is None
+    want = reference.rollouts[reference.rollouts["rollout"] < 7]  # chunk 0 only
+    pd.testing.assert_frame_equal(part.rollouts, want.reset_index(drop=True))
+    assert damaged.stat().st_size == 200  # reading changes nothing in the folder
+    frames_equal(sweep(STUDY, out=out), reference)  # the sweep flies it again
 
 
 def test_shards_split_the_chunks_and_merge(reference, tmp_path):
@@ -214,7 +249,7 @@ def test_killed_on_two_devices_resumes_on_one_to_the_same_rows(reference, tmp_pa
 
 
 def io_read(path):
-    from qbjax.io import read_parquet
+    from qbjax.sweep.folder import read_parquet
 
     return read_parquet(path)
 

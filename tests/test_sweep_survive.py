@@ -31,10 +31,9 @@ import pytest
 import yaml
 from test_sweep import STUDY  # the same tiny study, so both files check the same rows
 
-from qbjax import io
 from qbjax.cli.main import main
-from qbjax.io import FolderBusy, FolderLock
-from qbjax.sweep import SweepOutputError, SweepResult, sweep
+from qbjax.sweep import FolderBusy, FolderLock, SweepOutputError, SweepResult, parts
+from qbjax.sweep import run as sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 CHUNKS = ["c000000.parquet", "c000001.parquet", "c000002.parquet"]
@@ -44,13 +43,13 @@ CHUNKS = ["c000000.parquet", "c000001.parquet", "c000002.parquet"]
 # a signal can be sent while a sweep runs; the process exits with the last return code.
 SWEEPS = """
 import json, os, sys, time
-import qbjax.io as io
-write = io.write_part
+import qbjax.sweep.parts as parts
+write = parts.write_part
 def slow(*args, **kw):
     out = write(*args, **kw)
     time.sleep(float(os.environ["PAUSE"]))
     return out
-io.write_part = slow
+parts.write_part = slow
 from qbjax.cli.main import main
 for argv in json.loads(sys.argv[1]):
     rc = main(argv)
@@ -60,7 +59,7 @@ sys.exit(rc)
 
 HOLD_LOCK = """
 import sys, time
-from qbjax.io import FolderLock
+from qbjax.sweep.lock import FolderLock
 lock = FolderLock(sys.argv[1], sys.argv[2], shared=sys.argv[2] != "all").__enter__()
 print("held", flush=True)
 time.sleep(300)
@@ -263,15 +262,15 @@ def test_sigint_and_sigterm_stop_between_parts_and_resume(reference, cfg, env, t
 
 def test_a_signal_during_the_merge_lets_it_finish(reference, tmp_path, monkeypatch, capsys):
     """SIGTERM to this process while it merges: the merge completes, the sweep ends."""
-    import qbjax.sweep as sweep_module
+    import qbjax.sweep.merge as merge_module
 
-    real = sweep_module.summarize
+    real = merge_module.summarize
 
     def summarize(*args, **kw):
         os.kill(os.getpid(), signal.SIGTERM)
         return real(*args, **kw)
 
-    monkeypatch.setattr(sweep_module, "summarize", summarize)
+    monkeypatch.setattr(merge_module, "summarize", summarize)
     before = signal.getsignal(signal.SIGTERM)
     frames_equal(sweep(STUDY, out=tmp_path / "merging"), reference)
     assert "SIGTERM came during the merge; the sweep is complete" in capsys.readouterr().err
@@ -305,7 +304,7 @@ def test_a_full_disk_names_the_folder_keeps_whole_parts_and_resumes(
     assert "c000001.parquet" in err and "rerun the same command" in err
     no_temporaries(out)
     assert sorted(p.name for p in (out / "parts" / "smc").iterdir()) == [CHUNKS[0]]
-    io.read_part(out / "parts" / "smc" / CHUNKS[0], {"chunk": 0, "rows": 7})  # whole
+    parts.read_part(out / "parts" / "smc" / CHUNKS[0], {"chunk": 0, "rows": 7})  # whole
     monkeypatch.undo()
     assert main(argv) == 0
     done = SweepResult.load(out)
@@ -329,7 +328,7 @@ def test_a_real_full_disk(reference, tmp_path):
         no_temporaries(out)
         kept = sorted((out / "parts" / "smc").glob("c*.parquet"))
         assert [p.name for p in kept] == [CHUNKS[0]]
-        io.read_part(kept[0], {"chunk": 0, "rows": 7})  # whole
+        parts.read_part(kept[0], {"chunk": 0, "rows": 7})  # whole
         subprocess.run(["mount", "-o", "remount,size=20m", str(mnt)], check=True)
         frames_equal(sweep(STUDY, out=out), reference)
     finally:

@@ -74,8 +74,8 @@ def run(args) -> int:
 
     from qbjax import calibrate as cal
     from qbjax import calibrate_io as cio
+    from qbjax.atomic import write_csv, write_json, write_parquet, write_yaml
     from qbjax.flight_tests import load_flight_tests
-    from qbjax.io import write_csv, write_json, write_parquet, write_yaml
 
     cc = cio.load_calib_config(args.config, steps=args.steps, output=args.out,
                                gains=args.gains)

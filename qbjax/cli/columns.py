@@ -1,14 +1,14 @@
 """`qbjax columns`: every column of a sweep's tables, with its unit and meaning.
 
 The same tables are `docs/columns.md` (``qbjax columns --format md > docs/columns.md``); the
-definitions live in `qbjax.columns`.
+definitions live in `qbjax.sweep.columns`.
 """
 
 from __future__ import annotations
 
 import sys
 
-from qbjax.columns import TABLES, markdown
+from qbjax.sweep.columns import TABLES, markdown
 
 
 def add_parser(sub) -> None:

@@ -116,7 +116,7 @@ def _default_host_devices() -> None:
     """One CPU device per core (up to 8): a sweep on a laptop then flies on every core.
 
     Only where it is still possible and nobody chose otherwise: not once the JAX backend has
-    started (e.g. `qbjax.sweep` called from a program that used JAX), and not when XLA_FLAGS
+    started (e.g. `qbjax.sweep.run` called from a program that used JAX), and not when XLA_FLAGS
     sets a host device count. Results do not depend on the device count.
     """
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
@@ -250,8 +250,8 @@ def run(args) -> int:
         SweepOutputError,
         SweepPartError,
         format_summary,
-        sweep,
     )
+    from qbjax.sweep import run as sweep
 
     if args.shard is not None:
         i, k = args.shard

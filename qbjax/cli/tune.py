@@ -130,7 +130,7 @@ def run(args) -> int:
 
     from qbjax import tune
     from qbjax import tune_io as tio
-    from qbjax.io import write_yaml
+    from qbjax.atomic import write_yaml
 
     if args.steps is not None and args.steps < 1:
         raise ConfigError(f"--steps: must be >= 1, got {args.steps}")
@@ -229,7 +229,7 @@ def run(args) -> int:
               f"{_fmt(reach)} rollouts")
 
     if args.test:
-        from qbjax.io import write_csv, write_parquet
+        from qbjax.atomic import write_csv, write_parquet
 
         sc = tio.heldout_scenarios(tc, args.test_n)
         table = tio.heldout_table(tc, problem, jax.device_get(candidates), sc)

@@ -1,4 +1,9 @@
-"""Compiled rollouts kept on disk, and one compiled program shared by every local device.
+"""The one cache of compiled programs: in this process, on disk, and shared by every device.
+
+`compiled(key, lower)` is the entry point every host package uses (the sweep's samplers and
+rollouts; `cached_jit` for any other jitted function, e.g. tuning's steps): a program is
+lowered and compiled once per key in a process, and, with a `DiskCache`, loaded from disk
+in the next process instead of compiled.
 
 A sweep compiles one program per controller (and one more per controller when it records
 trajectories); on a 2-core CPU that is most of a small study's wall time. `DiskCache` keeps
@@ -8,6 +13,7 @@ instead of compiling:
 
     cache = DiskCache.default()            # ~/.cache/qbjax/jax, or $QBJAX_COMPILE_CACHE
     compiled = cache.compile(jax.jit(f).lower(x))
+    step = cached_jit(f, disk=cache)        # a jax.jit that compiles through the cache
 
 An entry is keyed by the program's StableHLO text (shapes, dtypes, every constant baked in),
 the JAX and jaxlib versions, the platform, the CPU model and instruction-set flags (XLA
@@ -228,3 +234,75 @@ def on_device(payload: bytes | None, lowered, device):
     except Exception:  # noqa: BLE001 - moving is an optimisation; compiling always works
         return None
 
+
+
+_MEMORY: dict = {}
+"""Compiled executables of this process: key -> (executable, serialized or None, lowered)."""
+_MEMORY_MAX = 64
+
+
+def forget() -> None:
+    """Drop this process's compiled programs (as a fresh process would start)."""
+    _MEMORY.clear()
+
+
+def compiled_entry(key, lower, disk: DiskCache | None = None, device=None):
+    """(executable, serialized executable or None, lowered) of `lower()`, compiled once per
+    `key` in this process; with `disk`, loaded from or kept in that cache across processes.
+
+    Args:
+        key: hashable; everything the program depends on (the caller's choice: a cheap
+            key that avoids lowering when the program is already in memory).
+        lower: ``() -> jax.stages.Lowered``, a single-device program.
+        disk: the on-disk cache, or None (memory only).
+        device: the device the program runs on (default: the first).
+    """
+    entry = _MEMORY.get(key)
+    if entry is None:
+        lowered = lower()
+        entry = (*(disk or DiskCache(None)).compile_payload(lowered, device), lowered)
+        if len(_MEMORY) >= _MEMORY_MAX:
+            _MEMORY.clear()
+        _MEMORY[key] = entry
+    return entry
+
+
+def compiled(key, lower, disk: DiskCache | None = None, device=None):
+    """The executable of `compiled_entry` (a sweep rerun in a notebook compiles nothing)."""
+    return compiled_entry(key, lower, disk, device)[0]
+
+
+def on_device_entry(key, source_key, device) -> bool:
+    """Keep under `key` the program of `source_key` moved onto `device` (`on_device`);
+    False where it cannot be moved (then compile for `device` under `key`)."""
+    if key in _MEMORY:
+        return True
+    source = _MEMORY.get(source_key)  # None: dropped meanwhile by another thread's compile
+    if source is None:
+        return False
+    _, payload, lowered = source
+    moved = on_device(payload, lowered, device)
+    if moved is None:
+        return False
+    _MEMORY[key] = moved, payload, lowered
+    return True
+
+
+def cached_jit(fn, disk: DiskCache | None = None, name: str | None = None):
+    """`jax.jit(fn)` compiled through this cache: once per argument shapes in a process,
+    and from `disk` across processes.
+
+    Every argument is an array pytree (no static arguments). The memory key is `name`
+    (default: the function's qualified name and id) with the arguments' tree, shapes and
+    dtypes; the disk key is the program itself.
+    """
+    jitted = jax.jit(fn)
+    tag = name or f"{getattr(fn, '__qualname__', fn)!s}@{id(fn)}"
+
+    def call(*args):
+        leaves, tree = jax.tree.flatten(args)
+        sig = tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves)
+        return compiled(("cached_jit", tag, str(tree), sig),
+                        lambda: jitted.lower(*args), disk)(*args)
+
+    return call

@@ -1,8 +1,12 @@
-"""Units and meanings of the columns of a sweep's tables (rollouts, summary, paired, traces).
+"""The columns of a sweep's tables (rollouts, summary, paired, traces): built and described.
 
-`qbjax columns` prints them, `docs/columns.md` is generated from them, and `qbjax.sweep`
-writes them into each Parquet file's schema metadata (``df.attrs["columns"]``, a JSON string
-of `describe`, which pandas keeps in the schema and reads back).
+`metric_table` and `trace_table` turn a compiled rollout's outputs into the rollouts and
+traces columns, and `success_column` adds the study's success flag; the rest documents every
+column with its unit and meaning: `qbjax columns` prints it, `docs/columns.md` is generated
+from it, and the sweep writes it into each Parquet file's schema metadata
+(``df.attrs["columns"]``, a JSON string of `describe`, which pandas keeps in the schema and
+reads back). The names and their documentation live in one module so that they change
+together (hence its length).
 
 A documented name may be a family: ``<window>``, ``<axis>``, ``<name>``, ``<t>``, ``<metric>``
 stand for any part of a name, and ``<rollouts column>`` for any rollouts column (a group's
@@ -13,6 +17,11 @@ from __future__ import annotations
 
 import fnmatch
 import re
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import pandas as pd
 
 _CHANNEL_UNITS = {"x": "m", "y": "m", "z": "m", "xd": "m/s", "yd": "m/s", "zd": "m/s",
                   "theta": "rad", "phi": "rad", "psi": "rad", "thetad": "rad/s",
@@ -200,7 +209,7 @@ def paired_columns() -> list[tuple[str, str, str]]:
 
 
 def traces_columns() -> list[tuple[str, str, str]]:
-    """(column or pattern, unit, meaning) of the traces table (`qbjax.sweep.trace_table`)."""
+    """(column or pattern, unit, meaning) of the traces table (`trace_table`)."""
     from qbjax.config import CHANNELS
 
     rows = [("controller", "", "the controller's label in the study"),
@@ -289,3 +298,116 @@ def describe(columns, table: str = "rollouts") -> dict[str, dict[str, str]]:
                 out[c] = {"unit": unit, "meaning": what}
                 break
     return out
+
+
+# --- Building the rollouts and traces tables ---------------------------------------------
+
+
+def _columns(name: str, arr: np.ndarray) -> dict[str, np.ndarray]:
+    """Flatten one metric (n, ...) into named columns."""
+    if arr.dtype == np.bool_:
+        conv = arr
+    elif np.issubdtype(arr.dtype, np.integer):
+        conv = arr.astype(np.int64)
+    else:
+        conv = arr.astype(np.float64)
+    if conv.ndim == 1:
+        return {name: conv}
+    from qbjax.core.reference import WINDOW_NAMES
+
+    if name in ("win_mean", "win_var") and conv.shape[1:] == (len(WINDOW_NAMES), 3):
+        return {f"{name}_{w.replace('-', '_')}_{ax}": conv[:, i, j]
+                for i, w in enumerate(WINDOW_NAMES) for j, ax in enumerate("xyz")}
+    base = "rmse" if name == "rmse_xyz" else name
+    flat = conv.reshape(conv.shape[0], -1)
+    if conv.shape[1:] == (3,):
+        suffixes = ["x", "y", "z"]
+    else:
+        suffixes = [str(i + 1) for i in range(flat.shape[1])]
+    return {f"{base}_{s}": flat[:, i] for i, s in enumerate(suffixes)}
+
+
+METRIC_ORDER = ("crashed", "crash_time", "crash_cause", "flight_time", "rmse", "rmse_xyz",
+                "max_err", "max_tilt", "rate_rms", "has_fault", "pf_rmse", "pf_z_rmse",
+                "pf_max_err", "recovery_time", "effort", "sat_time", "win_mean", "win_var")
+"""Rollouts columns of the metrics, in this order (others follow, then ``ctrl_*``)."""
+
+
+def metric_table(out: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
+    """Host-side columns of a rollout's outputs (first n rows; no trajectories)."""
+    from qbjax.core.rollout import CRASH_CAUSES
+
+    cols: dict[str, np.ndarray] = {}
+    keys = [k for k in METRIC_ORDER if k in out]
+    keys += sorted(k for k in out if k not in METRIC_ORDER and k not in ("record", "ctrl"))
+    for k in keys:
+        cols.update(_columns(k, np.asarray(out[k])[:n]))
+    for kk, vv in (out.get("ctrl") or {}).items():
+        cols.update(_columns(f"ctrl_{kk}", np.asarray(vv)[:n]))
+    if "crash_cause" in cols:
+        cols["crash_cause"] = np.asarray(CRASH_CAUSES, dtype=object)[cols["crash_cause"]]
+    if "recovery_censored" in cols:
+        # The censoring flag of recovery_time, beside it: a faulty crash-free flight whose
+        # error was back under the tolerance for good before the flight ended.
+        cens = cols.pop("recovery_censored")
+        rec = cols["has_fault"] & ~cols["crashed"] & ~cens
+        ordered = {}
+        for k, v in cols.items():
+            ordered[k] = v
+            if k == "recovery_time":
+                ordered["recovered"] = rec
+        cols = ordered
+    return cols
+
+
+def trace_table(label: str, record: Mapping[str, Any], indices: np.ndarray,
+                crash_time: np.ndarray) -> pd.DataFrame:
+    """Long table of recorded trajectories (one row per rollout and sample).
+
+    After a crash the vehicle is frozen where it crashed while the reference moves on;
+    ``crashed`` marks those samples (t >= the rollout's crash time).
+    """
+    t = np.asarray(record["t"])[: len(indices)]
+    r, s = t.shape
+    ct = np.repeat(np.asarray(crash_time, np.float64)[:r], s)
+    cols: dict[str, Any] = {
+        "controller": np.full(r * s, label, dtype=object),
+        "rollout": np.repeat(np.asarray(indices, np.int64), s),
+        "t": t.reshape(-1).astype(np.float32),
+        "crashed": t.reshape(-1) >= ct,
+    }
+    state = np.asarray(record["state"])[:r].reshape(r * s, -1)
+    from qbjax.config import CHANNELS
+
+    for j, c in enumerate(CHANNELS):
+        cols[c] = state[:, j].astype(np.float32)
+    ref = np.asarray(record["ref"])[:r].reshape(r * s, 3)
+    for j, ax in enumerate("xyz"):
+        cols[f"{ax}_ref"] = ref[:, j].astype(np.float32)
+    pos = state[:, [0, 2, 4]]
+    cols["err"] = np.linalg.norm(ref - pos, axis=1).astype(np.float32)
+    U = np.asarray(record["U"])[:r].reshape(r * s, 4)
+    F = np.asarray(record["F"])[:r].reshape(r * s, 4)
+    for j in range(4):
+        cols[f"u{j + 1}"] = U[:, j].astype(np.float32)
+    for j in range(4):
+        cols[f"F{j + 1}"] = F[:, j].astype(np.float32)
+    return pd.DataFrame(cols)
+
+
+def success_column(df: pd.DataFrame, study) -> np.ndarray:
+    """Whether each rollout meets the study's success criteria (a NaN metric passes)."""
+    s = study.success
+    ok = np.ones(len(df), bool)
+    if s.crash_free:
+        ok &= ~df["crashed"].to_numpy(bool)
+    for name in ("max_err", "rmse", "pf_rmse", "pf_max_err", "recovery_time"):
+        bound = getattr(s, name)
+        if bound is not None:
+            ok &= ~(df[name].to_numpy(float) > bound)
+    if s.recovery_time is not None and "recovered" in df:
+        # A faulty flight that never recovered has a censoring time, not a recovery time,
+        # in recovery_time: it fails a recovery bound whatever that time is.
+        ok &= ~(df["has_fault"].to_numpy(bool) & ~df["crashed"].to_numpy(bool)
+                & ~df["recovered"].to_numpy(bool))
+    return ok
