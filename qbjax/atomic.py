@@ -9,8 +9,8 @@ failed write, naming the destination, and the temporary file is removed. `folder
 same for a whole folder (a report, a one-flight simulation): it is staged beside its
 destination and moved in whole.
 
-Temporary names start with a dot and hold ``.tmp`` (`TMP_GLOB` matches them), the host and
-the process id: processes on several nodes may write into one shared folder, and a run that
+Temporary names start with a dot and hold ``.tmp`` (`TMP_GLOB` matches them), the host, the
+process and the thread: processes on several nodes may write into one shared folder, and a run that
 holds a folder's lock may remove the temporaries a killed run left (`remove_stale`).
 """
 
@@ -22,6 +22,7 @@ import os
 import pickle
 import shutil
 import socket
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -31,9 +32,11 @@ TMP_GLOB = ".*.tmp*"
 
 
 def _tmp_name(path: Path) -> Path:
-    # Host and pid: processes on several nodes may write into one shared folder; the
-    # thread is not needed (one process writes one destination at a time).
-    return path.with_name(f".{path.name}.tmp{socket.gethostname()}-{os.getpid()}")
+    # Host, pid and thread: processes on several nodes may write into one shared folder,
+    # and threads of one process may write the same destination (two equal programs
+    # compiled at once into the compile cache).
+    return path.with_name(f".{path.name}.tmp{socket.gethostname()}-{os.getpid()}-"
+                          f"{threading.get_ident()}")
 
 
 def write(path: str | os.PathLike, writer: Callable[[Path], None]) -> Path:

@@ -161,3 +161,23 @@ def test_key_depends_on_the_program_not_the_seed(tmp_path):
     np.testing.assert_array_equal(np.asarray(c1(np.float32(3), x)),
                                   np.asarray(c2(np.float32(3), x)))
     assert (cache.misses, cache.writes) == (1, 1)
+
+
+def test_cached_jit_compiles_once_per_shape_and_reloads_from_disk(tmp_path):
+    """The cache's entry point for any jitted function (tuning's steps): one compile per
+    argument shape in a process, the program loaded from disk by the next one."""
+    def f(s, x):
+        return x * s + 1.0
+
+    disk = DiskCache(tmp_path)
+    step = compile_cache.cached_jit(f, disk=disk, name="f")
+    x4, x8 = np.arange(4, dtype=np.float32), np.arange(8, dtype=np.float32)
+    np.testing.assert_array_equal(np.asarray(step(np.float32(2), x4)), 2 * x4 + 1)
+    np.testing.assert_array_equal(np.asarray(step(np.float32(3), x4)), 3 * x4 + 1)
+    np.testing.assert_array_equal(np.asarray(step(np.float32(2), x8)), 2 * x8 + 1)
+    assert (disk.misses, disk.writes, len(entries(tmp_path))) == (2, 2, 2)
+    forget_compiled()  # as a fresh process
+    again = DiskCache(tmp_path)
+    step2 = compile_cache.cached_jit(f, disk=again, name="f")
+    np.testing.assert_array_equal(np.asarray(step2(np.float32(5), x8)), 5 * x8 + 1)
+    assert (again.hits, again.misses) == (1, 0)

@@ -126,18 +126,20 @@ def test_interrupted_sweep_resumes_to_the_same_result(reference, tmp_path):
 def test_one_model_of_a_results_folder_finished_or_partial(reference, tmp_path):
     """What a sweep returns is what loading its folder gives, field by field; a folder whose
     sweep was cut short is refused as unfinished, or loads as the rows flown so far."""
-    back = SweepResult.load(reference.folder)
+    fresh = sweep(STUDY, out=tmp_path / "fresh")  # the reference's folder is rerun elsewhere
+    back = SweepResult.load(fresh.folder)
     for field in dataclasses.fields(SweepResult):
-        a, b = getattr(back, field.name), getattr(reference, field.name)
+        a, b = getattr(back, field.name), getattr(fresh, field.name)
         if isinstance(a, pd.DataFrame):
             pd.testing.assert_frame_equal(a, b)
         elif field.name == "study":
             assert (a.name, a.seed, a.rollouts) == (b.name, b.seed, b.rollouts) == ("tiny", 5, 20)
         else:
             assert a == b, field.name
-    text = (reference.folder / "config.resolved.yaml").read_text()
+    frames_equal(back, reference)
+    text = (fresh.folder / "config.resolved.yaml").read_text()
     assert back.config_text == text and back.config == yaml.safe_load(text)
-    assert back.manifest == json.loads((reference.folder / "manifest.json").read_text())
+    assert back.manifest == json.loads((fresh.folder / "manifest.json").read_text())
     assert back.labels == ["smc"] and back.complete and back.traces is None
 
     out = tmp_path / "cut"

@@ -51,23 +51,10 @@ input of the sampler, every chunk has the same shape (the last one padded), and 
 smaller than one chunk is padded to a power of two per device. ``--host-devices K`` splits
 a CPU into K JAX devices, each flying its share of the chunk.
 
-Results folder layout (``<output>/``; `folder` describes it and reads it back)::
-
-    config.resolved.yaml     the complete study; `qbjax sweep` on it repeats the sweep
-    gains/<label>.yaml       the gains each controller flew (the resolved config uses these)
-    manifest.json            hashes, seed, versions, commit, devices, timings, throughput
-    rollouts.parquet         one row per (controller, rollout); columns below
-    summary.parquet          per (group, bin, controller): `qbjax.stats.summarize`
-    summary.csv              the same, as CSV
-    paired.parquet, .csv     paired differences of every two controllers (`paired_table`)
-    traces.parquet           decimated trajectories of the first `record.rollouts` scenarios
-    parts/state.json         scenario hash and chunk size the parts belong to
-    parts/<label>/c000000.parquet   one chunk of one controller (rollouts rows; checksum
-                                    and provenance in the Parquet metadata)
-    parts/<label>/traces-<n>-<every>.parquet   that controller's recorded trajectories
-    parts/run-<role>.json    each run of a role (all, shard-I-of-N, process-I-of-N): timing,
-                             pid, host, the chunks it flew, parts flown again, its stop
-    .sweep.lock, .sweep.lock.d/<role>   the folder's locks (who holds a role, and since when)
+Results folder: ``config.resolved.yaml``, ``gains/``, ``manifest.json``, ``rollouts.parquet``,
+``summary.parquet`` (.csv), ``paired.parquet`` (.csv), ``traces.parquet``, ``parts/`` and the
+locks; `qbjax.sweep.folder` gives the layout file by file and reads a folder back
+(`SweepResult.load`).
 
 Rollouts columns: ``controller`` (label), ``rollout`` (scenario index; equal indices are the
 same scenario for every controller); the sampled scenario: ``p_<param>`` (true plant),

@@ -43,6 +43,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from qbjax import atomic
+
 ENV = "QBJAX_COMPILE_CACHE"
 """Environment variable: the cache folder, or ``off`` (also ``0``, ``no``, ``none``, empty)."""
 
@@ -157,14 +159,11 @@ class DiskCache:
         payload = _payload(compiled)
         if payload is None:
             return compiled, None
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}-{threading.get_ident()}")
         try:
-            tmp.write_bytes(payload)
-            os.replace(tmp, path)
+            atomic.write_bytes(payload, path)
             with self._lock:
                 self.writes += 1
         except OSError as exc:
-            tmp.unlink(missing_ok=True)
             warnings.warn(f"compile cache {self.folder}: could not write ({exc}); going on "
                           "without it", RuntimeWarning, stacklevel=3)
         return compiled, payload

@@ -149,6 +149,22 @@ def write_state(folder: str | os.PathLike, hashes: Mapping[str, str], chunk: int
                       Layout(folder).state)
 
 
+def write_study(folder: str | os.PathLike, study, gains: Mapping[str, Any],
+                gains_src: Mapping[str, str]) -> None:
+    """The study beside its results: ``gains/<label>.yaml`` (the gains each controller
+    flies, with their source) and ``config.resolved.yaml`` (the study, naming those files),
+    on which `qbjax sweep` repeats the sweep."""
+    from qbjax.config import save_gains, study_to_dict
+
+    lay = Layout(folder)
+    for spec in study.controllers:
+        save_gains(spec.name, gains[spec.label], lay.gains(spec.label),
+                   meta={"label": spec.label, "source": gains_src[spec.label]})
+    labels = [c.label for c in study.controllers]
+    atomic.write_yaml(study_to_dict(study, gains_paths={c: f"{GAINS}/{c}.yaml" for c in labels}),
+                      lay / CONFIG)
+
+
 def check_folder(folder: Path, scenario_hash: str, force: bool) -> dict | None:
     """The parts state to resume from (None: start afresh); errors on a foreign folder."""
     state = read_state(folder)

@@ -36,7 +36,6 @@ from qbjax.config import (
     load_gains,
     load_study,
     parse_study,
-    save_gains,
     study_hashes,
     study_to_dict,
 )
@@ -245,11 +244,7 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
         atomic.remove_stale(folder)
     if state is None:
         F.write_state(folder, hashes, chunk_rows, study.rollouts, labels)
-    for spec in study.controllers:
-        save_gains(spec.name, gains[spec.label], lay.gains(spec.label),
-                   meta={"label": spec.label, "source": gains_src[spec.label]})
-    atomic.write_yaml(study_to_dict(study, gains_paths={c: f"{F.GAINS}/{c}.yaml"
-                                                        for c in labels}), lay / F.CONFIG)
+    F.write_study(folder, study, gains, gains_src)
     rec_n = study.record.rollouts
     traces_name = F.traces_part_name(rec_n, study.record.every) if rec_n else None
     meta = P.PartMeta(study.rollouts, chunk_rows, hashes["scenario"],
