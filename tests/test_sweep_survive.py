@@ -416,3 +416,34 @@ def test_a_damaged_part_of_another_shard_stops_the_merge(reference, cfg, tmp_pat
     assert not (out / "manifest.json").exists()
     assert main([*args, "1/2"]) == 0
     frames_equal(SweepResult.load(out), reference)
+
+
+def test_a_failed_write_leaves_the_old_file_or_folder_whole(tmp_path):
+    """qbjax.atomic, every result's writer: a writer that fails half-way leaves the previous
+    file (or folder) as it was and no temporary behind; one that succeeds replaces it."""
+    from qbjax import atomic
+
+    target = tmp_path / "t.json"
+    atomic.write_json({"a": 1.0, "b": float("nan")}, target)
+    assert json.loads(target.read_text()) == {"a": 1.0, "b": None}
+
+    def half(p):
+        p.write_text('{"a": 2')
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError) as exc:
+        atomic.write(target, half)
+    assert exc.value.filename == str(target)  # the destination, not the temporary name
+    assert json.loads(target.read_text()) == {"a": 1.0, "b": None}
+    report = tmp_path / "report"
+    with atomic.folder(report) as tmp:
+        (tmp / "index.html").write_text("one")
+    with pytest.raises(RuntimeError), atomic.folder(report) as tmp:
+        (tmp / "index.html").write_text("two, half")
+        raise RuntimeError("a figure failed")
+    assert [p.name for p in report.iterdir()] == ["index.html"]
+    assert (report / "index.html").read_text() == "one"
+    with atomic.folder(report) as tmp:
+        (tmp / "page.md").write_text("three")
+    assert [p.name for p in report.iterdir()] == ["page.md"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report", "t.json"]
