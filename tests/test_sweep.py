@@ -288,3 +288,23 @@ def test_cli_uses_one_cpu_device_per_core_by_default(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     local = json.loads((out / "manifest.json").read_text())["devices"]["local"]
     assert local == max(1, min(os.cpu_count() or 1, 8))
+
+
+def test_the_sweep_package_imports_only_downward():
+    """qbjax.sweep stands on the core, the study and the statistics: none of its modules
+    pulls in the report, tuning, calibration or the CLI; and the column documentation
+    (`qbjax columns`) loads without JAX."""
+    code = ("import json, pkgutil, sys, importlib, qbjax.sweep as s\n"
+            "import qbjax.sweep.columns\n"
+            "light = 'jax' not in sys.modules\n"
+            "for m in pkgutil.iter_modules(s.__path__): importlib.import_module("
+            "'qbjax.sweep.' + m.name)\n"
+            "print(json.dumps([light, sorted(sys.modules)]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    light, loaded = json.loads(out.stdout)
+    assert light
+    assert "qbjax.sweep.loop" in loaded and "qbjax.sweep.folder" in loaded
+    up = [m for m in loaded if m.split(".")[:2] in (["qbjax", "report"], ["qbjax", "tune"],
+                                                    ["qbjax", "calibrate"], ["qbjax", "cli"])]
+    assert not up, f"qbjax.sweep imports upward: {up}"
