@@ -19,8 +19,8 @@ import pandas as pd
 import pytest
 
 from qbjax.cli.main import main
-from qbjax.config import CHANNELS, GroupSpec
 from qbjax.stats import paired_table, summarize
+from qbjax.study import CHANNELS, GroupSpec
 from qbjax.sweep.columns import TABLES, _pattern, describe, markdown, trace_table, undocumented
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -17,8 +17,8 @@ from test_sweep import STUDY
 
 import qbjax.sweep as qsweep
 from qbjax.cli.main import main
-from qbjax.config import parse_study
-from qbjax.sampling import sample_scenarios
+from qbjax.study import parse_study
+from qbjax.study.sampling import sample_scenarios
 from qbjax.sweep import compile_cache
 from qbjax.sweep import run as sweep
 from qbjax.sweep.compile_cache import ENV, DiskCache, default_folder

@@ -6,7 +6,7 @@
     result = qbjax.SweepResult.load("results/fault15")   # a finished folder, read back
 
 Execution. Rollout indices 0..n-1 are cut into chunks of `execution.chunk` rows. For each
-chunk the scenarios are sampled once (`qbjax.sampling`: they depend only on the seed and the
+chunk the scenarios are sampled once (`qbjax.study.sampling`: they depend only on the seed and the
 rollout index) and flown by each controller under one compiled jit + vmap call, sharded
 over all local devices along the batch axis (a `jax.sharding` mesh; each device flies its
 slice with the single-device program, see `devices.DeviceRunner`; a chunk is padded to a

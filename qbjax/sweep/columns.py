@@ -39,8 +39,9 @@ _DIST_UNITS = {"gyro_mean": "rad/s", "gyro_amp": "rad/s", "gyro_freq": "Hz",
 
 def rollouts_columns() -> list[tuple[str, str, str]]:
     """(column or pattern, unit, meaning) of the rollouts table, in table order."""
-    from qbjax.config import CHANNELS, DISTURBANCE_FIELDS, PARAM_NAMES
+    from qbjax.core.params import PARAM_NAMES
     from qbjax.core.reference import WINDOW_NAMES
+    from qbjax.core.scenario import CHANNELS, DISTURBANCE_FIELDS
 
     rows = [("controller", "", "the controller's label in the study"),
             ("rollout", "", "scenario index; equal indices are the same scenario for every "
@@ -210,7 +211,7 @@ def paired_columns() -> list[tuple[str, str, str]]:
 
 def traces_columns() -> list[tuple[str, str, str]]:
     """(column or pattern, unit, meaning) of the traces table (`trace_table`)."""
-    from qbjax.config import CHANNELS
+    from qbjax.study import CHANNELS
 
     rows = [("controller", "", "the controller's label in the study"),
             ("rollout", "", "scenario index (as in the rollouts table)"),
@@ -377,7 +378,7 @@ def trace_table(label: str, record: Mapping[str, Any], indices: np.ndarray,
         "crashed": t.reshape(-1) >= ct,
     }
     state = np.asarray(record["state"])[:r].reshape(r * s, -1)
-    from qbjax.config import CHANNELS
+    from qbjax.study import CHANNELS
 
     for j, c in enumerate(CHANNELS):
         cols[c] = state[:, j].astype(np.float32)

@@ -154,7 +154,7 @@ def write_study(folder: str | os.PathLike, study, gains: Mapping[str, Any],
     """The study beside its results: ``gains/<label>.yaml`` (the gains each controller
     flies, with their source) and ``config.resolved.yaml`` (the study, naming those files),
     on which `qbjax sweep` repeats the sweep."""
-    from qbjax.config import save_gains, study_to_dict
+    from qbjax.study import save_gains, study_to_dict
 
     lay = Layout(folder)
     for spec in study.controllers:
@@ -266,7 +266,7 @@ class SweepResult:
             partial load.
         config: the resolved study, as plain data (``config.resolved.yaml``).
         config_text: that file's text, as written.
-        study: the resolved study, parsed (`qbjax.config.Study`).
+        study: the resolved study, parsed (`qbjax.study.Study`).
         labels: the study's controllers that have rows, in study order.
         complete: the sweep finished (merged tables, manifest); False for a partial load
             of a folder still being flown.
@@ -303,7 +303,7 @@ class SweepResult:
         """
         import yaml
 
-        from qbjax.config import parse_study
+        from qbjax.study import parse_study
 
         folder = Path(folder)
         if not folder.is_dir():

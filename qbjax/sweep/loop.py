@@ -1,7 +1,7 @@
 """The sweep's run loop: `run` flies a study's chunks with every controller, then merges.
 
 Rollout indices 0..n-1 are cut into chunks of `execution.chunk` rows. For each chunk the
-scenarios are sampled once (`qbjax.sampling`: they depend only on the seed and the rollout
+scenarios are sampled once (`qbjax.study.sampling`: they depend only on the seed and the rollout
 index) and flown by each controller under one compiled program per controller
 (`qbjax.sweep.devices.DeviceRunner`, over the local devices). Each (chunk, controller) is
 written atomically as its own checksummed part (`qbjax.sweep.folder`); a rerun of the same
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import socket
 import sys
@@ -30,7 +29,9 @@ import numpy as np
 import pandas as pd
 
 from qbjax import atomic
-from qbjax.config import (
+from qbjax.core.rollout import SimConfig
+from qbjax.errors import ConfigError
+from qbjax.study import (
     SCENARIO_KEYS,
     Study,
     load_gains,
@@ -39,9 +40,7 @@ from qbjax.config import (
     study_hashes,
     study_to_dict,
 )
-from qbjax.core.rollout import SimConfig
-from qbjax.errors import ConfigError
-from qbjax.sampling import factor_table
+from qbjax.study.sampling import factor_table
 from qbjax.sweep import folder as F
 from qbjax.sweep import parts as P
 from qbjax.sweep.columns import metric_table, trace_table
@@ -57,35 +56,20 @@ from qbjax.sweep.stops import Signals, SweepInterrupted, output_errors
 
 
 def sim_config(study: Study, record_every: int = 0) -> SimConfig:
-    """The rollout's static config for a study."""
-    s = study.sim
-    max_delay = int(round(study.noise.delay.support()[1] / s.dt_control))
-    return SimConfig(
-        square=study.trajectory(),
-        dt=s.dt,
-        substeps=s.substeps,
-        integrator=s.integrator,
-        noise=study.noise.any_noise,
-        max_delay=max_delay,
-        record_every=record_every,
-        tilt_crash=math.radians(s.tilt_crash),
-        touchdown_crash=s.touchdown_crash,
-        flyaway=s.flyaway,
-        recovery_tol=s.recovery_tol,
-        dtype=s.dtype,
-    )
+    """The rollout's static config for a study (`qbjax.study.Study.sim_config`)."""
+    return study.sim_config(record_every)
 
 
 def _sampler(study: Study, batch: int, disk: DiskCache | None):
     """The study's compiled sampler, ``indices (batch,) -> (scenarios, extra)``.
 
-    The same draws as `qbjax.sampling.make_sampler`, but the seed is an input of the
+    The same draws as `qbjax.study.sampling.make_sampler`, but the seed is an input of the
     program rather than a constant in it, and the number of rollouts is not part of it: a
     rerun with another seed or ``--n`` loads the program from the compile cache.
     """
     import functools
 
-    from qbjax import sampling
+    from qbjax.study import sampling
 
     r = study_to_dict(study)
     key = ("sampler", json.dumps({k: r[k] for k in SCENARIO_KEYS if k not in ("seed", "rollouts")},
@@ -159,7 +143,7 @@ def run(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     """Run (or resume) a study and return its results.
 
     Args:
-        config: a study file, a `qbjax.config.Study`, or the study as plain data.
+        config: a study file, a `qbjax.study.Study`, or the study as plain data.
         out: results folder (overrides the study's ``output``).
         n: rollouts per controller (overrides the study's ``rollouts``).
         chunk: rollouts per compiled call (overrides ``execution.chunk``; a resumed sweep
@@ -168,7 +152,7 @@ def run(config, *, out: str | os.PathLike | None = None, n: int | None = None,
         progress: show a progress bar (chunks, rollouts per second, time left).
         shard: ``(i, n)``: fly only chunks ``c`` with ``c % n == i`` (no coordinator).
         devices: use the first this many local devices (default: all).
-        check_registry: see `qbjax.config.load_study`.
+        check_registry: see `qbjax.study.load_study`.
         stop_after: raise KeyboardInterrupt after this many parts are written (to test
             resumption).
         set: overrides of the study's fields, as ``qbjax sweep --set``: a mapping of dotted

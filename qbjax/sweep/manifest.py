@@ -7,7 +7,7 @@ versions of qbjax and its dependencies, the checkout's commit and the host.
 Keys of a sweep's manifest::
 
     study, format                     the study's name; the folder layout's version
-    config_hash, scenario_hash        the study's hashes (`qbjax.config.study_hashes`)
+    config_hash, scenario_hash        the study's hashes (`qbjax.study.study_hashes`)
     seed, rollouts_per_controller
     controllers                       label, name, gains file (or "defaults"), gains_sha256
     command, source, created          how it was run, the study file, when (UTC)
@@ -129,7 +129,7 @@ def provenance() -> dict[str, Any]:
 def gains_provenance(study, spec, source: str, folder: Path) -> dict[str, Any]:
     """A controller's manifest entry: its gains file relative to the study file (or
     "defaults") and the SHA-256 of the gains' values (independent of the file's layout)."""
-    from qbjax.config import gains_to_data, load_gains
+    from qbjax.study import gains_to_data, load_gains
 
     rel = "defaults"
     if source != "default_gains()":
