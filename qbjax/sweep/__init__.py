@@ -6,15 +6,15 @@
     result = qbjax.SweepResult.load("results/fault15")   # a finished folder, read back
 
 Execution. Rollout indices 0..n-1 are cut into chunks of `execution.chunk` rows. For each
-chunk the scenarios are sampled once (`qbjax.study.sampling`: they depend only on the seed and the
-rollout index) and flown by each controller under one compiled jit + vmap call, sharded
-over all local devices along the batch axis (a `jax.sharding` mesh; each device flies its
-slice with the single-device program, see `devices.DeviceRunner`; a chunk is padded to a
-multiple of the device count and the padding dropped). Memory is bounded by the chunk, however many
-rollouts the study asks for. Each (chunk, controller) is written atomically as its own part;
-a rerun with the same study skips the parts that exist, so an interrupted sweep resumes with
-no lost or duplicated rows, and the result is the same whatever the chunk size, the device
-count or the number of interruptions.
+chunk the scenarios are sampled once (`qbjax.study.sampling`: they depend only on the seed
+and the rollout index) and flown by each controller under one compiled jit + vmap call,
+sharded over all local devices along the batch axis (a `jax.sharding` mesh; each device
+flies its slice with the single-device program, see `devices.DeviceRunner`; a chunk is
+padded to a multiple of the device count and the padding dropped). Memory is bounded by the
+chunk, however many rollouts the study asks for. Each (chunk, controller) is written
+atomically as its own part; a rerun with the same study skips the parts that exist, so an
+interrupted sweep resumes with no lost or duplicated rows, and the result is the same
+whatever the chunk size, the device count or the number of interruptions.
 
 Several machines. Processes started with `jax.distributed.initialize()` (or
 ``qbjax sweep --distributed``) split the chunks round-robin by process index; each flies its
@@ -36,7 +36,7 @@ What goes wrong. A results folder is locked (`lock.FolderLock`): a whole sweep
 exclusively, each share of a split run its own role, so a second writer is refused with a
 message naming the holder. SIGINT and SIGTERM stop the sweep between parts
 (`SweepInterrupted`); a failed write (a full disk) raises `SweepOutputError` naming the
-folder. Parts carry their checksum and provenance (`folder.write_part`); on resume and at
+folder. Parts carry their checksum and provenance (`parts.write_part`); on resume and at
 the merge a damaged part, or one of another qbjax version or part format, is flown again,
 never merged. Every file is written atomically, so nothing half-done is ever left.
 
