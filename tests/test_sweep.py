@@ -158,6 +158,19 @@ def test_one_model_of_a_results_folder_finished_or_partial(reference, tmp_path):
     frames_equal(sweep(STUDY, out=out), reference)  # the sweep flies it again
 
 
+def test_the_report_and_the_sweep_read_a_folder_alike(reference):
+    """`qbjax report`'s loader and `SweepResult.load` see the same folder: the same tables,
+    provenance, config, study and controllers."""
+    from qbjax.report.load import load_sweep
+
+    rep, back = load_sweep(reference.folder), SweepResult.load(reference.folder)
+    for name in ("rollouts", "summary", "paired"):
+        pd.testing.assert_frame_equal(getattr(rep, name), getattr(back, name))
+    for name in ("folder", "traces", "manifest", "config", "config_text", "labels"):
+        assert getattr(rep, name) == getattr(back, name), name
+    assert rep.study.resolved() == back.study.resolved()
+
+
 def test_shards_split_the_chunks_and_merge(reference, tmp_path):
     out = tmp_path / "sharded"
     assert sweep(STUDY, out=out, shard=(1, 2)) is None  # chunk 1 only; 0 and 2 remain
