@@ -38,7 +38,7 @@ import os
 import shutil
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
@@ -46,6 +46,9 @@ from qbjax import atomic
 from qbjax.errors import ConfigError
 from qbjax.sweep.lock import LOCK_DIR, LOCK_FILE
 from qbjax.sweep.parts import PartError, PartMeta, read_part
+
+if TYPE_CHECKING:
+    from qbjax.study import Study
 
 FORMAT = 1
 """Layout of a results folder (``manifest.json`` and ``parts/state.json`` say which)."""
@@ -280,7 +283,7 @@ class SweepResult:
     manifest: dict[str, Any] | None
     config: dict[str, Any]
     config_text: str
-    study: Any
+    study: Study
     labels: list[str]
     complete: bool = True
 
