@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
+from qbjax import atomic
 from qbjax.study.base import Invalid, Where, _known_keys, load_yaml, plain
 
 DEFAULT_GAINS_DIR = Path(__file__).resolve().parent.parent.parent / "configs" / "gains"
@@ -115,7 +115,5 @@ def save_gains(controller: str, gains, path: str | os.PathLike,
     data.update(gains_to_data(gains))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(yaml.safe_dump(plain(data), sort_keys=False, default_flow_style=None))
-    os.replace(tmp, path)
+    atomic.write_yaml(plain(data), path)
     return path

@@ -24,8 +24,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from qbjax.core.params import Params
 from qbjax.core.scenario import CHANNEL_GROUPS, CHANNELS, DEFAULT_SENSOR_SIGMA
 from qbjax.errors import ConfigError
@@ -490,10 +488,3 @@ def study_hashes(study: Study, gains: Mapping[str, Any]) -> dict[str, str]:
     full["controllers"] = ctrl
     return {"scenario": digest(scen), "config": digest(full)}
 
-
-def dump_yaml(data, path: str | os.PathLike) -> None:
-    """Write plain data as YAML atomically."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(yaml.safe_dump(plain(data), sort_keys=False, default_flow_style=None))
-    os.replace(tmp, path)
