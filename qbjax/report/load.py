@@ -32,19 +32,19 @@ ROLLOUT_COLUMNS = ("controller", "rollout", "crashed", "crash_time", "rmse", "ma
 TUNING_HISTORY = ("history.parquet", "history.csv")
 
 
-def missing(folder: Path, name: str, what: str) -> ConfigError:
+def _missing(folder: Path, name: str, what: str) -> ConfigError:
     return ConfigError(f"{folder / name}: missing; {folder} is not a complete {what} results "
                        f"folder (a report needs {name})")
 
 
-def read_table(path: Path) -> pd.DataFrame:
+def _read_table(path: Path) -> pd.DataFrame:
     try:
         return io.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a bad input file
         raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
 
-def read_text(path: Path, parse):
+def _read_text(path: Path, parse):
     try:
         return parse(path.read_text())
     except Exception as exc:  # noqa: BLE001
@@ -93,26 +93,26 @@ def load_sweep(folder: str | os.PathLike) -> SweepData:
     folder = Path(folder)
     for name in SWEEP_FILES:
         if not (folder / name).is_file():
-            raise missing(folder, name, "sweep")
+            raise _missing(folder, name, "sweep")
     cfg_path = folder / "config.resolved.yaml"
     config_text = cfg_path.read_text()
-    config = read_text(cfg_path, yaml.safe_load)
+    config = _read_text(cfg_path, yaml.safe_load)
     if not isinstance(config, Mapping):
         raise ConfigError(f"{cfg_path}: not a study config")
     study = parse_study(config, file=str(cfg_path), base=folder, check_registry=False)
-    manifest = read_text(folder / "manifest.json", json.loads)
-    rollouts = read_table(folder / "rollouts.parquet")
+    manifest = _read_text(folder / "manifest.json", json.loads)
+    rollouts = _read_table(folder / "rollouts.parquet")
     for c in ROLLOUT_COLUMNS:
         if c not in rollouts.columns:
             raise ConfigError(f"{folder / 'rollouts.parquet'}: no column {c!r}; written by "
                               "another qbjax version? rerun the sweep")
-    summary = read_table(folder / "summary.parquet")
-    paired = read_table(folder / "paired.parquet")
+    summary = _read_table(folder / "summary.parquet")
+    paired = _read_table(folder / "paired.parquet")
     traces = None
     if study.record.rollouts > 0:
         if not (folder / "traces.parquet").is_file():
-            raise missing(folder, "traces.parquet", "sweep")
-        traces = read_table(folder / "traces.parquet")
+            raise _missing(folder, "traces.parquet", "sweep")
+        traces = _read_table(folder / "traces.parquet")
     labels = [c.label for c in study.controllers if (rollouts["controller"] == c.label).any()]
     if not labels:
         raise ConfigError(f"{folder / 'rollouts.parquet'}: no rows of the study's controllers")
@@ -133,7 +133,7 @@ def gains_flown(s: SweepData) -> dict[str, str]:
             continue
         path = s.folder / "gains" / f"{spec.label}.yaml"
         try:
-            flown = read_text(path, yaml.safe_load) if path.is_file() else None
+            flown = _read_text(path, yaml.safe_load) if path.is_file() else None
             default = gains_to_data(get_controller(spec.name).default_gains())
         except (ConfigError, ImportError):
             flown, default = None, None
@@ -185,12 +185,12 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
     def first(stem, exts=(".parquet", ".csv")):
         for ext in exts:
             if (folder / f"{stem}{ext}").is_file():
-                return read_table(folder / f"{stem}{ext}")
+                return _read_table(folder / f"{stem}{ext}")
         return None
 
     hist = first("history")
     if hist is None:
-        raise missing(folder, "history.parquet", "tuning")
+        raise _missing(folder, "history.parquet", "tuning")
     method = str(hist["method"].iloc[0]) if "method" in hist and len(hist) else "gradient"
     histories = {method: hist}
     b = first("baseline_history")
@@ -212,7 +212,7 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
     gains = {}
     for label, name in (("tuned", "gains.yaml"), ("baseline", "baseline_gains.yaml")):
         if (folder / name).is_file():
-            g = read_text(folder / name, yaml.safe_load)
+            g = _read_text(folder / name, yaml.safe_load)
             if isinstance(g, Mapping):
                 gains[label] = {k: v for k, v in g.items() if k != "meta"}
                 controller = controller or (g.get("meta") or {}).get("controller")
@@ -231,6 +231,6 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
         except (ConfigError, ImportError):
             pass  # the starting gains are unknown here; the table shows what was tuned
     man = folder / "manifest.json"
-    manifest = read_text(man, json.loads) if man.is_file() else {}
+    manifest = _read_text(man, json.loads) if man.is_file() else {}
     return TuningData(folder, histories, heldout, summary, gains, controller, config_text,
                       manifest)

@@ -77,7 +77,7 @@ def sweep_sections(s: SweepData, w: Writer, min_n: int = 20) -> dict[str, Any]:
         section(c, w)
     return {
         "title": f"{study.name}: {n_per} rollouts × {len(labels)} controllers",
-        "study": study.name, "source": shown(s.folder), "controllers": labels,
+        "study": study.name, "source": _shown(s.folder), "controllers": labels,
         "rollouts_per_controller": n_per, "config_text": s.config_text,
         "manifest": s.manifest,
         "lead": _lead(study, labels, names, n_per) + _gains_text(s, names),
@@ -329,7 +329,7 @@ def _robustness(c: _Sweep, w: Writer) -> None:
     for g in study.groups:
         disp, num = T.robustness_table(s.summary, labels, g.name, names)
         if len(disp):
-            w.table(f"robustness_{slug(g.name)}",
+            w.table(f"robustness_{_slug(g.name)}",
                     f"Robustness summary per bin of {g.name.replace('*', ' × ')}", disp, num,
                     show=len(g.by) == 1)
     if len(labels) > 1 and len(s.paired):
@@ -345,13 +345,13 @@ def _robustness(c: _Sweep, w: Writer) -> None:
                     disp, num)
 
 
-def shown(folder: Path) -> str:
+def _shown(folder: Path) -> str:
     """A folder as the command line would name it: relative to here when inside."""
     rel = os.path.relpath(Path(folder).resolve())
     return rel if not rel.startswith("..") else str(folder)
 
 
-def slug(name: str) -> str:
+def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", name.replace("*", "-x-"))
 
 
@@ -390,7 +390,7 @@ def _gains_text(s: SweepData, names: Mapping[str, str]) -> str:
     flown = gains_flown(s)
     default = [names[k] for k, v in flown.items() if v == "default"]
     other = [f"{names[k]} (not its defaults; recorded source: "
-             f"{v if v.startswith('default') else shown(Path(v))})"
+             f"{v if v.startswith('default') else _shown(Path(v))})"
              for k, v in flown.items() if v != "default"]
     parts = ([f"default gains: {', '.join(default)}"] if default else []) + (
         [f"other gains: {', '.join(other)}"] if other else [])
@@ -406,6 +406,12 @@ def _dist_text(d) -> str:
 
 
 def tuning_sections(t: TuningData, w: Writer) -> dict[str, Any]:
+    """Add the figures and tables of a tuning report to `w`: the loss history, the held-out
+    before/after table and the gains side by side.
+
+    Returns:
+        The page's metadata, as `sweep_sections`.
+    """
     w.figure("tuning_history",
              "Loss against the training rollouts flown: the loss of each training batch "
              "(thin line; for the gradient-free baseline, the mean over its population) and "
@@ -413,7 +419,7 @@ def tuning_sections(t: TuningData, w: Writer) -> dict[str, Any]:
              "(dots).",
              lambda: tuning_history_figure(t.histories))
     for m, h in t.histories.items():
-        w.data(f"history_{slug(m)}", h)
+        w.data(f"history_{_slug(m)}", h)
     if t.heldout is None and t.heldout_summary is None:
         w.note("before_after", "no held-out comparison in the folder (heldout.parquet, "
                "written by `qbjax tune --test`)")
@@ -464,6 +470,6 @@ def tuning_sections(t: TuningData, w: Writer) -> dict[str, Any]:
     lead = (f"Gain tuning of {ctrl or name}: "
             + "; ".join(f"{m}: {steps[m]} rows, {flown.get(m, 0)} training rollouts"
                         for m in steps) + ".")
-    return {"title": f"Gain tuning: {ctrl or name}", "study": name, "source": shown(t.folder),
+    return {"title": f"Gain tuning: {ctrl or name}", "study": name, "source": _shown(t.folder),
             "controllers": [t.controller] if t.controller else [],
             "config_text": t.config_text, "manifest": t.manifest, "lead": lead}
