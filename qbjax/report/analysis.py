@@ -184,7 +184,7 @@ SENSITIVITY_EXCLUDE = ("fault_rotor", "fault_shape")
 
 def varied_factors(rollouts: pd.DataFrame, study) -> list[str]:
     """Scenario columns that take more than one value (the study's uncertain factors)."""
-    from qbjax.config import factor_columns
+    from qbjax.study import factor_columns
 
     first = rollouts[rollouts["controller"] == rollouts["controller"].iloc[0]]
     out = []

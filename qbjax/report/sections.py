@@ -44,7 +44,7 @@ class _Sweep:
     """What every section of a sweep report reads."""
 
     s: SweepData
-    study: Any  # qbjax.config.Study
+    study: Any  # qbjax.study.Study
     r: pd.DataFrame  # the rollouts
     labels: list[str]
     names: dict[str, str]

@@ -39,7 +39,7 @@ RECOVERY_BY = (1.0, 5.0, 10.0)
 
 DEFAULT_CRASH_LOSS = 3.0
 """The RMSE a crash counts as when the caller states none [m] (the default fly-away
-distance, `qbjax.config.SimSpec.flyaway`: no flight that stays up has a larger error)."""
+distance, `qbjax.study.Sim.flyaway`: no flight that stays up has a larger error)."""
 
 
 def stream_seed(*parts) -> list[int]:
@@ -191,7 +191,7 @@ def summarize(rollouts: pd.DataFrame, labels: Sequence[str], *, groups=(),
     Args:
         rollouts: the rollouts table (with its ``success`` column).
         labels: controllers in study order.
-        groups: `qbjax.config.GroupSpec` entries.
+        groups: `qbjax.study.GroupSpec` entries.
         confidence: interval level.
         n_resamples: bootstrap resamples.
         seed: seeds the bootstrap (each cell draws from its own seeded stream).
