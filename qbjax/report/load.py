@@ -16,8 +16,8 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from qbjax import io
 from qbjax.errors import ConfigError
+from qbjax.sweep.folder import read_parquet
 
 SWEEP_FILES = ("config.resolved.yaml", "manifest.json", "rollouts.parquet", "summary.parquet",
                "paired.parquet")
@@ -39,7 +39,7 @@ def _missing(folder: Path, name: str, what: str) -> ConfigError:
 
 def _read_table(path: Path) -> pd.DataFrame:
     try:
-        return io.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+        return read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a bad input file
         raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
