@@ -47,9 +47,10 @@ A tuning folder (what `qbjax tune` writes: ``history.parquet``, and with ``--bas
 ``heldout_summary.csv``) gives the history figure (``tuning_history``), the before/after
 table on the held-out test set (``before_after``) and the gains side by side (``gains``).
 
-Where each part lives: `load` (reading and checking a results folder), `analysis` (what
-the report computes from the rollouts: envelopes, binned success, sensitivity, FDD, the
-held-out comparison; the statistical methods are `qbjax.stats`), `tables` (every table's
+Where each part lives: `load` (a sweep's folder through the sweep's one folder model,
+`qbjax.sweep.folder.SweepResult`, and a tuning folder), `analysis` (what the report
+computes from the rollouts: envelopes, binned success, sensitivity, FDD, the held-out
+comparison; the statistical methods are `qbjax.stats`), `tables` (every table's
 content and its Markdown/LaTeX form), `figures` (`figures.flight`: one flight;
 `figures.sweep`: a sweep; `figures.tuning`; `figures.style`), `sections` (what a sweep or
 tuning page shows, one function per section), `page` (the writer of report.md, .html and
@@ -57,10 +58,10 @@ tuning page shows, one function per section), `page` (the writer of report.md, .
 A new figure: a function in `figures.sweep` drawing a table from `analysis`, and one
 ``w.figure(...)`` call in the section of `sections` where it belongs.
 
-Writing is atomic: the report is built in a temporary folder beside the target and moved
-into place, so a failed report leaves nothing behind and an old report stays whole until
-the new one replaces it. A results folder that lacks a file the report needs is a
-`ConfigError` naming the file, raised before anything is written.
+Writing is atomic (`qbjax.atomic.folder`): the report is built in a temporary folder beside
+the target and moved into place, so a failed report leaves nothing behind and an old
+report stays whole until the new one replaces it. A results folder that lacks a file the
+report needs is a `ConfigError` naming the file, raised before anything is written.
 """
 
 # The package's API: the names below are what callers import from `qbjax.report`.
@@ -91,10 +92,7 @@ from qbjax.report.driver import (  # noqa: F401
     default_out,
 )
 from qbjax.report.load import (  # noqa: F401
-    ROLLOUT_COLUMNS,
-    SWEEP_FILES,
     TUNING_HISTORY,
-    SweepData,
     TuningData,
     gains_flown,
     load_sweep,

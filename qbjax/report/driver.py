@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
+from qbjax import atomic
 from qbjax.errors import ConfigError
 from qbjax.report.load import load_sweep, load_tuning, result_kind
 from qbjax.report.page import Writer, write_pages
@@ -61,27 +61,6 @@ def _check_out(out: Path, results: Path) -> None:
                           "another, or remove it")
 
 
-def _staging(out: Path) -> Path:
-    tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    return tmp
-
-
-def _install(tmp: Path, out: Path) -> None:
-    """Move the staged report into place (the old one stays whole until then)."""
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old{os.getpid()}"
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(out, old)
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def build_report(results: str | os.PathLike, out: str | os.PathLike | None = None,
                  formats: Sequence[str] = FIGURE_FORMATS, min_n: int = MIN_CELL_N) -> Report:
     """Write the report of a sweep or tuning results folder.
@@ -112,18 +91,12 @@ def build_report(results: str | os.PathLike, out: str | os.PathLike | None = Non
     data = load_sweep(results) if kind == "sweep" else load_tuning(results)
     out = Path(out) if out is not None else default_out(results)
     _check_out(out, results)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _staging(out)
-    try:
+    with atomic.folder(out) as tmp:  # moved into place whole, or removed on any error
         w = Writer(tmp, formats)
         if kind == "sweep":
             meta = sweep_sections(data, w, int(min_n))
         else:
             meta = tuning_sections(data, w)
         write_pages(w, meta, kind)
-        _install(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return Report(folder=out, kind=kind, files=w.files, figures=w.figures, tables=w.tables,
                   notes=w.notes)

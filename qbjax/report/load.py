@@ -1,6 +1,8 @@
-"""Reading a results folder for a report: a sweep's (`load_sweep` -> `SweepData`) or a tuning
-run's (`load_tuning` -> `TuningData`), checked before anything is written: a missing or
-unreadable file is a `ConfigError` naming it.
+"""Reading a results folder for a report, checked before anything is written.
+
+A sweep's folder is read by the sweep's own folder model (`load_sweep` returns a
+`qbjax.sweep.folder.SweepResult`, the one model every reader uses); a tuning run's by
+`load_tuning` (-> `TuningData`). A missing or unreadable file is a `ConfigError` naming it.
 """
 
 from __future__ import annotations
@@ -17,17 +19,7 @@ import pandas as pd
 import yaml
 
 from qbjax.errors import ConfigError
-from qbjax.sweep.folder import read_parquet
-
-SWEEP_FILES = ("config.resolved.yaml", "manifest.json", "rollouts.parquet", "summary.parquet",
-               "paired.parquet")
-"""Files every sweep report reads (``traces.parquet`` too when the study recorded any)."""
-
-
-ROLLOUT_COLUMNS = ("controller", "rollout", "crashed", "crash_time", "rmse", "max_err",
-                   "success", "fault_rotor", "fault_k", "fault_onset")
-"""Rollouts columns the report cannot do without."""
-
+from qbjax.sweep.folder import FINISHED_FILES, Layout, SweepResult, read_parquet
 
 TUNING_HISTORY = ("history.parquet", "history.csv")
 
@@ -46,7 +38,7 @@ def _read_table(path: Path) -> pd.DataFrame:
 
 def _read_text(path: Path, parse):
     try:
-        return parse(path.read_text())
+        return parse(path.read_text(encoding="utf-8"))
     except Exception as exc:  # noqa: BLE001
         raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
@@ -58,69 +50,25 @@ def result_kind(folder: str | os.PathLike) -> str:
         raise ConfigError(f"{folder}: no such results folder")
     if any((folder / n).is_file() for n in TUNING_HISTORY):
         return "tuning"
-    if any((folder / n).exists() for n in SWEEP_FILES):
+    if any((folder / n).exists() for n in FINISHED_FILES):
         return "sweep"
     raise ConfigError(f"{folder}: neither a sweep results folder (no "
-                      f"{', '.join(SWEEP_FILES)}) nor a tuning one (no "
+                      f"{', '.join(FINISHED_FILES)}) nor a tuning one (no "
                       f"{' or '.join(TUNING_HISTORY)})")
 
 
-@dataclasses.dataclass
-class SweepData:
-    """A sweep results folder, read and checked."""
-
-    folder: Path
-    rollouts: pd.DataFrame
-    summary: pd.DataFrame
-    paired: pd.DataFrame
-    traces: pd.DataFrame | None
-    manifest: dict[str, Any]
-    config: dict[str, Any]
-    config_text: str
-    study: Any  # qbjax.study.Study
-    labels: list[str]
-
-
-def load_sweep(folder: str | os.PathLike) -> SweepData:
-    """Read a sweep results folder for a report.
+def load_sweep(folder: str | os.PathLike) -> SweepResult:
+    """Read a finished sweep results folder for a report (`SweepResult.load`).
 
     Raises:
         ConfigError: naming the first file (or rollouts column) that is missing or
-            unreadable; nothing has been written when it is raised.
+            unreadable (`qbjax.sweep.folder.MissingFile` / `FolderError`); nothing has been
+            written when it is raised.
     """
-    from qbjax.study import parse_study
-
-    folder = Path(folder)
-    for name in SWEEP_FILES:
-        if not (folder / name).is_file():
-            raise _missing(folder, name, "sweep")
-    cfg_path = folder / "config.resolved.yaml"
-    config_text = cfg_path.read_text()
-    config = _read_text(cfg_path, yaml.safe_load)
-    if not isinstance(config, Mapping):
-        raise ConfigError(f"{cfg_path}: not a study config")
-    study = parse_study(config, file=str(cfg_path), base=folder, check_registry=False)
-    manifest = _read_text(folder / "manifest.json", json.loads)
-    rollouts = _read_table(folder / "rollouts.parquet")
-    for c in ROLLOUT_COLUMNS:
-        if c not in rollouts.columns:
-            raise ConfigError(f"{folder / 'rollouts.parquet'}: no column {c!r}; written by "
-                              "another qbjax version? rerun the sweep")
-    summary = _read_table(folder / "summary.parquet")
-    paired = _read_table(folder / "paired.parquet")
-    traces = None
-    if study.record.rollouts > 0:
-        if not (folder / "traces.parquet").is_file():
-            raise _missing(folder, "traces.parquet", "sweep")
-        traces = _read_table(folder / "traces.parquet")
-    labels = [c.label for c in study.controllers if (rollouts["controller"] == c.label).any()]
-    if not labels:
-        raise ConfigError(f"{folder / 'rollouts.parquet'}: no rows of the study's controllers")
-    return SweepData(folder, rollouts, summary, paired, traces, manifest, config, config_text,
-                     study, labels)
+    return SweepResult.load(folder)
 
 
-def gains_flown(s: SweepData) -> dict[str, str]:
+def gains_flown(s: SweepResult) -> dict[str, str]:
     """Per controller: "default" when the gains it flew (the results folder's
     ``gains/<label>.yaml``) equal its ``default_gains()``, else the file they came from."""
     from qbjax.core.controllers import get_controller
@@ -131,7 +79,7 @@ def gains_flown(s: SweepData) -> dict[str, str]:
     for spec in s.study.controllers:
         if spec.label not in s.labels:
             continue
-        path = s.folder / "gains" / f"{spec.label}.yaml"
+        path = Layout(s.folder).gains(spec.label)
         try:
             flown = _read_text(path, yaml.safe_load) if path.is_file() else None
             default = gains_to_data(get_controller(spec.name).default_gains())

@@ -34,16 +34,17 @@ from qbjax.report.analysis import (
 )
 from qbjax.report.figures import sweep as rf
 from qbjax.report.figures.tuning import tuning_history_figure
-from qbjax.report.load import SweepData, TuningData, gains_flown
+from qbjax.report.load import TuningData, gains_flown
 from qbjax.report.names import FACTOR_NAMES, NAMES, display_names
 from qbjax.report.page import Writer
+from qbjax.sweep.folder import SweepResult
 
 
 @dataclasses.dataclass(frozen=True)
 class _Sweep:
     """What every section of a sweep report reads."""
 
-    s: SweepData
+    s: SweepResult
     study: Any  # qbjax.study.Study
     r: pd.DataFrame  # the rollouts
     labels: list[str]
@@ -57,7 +58,7 @@ class _Sweep:
     min_n: int
 
 
-def sweep_sections(s: SweepData, w: Writer, min_n: int = 20) -> dict[str, Any]:
+def sweep_sections(s: SweepResult, w: Writer, min_n: int = 20) -> dict[str, Any]:
     """Add the figures, tables and notes of a sweep report to `w`, in page order.
 
     Returns:
@@ -385,7 +386,7 @@ def _lead(study, labels, names, n) -> str:
             f"{'yes' if study.noise.any_noise else 'none'}; fault: {fault}.")
 
 
-def _gains_text(s: SweepData, names: Mapping[str, str]) -> str:
+def _gains_text(s: SweepResult, names: Mapping[str, str]) -> str:
     """Which gains each controller flew."""
     flown = gains_flown(s)
     default = [names[k] for k, v in flown.items() if v == "default"]
