@@ -313,15 +313,13 @@ def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
 
 
 def test_the_report_reads_a_sweep_through_the_sweeps_folder_model(results):
-    # One model of a results folder: what the report loads is the sweep's SweepResult.
+    # One model of a results folder: the report's loader returns the sweep's SweepResult
+    # itself, not a copy of its fields (test_sweep checks that both read the same data).
     from qbjax.report import load_sweep
     from qbjax.sweep import SweepResult
 
-    loaded, direct = load_sweep(results), SweepResult.load(results)
+    loaded = load_sweep(results)
     assert type(loaded) is SweepResult and loaded.complete
-    assert loaded.labels == direct.labels == ["smc", "bsc"]
-    pd.testing.assert_frame_equal(loaded.rollouts, direct.rollouts)
-    pd.testing.assert_frame_equal(loaded.summary, direct.summary)
 
 
 def test_sensitivity_enters_phases_as_sine_and_cosine_and_corrects_for_many_tests():
