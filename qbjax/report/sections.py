@@ -1,5 +1,9 @@
 """What a report page shows: the figures, tables and notes of a sweep (`sweep_sections`)
 and of a tuning run (`tuning_sections`), each added to a `qbjax.report.page.Writer`.
+
+A sweep page is a sequence of sections, one function each (`_envelopes`, `_overall`, ...),
+in page order; a new section is a function of `_Sweep` and the writer, named in that
+sequence.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from qbjax.report.figures.tuning import tuning_history_figure
 from qbjax.report.load import TuningData, gains_flown
 from qbjax.report.names import FACTOR_NAMES, NAMES, display_names
 from qbjax.report.page import Writer
+from qbjax.study import Study
 from qbjax.sweep.folder import SweepResult
 
 
@@ -45,7 +50,7 @@ class _Sweep:
     """What every section of a sweep report reads."""
 
     s: SweepResult
-    study: Any  # qbjax.study.Study
+    study: Study
     r: pd.DataFrame  # the rollouts
     labels: list[str]
     names: dict[str, str]
@@ -83,7 +88,6 @@ def sweep_sections(s: SweepResult, w: Writer, min_n: int = 20) -> dict[str, Any]
         "manifest": s.manifest,
         "lead": _lead(study, labels, names, n_per) + _gains_text(s, names),
     }
-
 
 
 def _envelopes(c: _Sweep, w: Writer) -> None:
