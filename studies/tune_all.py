@@ -7,8 +7,9 @@ flight budget), one seed; `studies/tune_baselines.py` compares the methods over 
     python studies/tune_all.py --only smc flc  # some of them
     python studies/tune_all.py --report        # only rebuild the report from the folders
 
-Each controller runs `qbjax tune configs/tune_<name>.yaml --baseline --test` (the same code
-path a user runs), into ``results/tuning/<name>/``, and installs its gains in
+Each controller runs `qbjax.tune.run_job` on ``configs/tune_<name>.yaml`` with the baseline
+and the held-out test (what `qbjax tune --baseline --install` runs), into
+``results/tuning/<name>/``, and installs its gains in
 ``configs/gains/<name>.yaml`` if, on the held-out test, they crash no more often than the
 hand-chosen gains (else any installed gains file is removed: sweeps fly the defaults).
 The report (``results/tuning/``):
@@ -36,10 +37,10 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from qbjax import tune_io as tio  # noqa: E402
-from qbjax.cli.main import main as cli  # noqa: E402
+from qbjax import tune  # noqa: E402
 from qbjax.config import load_gains  # noqa: E402
 from qbjax.core.rollout import rollout_one  # noqa: E402
+from qbjax.errors import ConfigError  # noqa: E402
 from qbjax.io import write_csv  # noqa: E402
 
 CONTROLLERS = ("smc", "flc", "bsc", "pftc", "aftc")
@@ -47,24 +48,16 @@ OUT = ROOT / "results" / "tuning"
 
 
 def run_one(name: str) -> float:
+    """Tune `name` as ``qbjax tune configs/tune_<name>.yaml --baseline --install`` does
+    (`qbjax.tune.run_job`): the gains are installed where sweeps load them unless they crash
+    in more held-out flights than the hand-chosen ones (`qbjax.tune.install_if_safer`)."""
     t0 = time.perf_counter()
     cfg = ROOT / "configs" / f"tune_{name}.yaml"
-    rc = cli(["tune", str(cfg), "--baseline", "--test", "--force", "--no-install", "--out",
-              str(OUT / name)])
-    if rc:
-        raise SystemExit(f"qbjax tune {cfg} failed with {rc}")
-    install(name, tio.load_tune_config(cfg).gains)
+    try:
+        tune.run_job(cfg, out=OUT / name, force=True, baseline=True, install=True)
+    except ConfigError as exc:
+        raise SystemExit(f"qbjax tune {cfg}: {exc}") from None
     return time.perf_counter() - t0
-
-
-def install(name: str, target: Path) -> bool:
-    """Install the tuned gains where sweeps load them, unless they crash more often
-    (`qbjax.cli.tune.install_if_safer`, the gate of ``qbjax tune --install``)."""
-    from qbjax.cli.tune import install_if_safer
-
-    safer, msg = install_if_safer(OUT / name, target)
-    print(f"{name}: {msg}")
-    return safer
 
 
 def _interval(x, lo, hi, digits=4, scale=1.0):
@@ -82,7 +75,7 @@ def summary(names) -> pd.DataFrame:
         bh = pd.read_csv(folder / "baseline_history.csv")
         t, b = s.loc["tuned"], s.loc["baseline"]
         base_final = float(bh["best_val"].iloc[-1])
-        reach = tio.rollouts_to_reach(h, base_final)
+        reach = tune.rollouts_to_reach(h, base_final)
         rows.append({
             "controller": name, "n_test": int(t["n"]),
             "rmse_default": t["rmse_a"], "rmse_default_lo": t["rmse_a_lo"],
@@ -188,9 +181,9 @@ def tracking_figure(name: str, scenario: int = 0) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tc = tio.load_tune_config(ROOT / "configs" / f"tune_{name}.yaml")
-    problem = tio.build_problem(tc)
-    sc = jax.tree.map(lambda v: v[scenario], tio.heldout_scenarios(tc, scenario + 1))
+    tc = tune.load_tune_config(ROOT / "configs" / f"tune_{name}.yaml")
+    problem = tune.build_problem(tc)
+    sc = jax.tree.map(lambda v: v[scenario], tune.heldout_scenarios(tc, scenario + 1))
     cfg = problem.eval_sim.replace(record_every=10)
     tuned = load_gains(name, OUT / name / "gains.yaml")
     recs = {}

@@ -51,7 +51,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from qbjax import tune  # noqa: E402
-from qbjax import tune_io as tio  # noqa: E402
+from qbjax import tune as tio  # noqa: E402
 from qbjax.io import write_csv  # noqa: E402
 
 CONTROLLERS = ("smc", "bsc", "aftc", "flc", "pftc")  # in order of priority

@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from qbjax import tune  # noqa: E402
-from qbjax import tune_io as tio  # noqa: E402
+from qbjax import tune as tio  # noqa: E402
 from qbjax.config import Dist, load_gains  # noqa: E402
 from qbjax.core.rollout import make_rollout  # noqa: E402
 from qbjax.io import write_csv  # noqa: E402

@@ -15,9 +15,9 @@ import pytest
 import yaml
 
 from qbjax import calibrate as cal
-from qbjax import calibrate_io as cio
+from qbjax.calibrate import config as cio
+from qbjax.calibrate.flight_tests import load_flight_tests
 from qbjax.errors import ConfigError
-from qbjax.flight_tests import load_flight_tests
 
 ROOT = Path(__file__).resolve().parent.parent
 

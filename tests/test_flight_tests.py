@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from qbjax.core.reference import WINDOW_NAMES, Square, reference_window_stats
-from qbjax.flight_tests import (
+from qbjax.calibrate.flight_tests import (
     constant_windows,
     data_path,
     load_flight_tests,
     window_class,
 )
+from qbjax.core.reference import WINDOW_NAMES, Square, reference_window_stats
 
 THESIS = Path("/work/shared/seed/000_ab07d3588927a594.txt")
 

@@ -259,7 +259,7 @@ def test_a_study_without_faults_or_traces_leaves_those_figures_out(results, tmp_
 
 
 def test_tuning_folder_gives_history_and_before_after(tmp_path):
-    from qbjax.tune_io import compare
+    from qbjax.tune import compare
 
     folder = tmp_path / "tuning"
     folder.mkdir()

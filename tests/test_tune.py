@@ -365,7 +365,7 @@ def test_bad_validation_rolls_back_to_the_best_gains(small_problem, monkeypatch)
         v = next(script)
         return v, {"rmse": v, "crash": 0.0}
 
-    monkeypatch.setattr(tune, "validate", fake_validate)
+    monkeypatch.setattr(tune.gradient, "validate", fake_validate)
     st = tune.run(small_problem, SCHED)
     assert st.rollbacks == 1 and st.lr_scale == 0.5 and st.best_step == 3
     rows = {r["step"]: r for r in st.history}
@@ -538,7 +538,7 @@ def _tiny_config(tmp_path, **tune_over):
     ({"baseline": {"every": 0}}, "tune.baseline.every: must be >= 1"),
 ])
 def test_bad_tune_configs_are_rejected(tmp_path, change, match):
-    from qbjax.tune_io import load_tune_config
+    from qbjax.tune import load_tune_config
 
     with pytest.raises(ConfigError, match=match):
         load_tune_config(_tiny_config(tmp_path, **change))
@@ -547,7 +547,7 @@ def test_bad_tune_configs_are_rejected(tmp_path, change, match):
 def test_training_uncertainty_widens_training_and_validation_only(tmp_path):
     """`tune.uncertainty` redraws the named factors for the training and validation
     streams; the other factors and the held-out test keep the study's distributions."""
-    from qbjax.tune_io import build_problem, heldout_scenarios, load_tune_config
+    from qbjax.tune import build_problem, heldout_scenarios, load_tune_config
 
     nom = nominal_params()
     plain = load_tune_config(_tiny_config(tmp_path))
@@ -615,7 +615,7 @@ def test_shipped_tuning_configs_load_and_their_installed_gains_respect_the_bound
     """Every shipped tuning file validates; a training uncertainty only widens the study's
     own ranges; gains installed from it lie inside its bounds (float32 rounding apart)."""
     from qbjax.config import load_gains
-    from qbjax.tune_io import load_tune_config, start_gains
+    from qbjax.tune import load_tune_config, start_gains
 
     tc = load_tune_config(path)
     for name, dist in tc.train_uncertainty.items():

@@ -1,6 +1,7 @@
 """`qbjax calibrate CONFIG`: fit the disturbance and sensor model to the flight tests.
 
-Fits the parameters the config names by gradient through the rollout (`qbjax.calibrate`),
+Fits the parameters the config names by gradient through the rollout
+(`qbjax.calibrate.run_job`),
 on the fitted controller's rows of the flight tables (default: SMC, Tables 4-1..4-3),
 flying the controller's hand-chosen gains unless the config names a gains file. Writes into
 the output folder: ``history.parquet`` / ``history.csv`` (one row per step: loss terms,
@@ -15,11 +16,6 @@ world (and the installed preset's, when it exists).
 """
 
 from __future__ import annotations
-
-import math
-import sys
-import time
-from pathlib import Path
 
 from qbjax.errors import ConfigError
 
@@ -62,128 +58,13 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _fmt(x) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
-
-
 def run(args) -> int:
-    import json
+    from qbjax.calibrate import run_job
 
-    import yaml
-    from tqdm import tqdm
-
-    from qbjax import calibrate as cal
-    from qbjax import calibrate_io as cio
-    from qbjax.flight_tests import load_flight_tests
-    from qbjax.io import write_csv, write_json, write_parquet, write_yaml
-
-    cc = cio.load_calib_config(args.config, steps=args.steps, output=args.out,
-                               gains=args.gains)
-    n_rep = cc.report_rollouts if args.report_n is None else args.report_n
-    if n_rep < 1:
-        raise ConfigError(f"--report-n: must be >= 1, got {n_rep}")
-    ft = load_flight_tests()
-    out = Path(cc.output)
-    sections = None
-    if not args.report_only:
-        ck = out / "checkpoints" / "calibrate.pkl"
-        run_hash = cc.run_hash()
-        state = None
-        if ck.is_file():
-            if args.resume:
-                state, meta = cal.load_checkpoint(ck)
-                if meta.get("run_hash") != run_hash:
-                    raise ConfigError(f"{ck}: written by a different config (hash "
-                                      f"{meta.get('run_hash')}, this one {run_hash}); "
-                                      "--force starts over")
-            elif not args.force:
-                raise ConfigError(f"{out}: holds a run; --resume continues it, --force "
-                                  "starts over")
-        problem = cio.build_problem(cc, ft)
-        ck.parent.mkdir(parents=True, exist_ok=True)
-        write_yaml(cc.resolved(), out / "resolved.yaml")
-        sched = cc.schedule
-        t0 = time.perf_counter()
-        bar = tqdm(total=sched.steps, initial=0 if state is None else state.step,
-                   desc=f"calibrate ({cc.controller})", unit="step", disable=args.quiet,
-                   file=sys.stderr, dynamic_ncols=True)
-
-        def progress(row):
-            bar.update(1)
-            bar.set_postfix_str(f"loss {_fmt(row['loss'])} var {_fmt(row['var_loss'])} "
-                                f"off {_fmt(row['off_loss'])} |g| {_fmt(row['grad_norm'])}")
-
-        meta = {"run_hash": run_hash, "config": cc.source}
-        try:
-            state = cal.run(problem, sched, state, stop=args.stop, checkpoint=ck,
-                            meta=meta, callback=progress)
-        finally:
-            bar.close()
-        hist = cio.history_frame(state.history)
-        write_parquet(hist, out / "history.parquet")
-        write_csv(hist, out / "history.csv")
-        values = cal.result(problem, state, sched)
-        stopped = state.step < sched.steps
-        fitted = {"values": values,
-                  "units": {p.name: p.unit for p in cc.space.params},
-                  "controller": cc.controller, "gains": cc.gains, "tables": list(cc.tables),
-                  "steps": state.step, "scheduled_steps": sched.steps, "batch": cc.batch,
-                  "rollouts": state.step * cc.batch,
-                  "averaged_steps": (max(1, math.ceil(sched.average * state.step)) if stopped
-                                     else sched.n_average()),
-                  "run_hash": run_hash, "config": cc.source,
-                  "final_loss": state.history[-1]["loss"] if state.history else None}
-        write_yaml(fitted, out / "fitted.yaml")
-        sections = cio.preset_sections(cc, values)
-        header = (f"The calibrated world: `qbjax calibrate {cc.source}` (fit on "
-                  f"{cc.controller.upper()}, Tables {', '.join(cc.tables)}, gains: "
-                  f"{'hand-chosen defaults' if cc.gains == 'default' else cc.gains}).\n"
-                  + "\n".join(f"{k} = {v:.6g} {cc.space.params[i].unit}".rstrip()
-                              for i, (k, v) in enumerate(values.items())))
-        cio.write_preset(out / "preset.yaml", sections, header)
-        if not args.no_install:
-            cio.write_preset(cc.preset, sections, header)
-            for g in cc.studies:
-                cio.generate_study(g, sections, cc.preset, f"Study {g.name}.")
-        print(f"calibrated in {time.perf_counter() - t0:.0f} s ({state.step} steps x "
-              f"{cc.batch} rollouts): " + ", ".join(f"{k} = {v:.4g}"
-                                                   for k, v in values.items()))
-        if not args.no_install:
-            print(f"preset: {cc.preset}")
-        if not args.report:
-            return 0
-    else:
-        preset = Path(cc.preset)
-        if preset.is_file():
-            data = yaml.safe_load(preset.read_text()) or {}
-            sections = {"noise": data.get("noise") or {},
-                        "disturbance": data.get("disturbance") or {}}
-
-    bar = tqdm(total=None, desc="report", unit="world", disable=args.quiet, file=sys.stderr)
-    try:
-        table, flown, ctrls = cio.run_report(
-            cc, ft, sections, n_rep, gains="default",  # every controller: hand-chosen gains
-            progress=lambda s: bar.update(1), cache=out / "report" / "cache",
-            worlds=tuple(w.strip() for w in args.worlds.split(",")))
-    finally:
-        bar.close()
-    rep = out / "report"
-    write_csv(table, rep / "comparison.csv")
-    worlds = list(flown)
-    md = [f"# Flight tests against simulation ({n_rep} flights per controller and world, "
-          "hand-chosen gains)", "",
-          "## Position scatter (sqrt of the window variance), constant-reference windows", "",
-          cio.markdown_table(table, worlds), "",
-          "## After-corner windows (reported, not targets)", "",
-          cio.markdown_table(table, worlds, classes=("after_corner",)), "",
-          "## Chapter 5: the window of the fault (rotor 4 at 20 s; reported, not targets)",
-          "", cio.markdown_table(table, worlds, classes=("fault",)), "",
-          "## Mean offsets (window mean minus the reference's)", "",
-          cio.markdown_table(table, worlds, quantity="offset"), ""]
-    targets = {w: cio.check_targets(table, w, cc.controller) for w in worlds}
-    md += ["## Targets", "", "```", json.dumps(targets, indent=1), "```", ""]
-    (rep / "comparison.md").write_text("\n".join(md))
-    write_json(targets, rep / "targets.json")
-    cio.comparison_figure(table, flown, ctrls, rep / "scatter.png")
-    print("\n".join(md))
+    if args.report_n is not None and args.report_n < 1:
+        raise ConfigError(f"--report-n: must be >= 1, got {args.report_n}")
+    run_job(args.config, out=args.out, steps=args.steps, gains=args.gains, stop=args.stop,
+            resume=args.resume, force=args.force, install=not args.no_install,
+            report=args.report, report_only=args.report_only, report_n=args.report_n,
+            worlds=[w.strip() for w in args.worlds.split(",")], quiet=args.quiet, log=print)
     return 0

@@ -1,4 +1,4 @@
-"""Tuning configs, results folders and held-out comparisons (host side of `qbjax.tune`).
+"""The tuning file: its format, validation and the `Problem` it describes.
 
 A tuning file names a study (the same YAML format as `qbjax sweep`, by path or inline) and
 the tuner's own settings::
@@ -56,13 +56,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import jax
 import jax.numpy as jnp
-import numpy as np
-import pandas as pd
 import yaml
 
-from qbjax import tune
 from qbjax.config import (
     Study,
     _Ctx,
@@ -70,12 +66,20 @@ from qbjax.config import (
     load_gains,
     load_study,
     parse_study,
-    save_gains,
 )
 from qbjax.core.controllers import get_controller
 from qbjax.core.rollout import SimConfig
 from qbjax.errors import ConfigError
 from qbjax.sampling import make_sampler
+from qbjax.tune.baseline import Baseline
+from qbjax.tune.gradient import Schedule, config_hash
+from qbjax.tune.objective import Objective, Problem
+from qbjax.tune.space import DEFAULT_RATIO, gain_names, make_space
+
+_SCHEDULE = Schedule()
+_BASELINE = Baseline()
+DEFAULT_BATCH = 16  # training scenarios per step
+DEFAULT_VAL_ROLLOUTS = 32  # held-out validation flights
 
 TUNE_KEYS = (
     "controller", "duration", "steps", "batch", "seed", "lr", "warmup", "final_lr", "clip",
@@ -83,7 +87,7 @@ TUNE_KEYS = (
     "smooth", "start", "objective", "bounds", "validation", "test", "baseline",
     "checkpoint_every", "output", "gains", "remat", "uncertainty",
 )
-OBJECTIVE_KEYS = tuple(f.name for f in dataclasses.fields(tune.Objective))
+OBJECTIVE_KEYS = tuple(f.name for f in dataclasses.fields(Objective))
 VALIDATION_KEYS = ("rollouts", "every", "seed")
 BASELINE_KEYS = ("method", "batch", "popsize", "sigma0", "seed", "every", "rollouts")
 
@@ -120,15 +124,15 @@ class TuneConfig:
     duration: float
     batch: int
     seed: int
-    schedule: tune.Schedule
-    objective: tune.Objective
+    schedule: Schedule
+    objective: Objective
     ratio: float
     fields: dict[str, dict[str, Any]]
     start: str
     val_rollouts: int
     val_seed: int
     test_rollouts: int
-    baseline: tune.Baseline
+    baseline: Baseline
     output: str
     gains: str
     remat: bool = False
@@ -180,7 +184,7 @@ class TuneConfig:
         r["study"] = {k: v for k, v in r["study"].items()
                       if k not in ("output", "execution", "record", "rollouts", "groups",
                                    "stats", "success", "controllers", "gains_dir", "name")}
-        return tune.config_hash(r)
+        return config_hash(r)
 
 
 def _rel(path: str) -> str:
@@ -283,14 +287,14 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
                     lo_open=True, hi=study.sim.duration)
     if abs(round(duration / dtc) * dtc - duration) > 1e-9 * max(1.0, duration):
         raise _err(file, "tune.duration", f"not a whole number of control periods ({dtc} s)")
-    n_steps = _num(t.get("steps", 60), file, "tune.steps", integer=True, lo=1)
+    n_steps = _num(t.get("steps", _SCHEDULE.steps), file, "tune.steps", integer=True, lo=1)
     if steps is not None:
         n_steps = _num(steps, None, "--steps", integer=True, lo=1)
-    batch = _num(t.get("batch", 16), file, "tune.batch", integer=True, lo=1)
+    batch = _num(t.get("batch", DEFAULT_BATCH), file, "tune.batch", integer=True, lo=1)
     seed = _num(t.get("seed", study.seed + 1), file, "tune.seed", integer=True, lo=0,
                 hi=2**31 - 1)
 
-    smooth_raw = t.get("smooth", [list(p) for p in tune.Schedule().smooth])
+    smooth_raw = t.get("smooth", [list(p) for p in _SCHEDULE.smooth])
     if not isinstance(smooth_raw, Sequence) or isinstance(smooth_raw, str) or not smooth_raw:
         raise _err(file, "tune.smooth", "expected a list of [fraction, width] pairs")
     smooth = []
@@ -301,8 +305,10 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
                        _num(pair[1], file, f"tune.smooth[{i}][1]", lo=0.0)))
 
     val = _map(t.get("validation"), file, "tune.validation", VALIDATION_KEYS)
-    val_n = _num(val.get("rollouts", 32), file, "tune.validation.rollouts", integer=True, lo=1)
-    val_every = _num(val.get("every", 5), file, "tune.validation.every", integer=True, lo=1)
+    val_n = _num(val.get("rollouts", DEFAULT_VAL_ROLLOUTS), file, "tune.validation.rollouts",
+                 integer=True, lo=1)
+    val_every = _num(val.get("every", _SCHEDULE.val_every), file, "tune.validation.every",
+                     integer=True, lo=1)
     val_seed = _num(val.get("seed", study.seed + 2), file, "tune.validation.seed",
                     integer=True, lo=0, hi=2**31 - 1)
     if len({seed, val_seed, study.seed}) < 3:
@@ -311,20 +317,22 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
     test = _map(t.get("test"), file, "tune.test", ("rollouts",))
     test_n = _num(test.get("rollouts", study.rollouts), file, "tune.test.rollouts",
                   integer=True, lo=1)
-    ck = _num(t.get("checkpoint_every", 5), file, "tune.checkpoint_every", integer=True, lo=0)
+    ck = _num(t.get("checkpoint_every", _SCHEDULE.checkpoint_every), file,
+              "tune.checkpoint_every", integer=True, lo=0)
 
     try:
-        sched = tune.Schedule(
+        sched = Schedule(
             steps=n_steps,
-            lr=_num(t.get("lr", 0.08), file, "tune.lr", lo=0.0, lo_open=True),
-            warmup=_num(t.get("warmup", 5), file, "tune.warmup", integer=True, lo=0),
-            final_lr=_num(t.get("final_lr", 0.1), file, "tune.final_lr", lo=0.0, lo_open=True,
-                          hi=1.0),
-            clip=_num(t.get("clip", 1.0), file, "tune.clip", lo=0.0, lo_open=True),
-            explode=_num(t.get("explode", 100.0), file, "tune.explode", lo=0.0),
-            explode_window=_num(t.get("explode_window", 10), file, "tune.explode_window",
-                                integer=True, lo=1),
-            rollback=_num(t.get("rollback", 0.5), file, "tune.rollback", lo=0.0),
+            lr=_num(t.get("lr", _SCHEDULE.lr), file, "tune.lr", lo=0.0, lo_open=True),
+            warmup=_num(t.get("warmup", _SCHEDULE.warmup), file, "tune.warmup", integer=True,
+                        lo=0),
+            final_lr=_num(t.get("final_lr", _SCHEDULE.final_lr), file, "tune.final_lr", lo=0.0,
+                          lo_open=True, hi=1.0),
+            clip=_num(t.get("clip", _SCHEDULE.clip), file, "tune.clip", lo=0.0, lo_open=True),
+            explode=_num(t.get("explode", _SCHEDULE.explode), file, "tune.explode", lo=0.0),
+            explode_window=_num(t.get("explode_window", _SCHEDULE.explode_window), file,
+                                "tune.explode_window", integer=True, lo=1),
+            rollback=_num(t.get("rollback", _SCHEDULE.rollback), file, "tune.rollback", lo=0.0),
             smooth=tuple(smooth), val_every=val_every, checkpoint_every=ck)
     except ConfigError as exc:
         raise _err(file, "tune", str(exc)) from None
@@ -335,13 +343,13 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
         okw[k] = (_str(v, file, f"tune.objective.{k}") if k == "aggregate"
                   else _num(v, file, f"tune.objective.{k}"))
     try:
-        objective = tune.Objective(**okw)
+        objective = Objective(**okw)
     except ConfigError as exc:
         raise _err(file, "tune.objective", str(exc)) from None
 
     b = _map(t.get("bounds"), file, "tune.bounds", ("ratio", "fields"))
-    ratio = _num(b.get("ratio", 10.0), file, "tune.bounds.ratio", lo=1.0, lo_open=True)
-    known = tune.gain_names(get_controller(controller).default_gains())
+    ratio = _num(b.get("ratio", DEFAULT_RATIO), file, "tune.bounds.ratio", lo=1.0, lo_open=True)
+    known = gain_names(get_controller(controller).default_gains())
     prefixes = sorted({".".join(n.split(".")[:i]) for n in known
                        for i in range(1, n.count(".") + 2)})
     fields_raw = _map(b.get("fields"), file, "tune.bounds.fields", prefixes)
@@ -375,11 +383,11 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
                     fields=fields, start=start, val_rollouts=val_n, val_seed=val_seed,
                     test_rollouts=test_n, baseline=baseline, output=out, gains=gains,
                     train_uncertainty=train_unc, source=file)
-    tune.make_space(controller, ratio=ratio, fields=fields)  # bounds checked now
+    make_space(controller, ratio=ratio, fields=fields)  # bounds checked now
     return tc
 
 
-def _parse_baseline(raw, file, *, budget: int, every: int, seed: int) -> tune.Baseline:
+def _parse_baseline(raw, file, *, budget: int, every: int, seed: int) -> Baseline:
     """``tune.baseline``: the gradient-free search and its flight budget.
 
     Defaults give the gradient tuner's budget (`budget` = steps * batch training flights),
@@ -387,22 +395,23 @@ def _parse_baseline(raw, file, *, budget: int, every: int, seed: int) -> tune.Ba
     per candidate and pycma's default population.
     """
     bl = _map(raw, file, "tune.baseline", BASELINE_KEYS)
-    method = _str(bl.get("method", "cmaes"), file, "tune.baseline.method")
+    method = _str(bl.get("method", _BASELINE.method), file, "tune.baseline.method")
     if method not in ("cmaes", "random"):
         raise _err(file, "tune.baseline.method", f"must be cmaes or random, got {method!r}")
-    popsize = _num(bl.get("popsize", 0), file, "tune.baseline.popsize", integer=True, lo=0)
+    popsize = _num(bl.get("popsize", _BASELINE.popsize), file, "tune.baseline.popsize",
+                   integer=True, lo=0)
     if popsize and popsize < 3:
         raise _err(file, "tune.baseline.popsize", f"0 (pycma's default) or >= 3, got {popsize}")
-    per = _num(bl.get("batch", 1), file, "tune.baseline.batch", integer=True, lo=1)
+    per = _num(bl.get("batch", _BASELINE.batch), file, "tune.baseline.batch", integer=True, lo=1)
     rollouts = _num(bl.get("rollouts", budget), file, "tune.baseline.rollouts", integer=True,
                     lo=1)
     if rollouts % per:
         raise _err(file, "tune.baseline.rollouts", f"the budget {rollouts} is not a multiple "
                    f"of tune.baseline.batch ({per} flights per candidate)")
     try:
-        return tune.Baseline(
+        return Baseline(
             method=method, popsize=popsize, batch=per, rollouts=rollouts,
-            sigma0=_num(bl.get("sigma0", 0.5), file, "tune.baseline.sigma0", lo=0.0,
+            sigma0=_num(bl.get("sigma0", _BASELINE.sigma0), file, "tune.baseline.sigma0", lo=0.0,
                         lo_open=True),
             val_every=_num(bl.get("every", every), file, "tune.baseline.every", integer=True,
                            lo=1),
@@ -437,140 +446,26 @@ def stream(study: Study, seed: int):
     return sampler
 
 
+def controller_gains(controller: str, gains: str = "default"):
+    """`controller`'s hand-chosen gains (``"default"``) or those of the gains file `gains`."""
+    return (get_controller(controller).default_gains() if gains == "default"
+            else load_gains(controller, gains))
+
+
 def start_gains(tc: TuneConfig):
     """The gains the run starts from (the point z = 0 of its gain space)."""
-    if tc.start == "default":
-        return get_controller(tc.controller).default_gains()
-    return load_gains(tc.controller, tc.start)
+    return controller_gains(tc.controller, tc.start)
 
 
-def build_problem(tc: TuneConfig) -> tune.Problem:
+def build_problem(tc: TuneConfig) -> Problem:
     """The `qbjax.tune.Problem` of a tuning config."""
     sim, full = sim_configs(tc.study, tc.duration, tc.remat)
-    space = tune.make_space(tc.controller, default=start_gains(tc), ratio=tc.ratio,
+    space = make_space(tc.controller, default=start_gains(tc), ratio=tc.ratio,
                             fields=tc.fields)
-    return tune.Problem(
+    return Problem(
         controller=tc.controller, space=space, objective=tc.objective, sim=sim,
         eval_sim=full, nominal=tc.study.nominal().astype(jnp.dtype(sim.dtype)),
         sampler=stream(tc.train_study, tc.seed),
         validation=stream(tc.train_study, tc.val_seed)(0, tc.val_rollouts), batch=tc.batch)
 
 
-def heldout_scenarios(tc: TuneConfig, n: int | None = None):
-    """The held-out test set: the study's own rollouts 0 .. n - 1 (what a sweep flies)."""
-    return stream(tc.study, tc.study.seed)(0, n or tc.test_rollouts)
-
-
-# --- Results -----------------------------------------------------------------------------
-
-
-def history_frame(history: Sequence[Mapping[str, Any]], controller: str,
-                  method: str) -> pd.DataFrame:
-    """The history rows as a dataframe, with the controller and the method as columns."""
-    df = pd.DataFrame(list(history))
-    df.insert(0, "method", method)
-    df.insert(0, "controller", controller)
-    return df
-
-
-def write_history(df: pd.DataFrame, folder: str | os.PathLike, stem: str) -> None:
-    from qbjax.io import write_csv, write_parquet
-
-    folder = Path(folder)
-    write_parquet(df, folder / f"{stem}.parquet")
-    write_csv(df, folder / f"{stem}.csv")
-
-
-def write_gains(tc: TuneConfig, gains, path: str | os.PathLike, meta: Mapping[str, Any]):
-    return save_gains(tc.controller, jax.device_get(gains), path, meta=dict(meta))
-
-
-def heldout_table(tc: TuneConfig, problem: tune.Problem, candidates: Mapping[str, Any],
-                  scenarios=None, chunk: int = 100) -> pd.DataFrame:
-    """Per-rollout metrics of each candidate's gains on the held-out test set (true laws).
-
-    Args:
-        tc: the tuning config.
-        problem: its problem (for the evaluation config and the objective).
-        candidates: label -> gains pytree (e.g. "default", "tuned", "baseline").
-        scenarios: the test batch (`heldout_scenarios` if None).
-        chunk: rollouts per compiled call.
-
-    Returns:
-        One row per (candidate, scenario): rmse, max_err, effort, crashed, cost, ...
-    """
-    sc = heldout_scenarios(tc) if scenarios is None else scenarios
-    n = int(sc.init.shape[0])
-    rows = []
-    for label, gains in candidates.items():
-        parts = []
-        for s in range(0, n, chunk):
-            sub = jax.tree.map(lambda v, s=s: v[s:s + chunk], sc)
-            parts.append(tune.evaluate(problem, gains, sub))
-        res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        df = pd.DataFrame({
-            "controller": tc.controller, "gains": label, "scenario": np.arange(n),
-            "rmse": res["rmse"].astype(np.float64), "max_err": res["max_err"].astype(float),
-            "max_tilt": res["max_tilt"].astype(float), "rate_rms": res["rate_rms"].astype(float),
-            "effort": res["effort"].astype(float), "crashed": res["crashed"].astype(bool),
-            "crash_time": res["crash_time"].astype(float),
-            "flight_time": res["flight_time"].astype(float),
-            "pf_rmse": res["pf_rmse"].astype(float), "cost": res["cost"].astype(float),
-        })
-        rows.append(df)
-    return pd.concat(rows, ignore_index=True)
-
-
-def compare(heldout: pd.DataFrame, a: str = "default", b: str = "tuned", *,
-            confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0) -> dict:
-    """Paired comparison of two candidates on the same held-out scenarios.
-
-    RMSE statistics follow `qbjax.stats`: means over crash-free rollouts, each with a
-    bootstrap interval; the difference b - a over the scenarios both flew crash-free, with a
-    paired bootstrap interval (scenarios resampled together). Crash rates carry Wilson
-    intervals; their paired difference a bootstrap interval over all scenarios.
-    """
-    from qbjax.stats import paired_bootstrap, wilson_interval
-
-    A = heldout[heldout["gains"] == a].sort_values("scenario")
-    B = heldout[heldout["gains"] == b].sort_values("scenario")
-    if not np.array_equal(A["scenario"].to_numpy(), B["scenario"].to_numpy()):
-        raise ValueError("the two candidates must fly the same scenarios")
-    n = len(A)
-    ra, rb = A["rmse"].to_numpy(), B["rmse"].to_numpy()
-    ca, cb = A["crashed"].to_numpy(), B["crashed"].to_numpy()
-    oka, okb = ~ca, ~cb
-    both = oka & okb
-    costa, costb = A["cost"].to_numpy(), B["cost"].to_numpy()
-    ci = paired_bootstrap({
-        "rmse_a": (ra, oka.astype(float)), "rmse_b": (rb, okb.astype(float)),
-        "d_rmse": (rb - ra, both.astype(float)),
-        "d_crash": (cb.astype(float) - ca.astype(float), np.ones(n)),
-        "cost_a": (costa, np.ones(n)), "cost_b": (costb, np.ones(n)),
-        "d_cost": (costb - costa, np.ones(n)),
-    }, confidence=confidence, n_resamples=n_resamples, rng=seed)
-    wa, wb = wilson_interval(int(ca.sum()), n, confidence), wilson_interval(int(cb.sum()), n,
-                                                                           confidence)
-    mean = lambda x, w: float(np.sum(x * w) / np.sum(w)) if np.sum(w) else math.nan  # noqa: E731
-    return {
-        "n": n, "a": a, "b": b,
-        "rmse_a": mean(ra, oka), "rmse_a_lo": ci["rmse_a"][0], "rmse_a_hi": ci["rmse_a"][1],
-        "rmse_b": mean(rb, okb), "rmse_b_lo": ci["rmse_b"][0], "rmse_b_hi": ci["rmse_b"][1],
-        "d_rmse": mean(rb - ra, both), "d_rmse_lo": ci["d_rmse"][0],
-        "d_rmse_hi": ci["d_rmse"][1], "n_both_crash_free": int(both.sum()),
-        "crash_a": float(ca.mean()), "crash_a_lo": wa[0], "crash_a_hi": wa[1],
-        "crash_b": float(cb.mean()), "crash_b_lo": wb[0], "crash_b_hi": wb[1],
-        "d_crash": float(cb.mean() - ca.mean()), "d_crash_lo": ci["d_crash"][0],
-        "d_crash_hi": ci["d_crash"][1],
-        "cost_a": float(costa.mean()), "cost_b": float(costb.mean()),
-        "d_cost": float((costb - costa).mean()), "d_cost_lo": ci["d_cost"][0],
-        "d_cost_hi": ci["d_cost"][1],
-        "b_better_rmse": float(np.mean(rb[both] < ra[both])) if both.any() else math.nan,
-    }
-
-
-def rollouts_to_reach(history: pd.DataFrame, target: float) -> float:
-    """Training rollouts after which the validated loss first reaches `target` (NaN: never)."""
-    v = history.dropna(subset=["val_loss"])
-    hit = v[v["val_loss"] <= target]
-    return float(hit["rollouts"].iloc[0]) if len(hit) else math.nan
