@@ -244,6 +244,28 @@ def test_bad_configs_are_refused_with_the_field(tmp_path, change, field):
     assert "bad.yaml" in str(e.value) and field in str(e.value)
 
 
+@pytest.mark.parametrize("change, match", [
+    ({"lr": math.inf}, "calibrate.lr: must be a finite number"),
+    ({"duration": -math.inf}, "calibrate.duration: must be a finite number"),
+    ({"report": {"rollouts": 1e30}}, "calibrate.report.rollouts: at most"),
+    ({"stepz": 3}, "did you mean 'steps'"),
+])
+def test_non_finite_and_absurd_values_are_refused(tmp_path, change, match):
+    with pytest.raises(ConfigError, match=match) as e:
+        cio.parse_calib_config(_config(tmp_path, **change), file="bad.yaml")
+    assert "bad.yaml" in str(e.value)
+
+
+def test_duplicate_keys_and_non_utf8_files_are_refused(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("study: s.yaml\ncalibrate: {controller: smc, controller: flc}\n")
+    with pytest.raises(ConfigError, match="calibrate.controller: duplicate key"):
+        cio.load_calib_config(p)
+    p.write_bytes(b"study: s.yaml\ncalibrate: {controller: \xe9}\n")
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        cio.load_calib_config(p)
+
+
 def test_cli_refuses_a_bad_config_and_writes_nothing(tmp_path):
     raw = _config(tmp_path)
     raw["calibrate"]["params"]["sensor_xy"]["hi"] = 0.001  # below init

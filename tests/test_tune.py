@@ -544,6 +544,30 @@ def test_bad_tune_configs_are_rejected(tmp_path, change, match):
         load_tune_config(_tiny_config(tmp_path, **change))
 
 
+@pytest.mark.parametrize("change, text, match", [
+    ({"lr": math.inf}, None, "tune.lr: must be a finite number"),
+    ({"duration": math.inf}, None, "tune.duration: must be a finite number"),
+    ({"validation": {"rollouts": 1e30}}, None, "tune.validation.rollouts: at most"),
+    ({"stepz": 3}, None, "did you mean 'steps'"),
+    ({}, "tune: {controller: smc, steps: 2, steps: 3}\nstudy: x.yaml\n",
+     "tune.steps: duplicate key 'steps'"),
+    ({}, b"tune: {controller: \xe9}\nstudy: x.yaml\n", "not UTF-8"),
+])
+def test_bad_tuning_files_are_refused_before_anything_runs(tmp_path, change, text, match):
+    """Non-finite numbers, absurd counts, misspelt and repeated keys, a file that is not
+    UTF-8: each a `ConfigError` naming the file and the field."""
+    from qbjax.tune import load_tune_config
+
+    path = _tiny_config(tmp_path, **change)
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    elif text is not None:
+        path.write_text(text)
+    with pytest.raises(ConfigError, match=match) as e:
+        load_tune_config(path)
+    assert str(path) in str(e.value)
+
+
 def test_training_uncertainty_widens_training_and_validation_only(tmp_path):
     """`tune.uncertainty` redraws the named factors for the training and validation
     streams; the other factors and the held-out test keep the study's distributions."""

@@ -59,22 +59,12 @@ import yaml
 from qbjax.calibrate.fit import Problem, Schedule
 from qbjax.calibrate.flight_tests import TABLES, FlightTests
 from qbjax.calibrate.loss import Weights, flight_targets
-from qbjax.calibrate.world import KINDS, LEAVES, CalibParam, Space
+from qbjax.calibrate.schema import CalibFile, ParamSection
+from qbjax.calibrate.world import LEAVES, CalibParam, Space
 from qbjax.config import Study, _read_yaml, load_gains, parse_study
-from qbjax.core.controllers import get_controller
 from qbjax.errors import ConfigError
-from qbjax.tune.config import _err, _map, _num, _str, controller_gains, sim_configs, stream
-
-CALIB_KEYS = ("controller", "gains", "tables", "duration", "steps", "batch", "seed", "lr",
-              "warmup", "final_lr", "clip", "average", "weights", "params",
-              "checkpoint_every", "output", "preset", "studies", "report")
-PARAM_KEYS = ("keys", "kind", "init", "lo", "hi", "prior", "unit")
-STUDY_GEN_KEYS = ("base", "name", "file", "controllers")
-TAU_KEYS = ("disturbance.turb_force_tau", "disturbance.turb_torque_tau",
-            "disturbance.rotor_noise_tau")
-TAU_BOUNDS = (0.01, 10.0)
-_SCHEDULE = Schedule()
-DEFAULT_BATCH = Problem.batch  # rollouts per step
+from qbjax.study.base import Where, did_you_mean, load_yaml, validate
+from qbjax.tune.config import controller_gains, sim_configs, stream
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,7 +130,7 @@ def load_calib_config(path: str | os.PathLike, *, steps: int | None = None,
     """Read and validate a calibration file (`steps`, `output` and `gains` override it;
     a `gains` file is relative to the working directory)."""
     path = Path(path)
-    raw = _read_yaml(path)
+    raw = load_yaml(path)
     if gains is not None and isinstance(raw, Mapping) and isinstance(raw.get("calibrate"),
                                                                      Mapping):
         raw = dict(raw)
@@ -163,46 +153,16 @@ def _set_key(raw: dict, key: str, value) -> None:
     d[parts[-1]] = value
 
 
-def _parse_param(name, spec, file) -> CalibParam:
-    f = f"calibrate.params.{name}"
-    s = _map(spec, file, f, PARAM_KEYS)
-    for k in ("keys", "init", "lo", "hi"):
-        if k not in s:
-            raise _err(file, f"{f}.{k}", "required")
-    keys = s["keys"]
-    if isinstance(keys, str):
-        keys = [keys]
-    if not isinstance(keys, list) or not keys:
-        raise _err(file, f"{f}.keys", "expected a study key or a non-empty list of them")
-    keys = tuple(_str(k, file, f"{f}.keys[{i}]") for i, k in enumerate(keys))
-    for i, k in enumerate(keys):
+def _param(name: str, p: ParamSection, where: Where) -> CalibParam:
+    for i, k in enumerate(p.keys):
         if k not in LEAVES:
-            raise _err(file, f"{f}.keys[{i}]", f"{k!r} is no calibratable study key; known: "
-                       f"{', '.join(sorted(LEAVES))}")
-    kind = _str(s.get("kind", "value"), file, f"{f}.kind")
-    if kind not in KINDS:
-        raise _err(file, f"{f}.kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
-    init = _num(s["init"], file, f"{f}.init", lo=0.0, lo_open=True)
-    lo = _num(s["lo"], file, f"{f}.lo", lo=0.0, lo_open=True)
-    hi = _num(s["hi"], file, f"{f}.hi", lo=0.0, lo_open=True)
-    if not lo < init < hi:
-        raise _err(file, f, f"need lo < init < hi, got lo={lo}, init={init}, hi={hi}")
-    if any(k in TAU_KEYS for k in keys):
-        if kind != "value":
-            raise _err(file, f"{f}.kind", "a correlation time is a value, not a std")
-        if lo < TAU_BOUNDS[0] or hi > TAU_BOUNDS[1]:
-            raise _err(file, f, f"a correlation time's bounds must lie within "
-                       f"{TAU_BOUNDS[0]}..{TAU_BOUNDS[1]} s, got {lo}..{hi}")
-    prior = _map(s.get("prior"), file, f"{f}.prior", ("median", "log_sd"))
-    med = None
-    if prior:
-        if "median" not in prior:
-            raise _err(file, f"{f}.prior.median", "required for a prior")
-        med = _num(prior["median"], file, f"{f}.prior.median", lo=0.0, lo_open=True)
-    log_sd = _num(prior.get("log_sd", 1.0), file, f"{f}.prior.log_sd", lo=0.0, lo_open=True)
-    unit = _str(s.get("unit", ""), file, f"{f}.unit")
-    return CalibParam(name=name, keys=keys, kind=kind, init=init, lo=lo, hi=hi,
-                          prior_median=med, prior_log_sd=log_sd, unit=unit)
+            raise Where(where.file, f"{where.field}.keys[{i}]").error(
+                f"{k!r} is no calibratable study key;{did_you_mean(k, sorted(LEAVES))} "
+                f"known: {', '.join(sorted(LEAVES))}")
+    prior = p.prior
+    return CalibParam(name=name, keys=tuple(p.keys), kind=p.kind, init=p.init, lo=p.lo,
+                      hi=p.hi, prior_median=None if prior is None else prior.median,
+                      prior_log_sd=1.0 if prior is None else prior.log_sd, unit=p.unit)
 
 
 def parse_calib_config(raw, *, file: str | None = None, base: Path | None = None,
@@ -210,119 +170,73 @@ def parse_calib_config(raw, *, file: str | None = None, base: Path | None = None
                        output: str | os.PathLike | None = None) -> CalibConfig:
     """Validate a calibration config given as plain data."""
     base = Path(base) if base is not None else Path.cwd()
-    top = _map(raw, file, "", ("study", "calibrate"))
-    if "study" not in top:
-        raise _err(file, "study", "required: a study file or an inline study mapping")
-    c = _map(top.get("calibrate"), file, "calibrate", CALIB_KEYS)
-    if "controller" not in c:
-        raise _err(file, "calibrate.controller", "required")
-    controller = _str(c["controller"], file, "calibrate.controller")
-    try:
-        get_controller(controller)
-    except ConfigError as exc:
-        raise _err(file, "calibrate.controller", str(exc)) from None
+    cw = Where(file, "calibrate")
+    top = validate(CalibFile, raw, file=file)
+    c = top.calibrate
+    controller = c.controller
 
-    s_raw = top["study"]
-    if isinstance(s_raw, str):
-        spath = (base / s_raw).resolve()
-        study_raw = _read_yaml(spath) or {}
+    if isinstance(top.study, str):
+        spath = (base / top.study).resolve()
+        study_raw = load_yaml(spath) or {}
         study_base = spath.parent
         sfile = str(spath)
-    elif isinstance(s_raw, Mapping):
-        study_raw, study_base, sfile = dict(s_raw), base.resolve(), f"{file}: study"
     else:
-        raise _err(file, "study", f"expected a file name or a mapping, got {s_raw!r}")
+        study_raw, study_base, sfile = dict(top.study), base.resolve(), f"{file}: study"
     study_raw = dict(study_raw)
     study_raw.setdefault("controllers", [controller])
     study = parse_study(study_raw, file=sfile, base=study_base, check_registry=False)
 
-    gains = _str(c.get("gains", "default"), file, "calibrate.gains")
+    gains = c.gains
     if gains != "default":
         gains = str((base / gains).resolve())
         load_gains(controller, gains)  # refused now, not after compiling
-    tables = c.get("tables", ["4-1", "4-2", "4-3"])
-    if not isinstance(tables, list) or not tables:
-        raise _err(file, "calibrate.tables", "expected a non-empty list of table names")
-    for i, t in enumerate(tables):
+    for i, t in enumerate(c.tables):
         if t not in TABLES:
-            raise _err(file, f"calibrate.tables[{i}]", f"unknown table {t!r}; known: "
-                       f"{', '.join(TABLES)}")
+            raise Where(file, f"calibrate.tables[{i}]").error(
+                f"unknown table {t!r}; known: {', '.join(TABLES)}")
     dtc = study.sim.dt_control
-    duration = _num(c.get("duration", min(75.0, study.sim.duration)), file,
-                    "calibrate.duration", lo=0.0, lo_open=True, hi=study.sim.duration)
+    duration = min(75.0, study.sim.duration) if c.duration is None else c.duration
+    if duration > study.sim.duration:
+        raise cw["duration"].error(f"must be <= {study.sim.duration}, got {duration}")
     if abs(round(duration / dtc) * dtc - duration) > 1e-9 * max(1.0, duration):
-        raise _err(file, "calibrate.duration", f"not a whole number of control periods "
-                   f"({dtc} s)")
-    n_steps = _num(c.get("steps", _SCHEDULE.steps), file, "calibrate.steps", integer=True, lo=1)
+        raise cw["duration"].error(f"not a whole number of control periods ({dtc} s)")
+    n_steps = c.steps
     if steps is not None:
-        n_steps = _num(steps, None, "--steps", integer=True, lo=1)
-    batch = _num(c.get("batch", DEFAULT_BATCH), file, "calibrate.batch", integer=True, lo=1)
-    seed = _num(c.get("seed", study.seed + 101), file, "calibrate.seed", integer=True, lo=0,
-                hi=2**31 - 1)
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise Where(None, "--steps").error(f"must be >= 1, got {steps}")
+        n_steps = steps
+    seed = study.seed + 101 if c.seed is None else c.seed
     if seed == study.seed:
-        raise _err(file, "calibrate.seed", f"must differ from the study's seed ({seed}): the "
-                   "report flies the study's own scenarios, held out from the fit")
+        raise cw["seed"].error(f"must differ from the study's seed ({seed}): the report "
+                               "flies the study's own scenarios, held out from the fit")
     try:
-        sched = Schedule(
-            steps=n_steps,
-            lr=_num(c.get("lr", _SCHEDULE.lr), file, "calibrate.lr", lo=0.0, lo_open=True),
-            warmup=_num(c.get("warmup", _SCHEDULE.warmup), file, "calibrate.warmup",
-                        integer=True, lo=0),
-            final_lr=_num(c.get("final_lr", _SCHEDULE.final_lr), file, "calibrate.final_lr",
-                          lo=0.0, lo_open=True, hi=1.0),
-            clip=_num(c.get("clip", _SCHEDULE.clip), file, "calibrate.clip", lo=0.0, lo_open=True),
-            average=_num(c.get("average", _SCHEDULE.average), file, "calibrate.average", lo=0.0,
-                         lo_open=True, hi=1.0),
-            checkpoint_every=_num(c.get("checkpoint_every", _SCHEDULE.checkpoint_every), file,
-                                  "calibrate.checkpoint_every", integer=True, lo=0))
+        sched = Schedule(steps=n_steps, lr=c.lr, warmup=c.warmup, final_lr=c.final_lr,
+                         clip=c.clip, average=c.average, checkpoint_every=c.checkpoint_every)
     except ConfigError as exc:
-        raise _err(file, "calibrate", str(exc)) from None
-    w = _map(c.get("weights"), file, "calibrate.weights", ("variance", "offset", "prior"))
+        raise cw.error(str(exc)) from None
     try:
-        weights = Weights(**{k: _num(v, file, f"calibrate.weights.{k}", lo=0.0)
-                             for k, v in w.items()})
+        weights = Weights(**{k: getattr(c.weights, k) for k in c.weights.model_fields_set})
     except ConfigError as exc:
-        raise _err(file, "calibrate.weights", str(exc)) from None
-    praw = c.get("params")
-    if not isinstance(praw, Mapping) or not praw:
-        raise _err(file, "calibrate.params", "required: a mapping of the fitted parameters")
-    params = tuple(_parse_param(_str(k, file, "calibrate.params"), v, file)
-                   for k, v in praw.items())
+        raise cw["weights"].error(str(exc)) from None
+    params = tuple(_param(name, p, cw["params"][name]) for name, p in c.params.items())
     try:
         space = Space(params)
     except ConfigError as exc:
-        raise _err(file, "calibrate.params", str(exc)) from None
-    out = output if output is not None else c.get("output", "results/calibration")
-    out = _str(str(out) if isinstance(out, os.PathLike) else out, file, "calibrate.output")
-    preset = str((base / _str(c.get("preset", "presets/flight.yaml"), file,
-                              "calibrate.preset")).resolve())
+        raise cw["params"].error(str(exc)) from None
+    out = output if output is not None else c.output
+    preset = str((base / c.preset).resolve())
     gens = []
-    sg = c.get("studies", [])
-    if not isinstance(sg, list):
-        raise _err(file, "calibrate.studies", "expected a list")
-    for i, g in enumerate(sg):
-        f = f"calibrate.studies[{i}]"
-        g = _map(g, file, f, STUDY_GEN_KEYS)
-        for k in ("base", "name", "file"):
-            if k not in g:
-                raise _err(file, f"{f}.{k}", "required")
-        bpath = (base / _str(g["base"], file, f"{f}.base")).resolve()
+    for i, g in enumerate(c.studies):
+        bpath = (base / g.base).resolve()
         if not bpath.is_file():
-            raise _err(file, f"{f}.base", f"no such file: {bpath}")
-        ctrls = g.get("controllers")
-        if ctrls is not None and (not isinstance(ctrls, list) or not ctrls):
-            raise _err(file, f"{f}.controllers", "expected a non-empty list")
-        gens.append(StudyGen(str(bpath), _str(g["name"], file, f"{f}.name"),
-                             str((base / _str(g["file"], file, f"{f}.file")).resolve()),
-                             None if ctrls is None else tuple(ctrls)))
-    rep = _map(c.get("report"), file, "calibrate.report", ("rollouts",))
-    rep_n = _num(rep.get("rollouts", 200), file, "calibrate.report.rollouts", integer=True,
-                 lo=1)
+            raise Where(file, f"calibrate.studies[{i}].base").error(f"no such file: {bpath}")
+        gens.append(StudyGen(str(bpath), g.name, str((base / g.file).resolve()),
+                             None if g.controllers is None else tuple(g.controllers)))
     cc = CalibConfig(study_raw=study_raw, study_base=str(study_base), study=study,
-                     controller=controller, gains=gains, tables=tuple(tables),
-                     duration=duration, batch=batch, seed=seed, schedule=sched,
-                     weights=weights, space=space, output=out, preset=preset,
-                     studies=tuple(gens), report_rollouts=rep_n, source=file)
+                     controller=controller, gains=gains, tables=tuple(c.tables),
+                     duration=duration, batch=c.batch, seed=seed, schedule=sched,
+                     weights=weights, space=space, output=str(out), preset=preset,
+                     studies=tuple(gens), report_rollouts=c.report.rollouts, source=file)
     unit_study(cc)  # every key is checked against the study format now
     return cc
 

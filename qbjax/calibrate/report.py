@@ -24,9 +24,10 @@ import pandas as pd
 from qbjax.calibrate.config import CalibConfig
 from qbjax.calibrate.fit import fly_stats
 from qbjax.calibrate.flight_tests import AXES, CHAPTER4, FAULT_ONSET, FlightTests, window_class
-from qbjax.config import Study, _read_yaml, parse_study
+from qbjax.config import Study, parse_study
 from qbjax.core.reference import WINDOW_NAMES
 from qbjax.sampling import sample_scenarios
+from qbjax.study.base import load_yaml
 from qbjax.tune.config import controller_gains, sim_configs
 
 
@@ -225,7 +226,7 @@ def report_worlds(cc: CalibConfig, sections: Mapping[str, Any] | None
         today = load_study(g.base, check_registry=False)
         calib = None
         if sections is not None:
-            raw = dict(_read_yaml(Path(g.base)) or {})
+            raw = dict(load_yaml(Path(g.base)) or {})
             raw["noise"] = copy.deepcopy(dict(sections["noise"]))
             raw["disturbance"] = copy.deepcopy(dict(sections["disturbance"]))
             if g.controllers is not None:

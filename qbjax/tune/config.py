@@ -50,14 +50,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import os
-from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
-import yaml
 
 from qbjax.config import (
     Study,
@@ -71,25 +68,12 @@ from qbjax.core.controllers import get_controller
 from qbjax.core.rollout import SimConfig
 from qbjax.errors import ConfigError
 from qbjax.sampling import make_sampler
+from qbjax.study.base import Where, did_you_mean, load_yaml, validate
 from qbjax.tune.baseline import Baseline
 from qbjax.tune.gradient import Schedule, config_hash
 from qbjax.tune.objective import Objective, Problem
-from qbjax.tune.space import DEFAULT_RATIO, gain_names, make_space
-
-_SCHEDULE = Schedule()
-_BASELINE = Baseline()
-DEFAULT_BATCH = 16  # training scenarios per step
-DEFAULT_VAL_ROLLOUTS = 32  # held-out validation flights
-
-TUNE_KEYS = (
-    "controller", "duration", "steps", "batch", "seed", "lr", "warmup", "final_lr", "clip",
-    "explode", "explode_window", "rollback",
-    "smooth", "start", "objective", "bounds", "validation", "test", "baseline",
-    "checkpoint_every", "output", "gains", "remat", "uncertainty",
-)
-OBJECTIVE_KEYS = tuple(f.name for f in dataclasses.fields(Objective))
-VALIDATION_KEYS = ("rollouts", "every", "seed")
-BASELINE_KEYS = ("method", "batch", "popsize", "sigma0", "seed", "every", "rollouts")
+from qbjax.tune.schema import BaselineSection, TuneFile
+from qbjax.tune.space import gain_names, make_space
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,47 +179,6 @@ def _rel(path: str) -> str:
         return str(path)
 
 
-# --- Validation helpers ------------------------------------------------------------------
-
-
-def _err(file, field, reason) -> ConfigError:
-    where = f"{file}: " if file else ""
-    return ConfigError(f"{where}{field}: {reason}")
-
-
-def _map(raw, file, field, allowed) -> dict:
-    if raw is None:
-        return {}
-    if not isinstance(raw, Mapping):
-        raise _err(file, field, f"expected a mapping, got {type(raw).__name__}")
-    unknown = [k for k in raw if k not in allowed]
-    if unknown:
-        raise _err(file, f"{field}.{unknown[0]}" if field else unknown[0],
-                   f"unknown key; known: {', '.join(allowed)}")
-    return dict(raw)
-
-
-def _num(raw, file, field, *, integer=False, lo=None, hi=None, lo_open=False) -> float | int:
-    if isinstance(raw, bool) or not isinstance(raw, int | float):
-        raise _err(file, field, f"expected a number, got {raw!r}")
-    if integer and (not float(raw).is_integer()):
-        raise _err(file, field, f"expected an integer, got {raw!r}")
-    v = int(raw) if integer else float(raw)
-    if not math.isfinite(v):
-        raise _err(file, field, "must be finite")
-    if lo is not None and (v < lo or (lo_open and v == lo)):
-        raise _err(file, field, f"must be {'>' if lo_open else '>='} {lo}, got {v}")
-    if hi is not None and v > hi:
-        raise _err(file, field, f"must be <= {hi}, got {v}")
-    return v
-
-
-def _str(raw, file, field) -> str:
-    if not isinstance(raw, str):
-        raise _err(file, field, f"expected a string, got {raw!r}")
-    return raw
-
-
 # --- Loading -----------------------------------------------------------------------------
 
 
@@ -243,13 +186,16 @@ def load_tune_config(path: str | os.PathLike, *, steps: int | None = None,
                      output: str | os.PathLike | None = None) -> TuneConfig:
     """Read and validate a tuning file (`steps` and `output` override it, as on the CLI)."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such file")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
-    return parse_tune_config(raw, file=str(path), base=path.parent, steps=steps, output=output)
+    return parse_tune_config(load_yaml(path), file=str(path), base=path.parent, steps=steps,
+                             output=output)
+
+
+def _has_text(v) -> bool:
+    return isinstance(v, str) or (isinstance(v, list) and any(isinstance(x, str) for x in v))
+
+
+def _whole_periods(duration: float, dtc: float) -> bool:
+    return abs(round(duration / dtc) * dtc - duration) <= 1e-9 * max(1.0, duration)
 
 
 def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
@@ -257,168 +203,100 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
                       output: str | os.PathLike | None = None) -> TuneConfig:
     """Validate a tuning config given as plain data (what `load_tune_config` reads)."""
     base = Path(base) if base is not None else Path.cwd()
-    top = _map(raw, file, "", ("study", "tune"))
-    if "study" not in top:
-        raise _err(file, "study", "required: a study file or an inline study mapping")
-    if "tune" not in top:
-        raise _err(file, "tune", "required: at least tune.controller")
-    t = _map(top["tune"], file, "tune", TUNE_KEYS)
-    if "controller" not in t:
-        raise _err(file, "tune.controller", "required")
-    controller = _str(t["controller"], file, "tune.controller")
-    try:
-        get_controller(controller)
-    except ConfigError as exc:
-        raise _err(file, "tune.controller", str(exc)) from None
+    here = Where(file)
+    top = validate(TuneFile, raw, file=file)
+    t = top.tune
+    controller = t.controller
+    tw = here["tune"]
 
-    s_raw = top["study"]
-    if isinstance(s_raw, str):
-        study = load_study(base / s_raw, check_registry=False)
-    elif isinstance(s_raw, Mapping):
-        s_raw = dict(s_raw)
+    if isinstance(top.study, str):
+        study = load_study(base / top.study, check_registry=False)
+    else:
+        s_raw = dict(top.study)
         s_raw.setdefault("controllers", [controller])
         study = parse_study(s_raw, file=f"{file}: study" if file else "study", base=base,
                             check_registry=False)
-    else:
-        raise _err(file, "study", f"expected a file name or a mapping, got {s_raw!r}")
 
-    dtc = study.sim.dt_control
-    duration = _num(t.get("duration", study.sim.duration), file, "tune.duration", lo=0.0,
-                    lo_open=True, hi=study.sim.duration)
-    if abs(round(duration / dtc) * dtc - duration) > 1e-9 * max(1.0, duration):
-        raise _err(file, "tune.duration", f"not a whole number of control periods ({dtc} s)")
-    n_steps = _num(t.get("steps", _SCHEDULE.steps), file, "tune.steps", integer=True, lo=1)
+    duration = study.sim.duration if t.duration is None else t.duration
+    if duration > study.sim.duration:
+        raise tw["duration"].error(f"must be <= {study.sim.duration}, got {duration}")
+    if not _whole_periods(duration, study.sim.dt_control):
+        raise tw["duration"].error(f"not a whole number of control periods "
+                                   f"({study.sim.dt_control} s)")
+    n_steps = t.steps
     if steps is not None:
-        n_steps = _num(steps, None, "--steps", integer=True, lo=1)
-    batch = _num(t.get("batch", DEFAULT_BATCH), file, "tune.batch", integer=True, lo=1)
-    seed = _num(t.get("seed", study.seed + 1), file, "tune.seed", integer=True, lo=0,
-                hi=2**31 - 1)
-
-    smooth_raw = t.get("smooth", [list(p) for p in _SCHEDULE.smooth])
-    if not isinstance(smooth_raw, Sequence) or isinstance(smooth_raw, str) or not smooth_raw:
-        raise _err(file, "tune.smooth", "expected a list of [fraction, width] pairs")
-    smooth = []
-    for i, pair in enumerate(smooth_raw):
-        if not (isinstance(pair, Sequence) and not isinstance(pair, str) and len(pair) == 2):
-            raise _err(file, f"tune.smooth[{i}]", f"expected [fraction, width], got {pair!r}")
-        smooth.append((_num(pair[0], file, f"tune.smooth[{i}][0]", lo=0.0, hi=1.0),
-                       _num(pair[1], file, f"tune.smooth[{i}][1]", lo=0.0)))
-
-    val = _map(t.get("validation"), file, "tune.validation", VALIDATION_KEYS)
-    val_n = _num(val.get("rollouts", DEFAULT_VAL_ROLLOUTS), file, "tune.validation.rollouts",
-                 integer=True, lo=1)
-    val_every = _num(val.get("every", _SCHEDULE.val_every), file, "tune.validation.every",
-                     integer=True, lo=1)
-    val_seed = _num(val.get("seed", study.seed + 2), file, "tune.validation.seed",
-                    integer=True, lo=0, hi=2**31 - 1)
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise Where(None, "--steps").error(f"must be >= 1, got {steps}")
+        n_steps = steps
+    seed = study.seed + 1 if t.seed is None else t.seed
+    val_seed = study.seed + 2 if t.validation.seed is None else t.validation.seed
     if len({seed, val_seed, study.seed}) < 3:
-        raise _err(file, "tune.seed", f"the training ({seed}), validation ({val_seed}) and "
-                   f"study ({study.seed}) seeds must differ: the test set is held out")
-    test = _map(t.get("test"), file, "tune.test", ("rollouts",))
-    test_n = _num(test.get("rollouts", study.rollouts), file, "tune.test.rollouts",
-                  integer=True, lo=1)
-    ck = _num(t.get("checkpoint_every", _SCHEDULE.checkpoint_every), file,
-              "tune.checkpoint_every", integer=True, lo=0)
-
+        raise tw["seed"].error(f"the training ({seed}), validation ({val_seed}) and "
+                               f"study ({study.seed}) seeds must differ: the test set is "
+                               "held out")
     try:
-        sched = Schedule(
-            steps=n_steps,
-            lr=_num(t.get("lr", _SCHEDULE.lr), file, "tune.lr", lo=0.0, lo_open=True),
-            warmup=_num(t.get("warmup", _SCHEDULE.warmup), file, "tune.warmup", integer=True,
-                        lo=0),
-            final_lr=_num(t.get("final_lr", _SCHEDULE.final_lr), file, "tune.final_lr", lo=0.0,
-                          lo_open=True, hi=1.0),
-            clip=_num(t.get("clip", _SCHEDULE.clip), file, "tune.clip", lo=0.0, lo_open=True),
-            explode=_num(t.get("explode", _SCHEDULE.explode), file, "tune.explode", lo=0.0),
-            explode_window=_num(t.get("explode_window", _SCHEDULE.explode_window), file,
-                                "tune.explode_window", integer=True, lo=1),
-            rollback=_num(t.get("rollback", _SCHEDULE.rollback), file, "tune.rollback", lo=0.0),
-            smooth=tuple(smooth), val_every=val_every, checkpoint_every=ck)
+        sched = Schedule(steps=n_steps, lr=t.lr, warmup=t.warmup, final_lr=t.final_lr,
+                         clip=t.clip, explode=t.explode, explode_window=t.explode_window,
+                         rollback=t.rollback, smooth=tuple(tuple(p) for p in t.smooth),
+                         val_every=t.validation.every, checkpoint_every=t.checkpoint_every)
+        objective = Objective(**dict(t.objective))
     except ConfigError as exc:
-        raise _err(file, "tune", str(exc)) from None
+        raise tw.error(str(exc)) from None
 
-    o = _map(t.get("objective"), file, "tune.objective", OBJECTIVE_KEYS)
-    okw = {}
-    for k, v in o.items():
-        okw[k] = (_str(v, file, f"tune.objective.{k}") if k == "aggregate"
-                  else _num(v, file, f"tune.objective.{k}"))
-    try:
-        objective = Objective(**okw)
-    except ConfigError as exc:
-        raise _err(file, "tune.objective", str(exc)) from None
-
-    b = _map(t.get("bounds"), file, "tune.bounds", ("ratio", "fields"))
-    ratio = _num(b.get("ratio", DEFAULT_RATIO), file, "tune.bounds.ratio", lo=1.0, lo_open=True)
     known = gain_names(get_controller(controller).default_gains())
     prefixes = sorted({".".join(n.split(".")[:i]) for n in known
                        for i in range(1, n.count(".") + 2)})
-    fields_raw = _map(b.get("fields"), file, "tune.bounds.fields", prefixes)
     fields = {}
-    for name, spec in fields_raw.items():
-        spec = _map(spec, file, f"tune.bounds.fields.{name}", ("ratio", "lo", "hi", "fixed"))
-        fields[name] = spec
-    start = t.get("start", "default")
-    start = _str(start, file, "tune.start")
+    for name, spec in t.bounds.fields.items():
+        if name not in prefixes:
+            raise tw["bounds"]["fields"][name].error(
+                f"unknown key;{did_you_mean(name, prefixes)} known: {', '.join(prefixes)}")
+        # As given (not as parsed): the resolved config, and with it the run's hash, keeps
+        # the file's numbers.
+        given = raw["tune"]["bounds"]["fields"][name] or {}
+        fields[name] = {k: getattr(spec, k) if _has_text(given[k]) else given[k]
+                        for k in spec.model_fields_set}
+    start = t.start
     if start != "default":
         start = str((base / start).resolve())
         load_gains(controller, start)  # validated now, not after the first step
 
-    baseline = _parse_baseline(t.get("baseline"), file, budget=n_steps * batch,
-                               every=val_every * batch, seed=study.seed + 3)
-
-    out = output if output is not None else t.get("output", f"results/tuning/{controller}")
-    out = _str(str(out) if isinstance(out, os.PathLike) else out, file, "tune.output")
-    gains = t.get("gains", f"gains/{controller}.yaml")
-    gains = str((base / _str(gains, file, "tune.gains")).resolve())
-
-    remat = t.get("remat", False)
-    if not isinstance(remat, bool):
-        raise _err(file, "tune.remat", f"expected true or false, got {remat!r}")
-    if remat and "remat" not in {f.name for f in dataclasses.fields(SimConfig)}:
-        raise _err(file, "tune.remat", "this qbjax's rollout has no remat option")
-    train_unc = _parse_uncertainty(t.get("uncertainty"), _Ctx(file, "tune.uncertainty"),
+    baseline = _baseline(t.baseline, tw["baseline"], budget=n_steps * t.batch,
+                         every=t.validation.every * t.batch, seed=study.seed + 3)
+    out = output if output is not None else t.output or f"results/tuning/{controller}"
+    gains = str((base / (t.gains or f"gains/{controller}.yaml")).resolve())
+    if t.remat and "remat" not in {f.name for f in dataclasses.fields(SimConfig)}:
+        raise tw["remat"].error("this qbjax's rollout has no remat option")
+    train_unc = _parse_uncertainty(t.uncertainty, _Ctx(file, "tune.uncertainty"),
                                    study.nominal())
-    tc = TuneConfig(controller=controller, remat=remat, study=study, duration=duration,
-                    batch=batch, seed=seed, schedule=sched, objective=objective, ratio=ratio,
-                    fields=fields, start=start, val_rollouts=val_n, val_seed=val_seed,
-                    test_rollouts=test_n, baseline=baseline, output=out, gains=gains,
-                    train_uncertainty=train_unc, source=file)
-    make_space(controller, ratio=ratio, fields=fields)  # bounds checked now
+    tc = TuneConfig(controller=controller, remat=t.remat, study=study, duration=duration,
+                    batch=t.batch, seed=seed, schedule=sched, objective=objective,
+                    ratio=t.bounds.ratio, fields=fields, start=start,
+                    val_rollouts=t.validation.rollouts, val_seed=val_seed,
+                    test_rollouts=t.test.rollouts or study.rollouts, baseline=baseline,
+                    output=str(out), gains=gains, train_uncertainty=train_unc, source=file)
+    make_space(controller, ratio=tc.ratio, fields=fields)  # bounds checked now
     return tc
 
 
-def _parse_baseline(raw, file, *, budget: int, every: int, seed: int) -> Baseline:
+def _baseline(b: BaselineSection, where: Where, *, budget: int, every: int,
+              seed: int) -> Baseline:
     """``tune.baseline``: the gradient-free search and its flight budget.
 
     Defaults give the gradient tuner's budget (`budget` = steps * batch training flights),
     its validation points (every `every` = val_every * batch training flights), one flight
     per candidate and pycma's default population.
     """
-    bl = _map(raw, file, "tune.baseline", BASELINE_KEYS)
-    method = _str(bl.get("method", _BASELINE.method), file, "tune.baseline.method")
-    if method not in ("cmaes", "random"):
-        raise _err(file, "tune.baseline.method", f"must be cmaes or random, got {method!r}")
-    popsize = _num(bl.get("popsize", _BASELINE.popsize), file, "tune.baseline.popsize",
-                   integer=True, lo=0)
-    if popsize and popsize < 3:
-        raise _err(file, "tune.baseline.popsize", f"0 (pycma's default) or >= 3, got {popsize}")
-    per = _num(bl.get("batch", _BASELINE.batch), file, "tune.baseline.batch", integer=True, lo=1)
-    rollouts = _num(bl.get("rollouts", budget), file, "tune.baseline.rollouts", integer=True,
-                    lo=1)
-    if rollouts % per:
-        raise _err(file, "tune.baseline.rollouts", f"the budget {rollouts} is not a multiple "
-                   f"of tune.baseline.batch ({per} flights per candidate)")
+    rollouts = budget if b.rollouts is None else b.rollouts
+    if rollouts % b.batch:
+        raise where["rollouts"].error(f"the budget {rollouts} is not a multiple of "
+                                      f"tune.baseline.batch ({b.batch} flights per candidate)")
     try:
-        return Baseline(
-            method=method, popsize=popsize, batch=per, rollouts=rollouts,
-            sigma0=_num(bl.get("sigma0", _BASELINE.sigma0), file, "tune.baseline.sigma0", lo=0.0,
-                        lo_open=True),
-            val_every=_num(bl.get("every", every), file, "tune.baseline.every", integer=True,
-                           lo=1),
-            seed=_num(bl.get("seed", seed), file, "tune.baseline.seed", integer=True, lo=0,
-                      hi=2**31 - 1))
+        return Baseline(method=b.method, popsize=b.popsize, batch=b.batch, rollouts=rollouts,
+                        sigma0=b.sigma0, val_every=every if b.every is None else b.every,
+                        seed=seed if b.seed is None else b.seed)
     except ConfigError as exc:
-        raise _err(file, "tune.baseline", str(exc)) from None
+        raise where.error(str(exc)) from None
 
 
 # --- Problems ----------------------------------------------------------------------------

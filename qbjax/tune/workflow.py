@@ -105,10 +105,10 @@ def load_job(config: str | os.PathLike, *, steps: int | None = None,
     applied and validated."""
     if not sets:
         return load_tune_config(config, steps=steps, output=out)
-    from qbjax.config import _blame_override, _read_yaml, apply_overrides, parse_overrides
+    from qbjax.study.base import apply_overrides, blame_override, load_yaml, parse_overrides
 
     path = Path(config)
-    raw = _read_yaml(path) or {}
+    raw = load_yaml(path) or {}
     ov = parse_overrides(list(sets))
     if (isinstance(raw, dict) and isinstance(raw.get("study"), str)
             and any(k.startswith("study.") for k in ov)):
@@ -118,7 +118,7 @@ def load_job(config: str | os.PathLike, *, steps: int | None = None,
             raise ConfigError(f"--set {next(k for k in ov if k.startswith('study.'))}: the "
                               f"study {spath} lies in another folder than {path}; inline it "
                               "or copy it beside the tuning file")
-        sraw = _read_yaml(spath) or {}
+        sraw = load_yaml(spath) or {}
         if isinstance(sraw, dict):
             sraw.setdefault("name", spath.stem)
         raw["study"] = sraw
@@ -127,7 +127,7 @@ def load_job(config: str | os.PathLike, *, steps: int | None = None,
                                  steps=steps, output=out)
     except ConfigError as exc:
         msg = str(exc).replace(f"{path}: study: ", f"{path}: study.", 1)
-        raise _blame_override(ConfigError(msg), ov, str(path)) from None
+        raise blame_override(ConfigError(msg), ov, str(path)) from None
 
 
 @dataclasses.dataclass(frozen=True)
