@@ -38,10 +38,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from qbjax import tune  # noqa: E402
-from qbjax.config import load_gains  # noqa: E402
 from qbjax.core.rollout import rollout_one  # noqa: E402
 from qbjax.errors import ConfigError  # noqa: E402
 from qbjax.io import write_csv  # noqa: E402
+from qbjax.study import load_gains  # noqa: E402
 
 CONTROLLERS = ("smc", "flc", "bsc", "pftc", "aftc")
 OUT = ROOT / "results" / "tuning"

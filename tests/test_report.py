@@ -10,11 +10,11 @@ import pandas as pd
 import pytest
 import yaml
 
-from qbjax import tables as T
 from qbjax.cli.main import main
-from qbjax.config import parse_study
 from qbjax.core.rollout import reference_rows
 from qbjax.report import build_report, spearman
+from qbjax.report import tables as T
+from qbjax.study import parse_study
 from qbjax.sweep import sim_config, sweep
 
 TINY = {
@@ -297,9 +297,9 @@ def test_tuning_folder_gives_history_and_before_after(tmp_path):
 
 
 def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
-    from qbjax.config import save_gains
     from qbjax.core.controllers import get_controller
     from qbjax.report import gains_flown, load_sweep
+    from qbjax.study import save_gains
 
     res = tmp_path / "res"
     shutil.copytree(results, res, ignore=shutil.ignore_patterns("parts"))
@@ -342,7 +342,7 @@ def test_sensitivity_enters_phases_as_sine_and_cosine_and_corrects_for_many_test
 
 
 def test_heatmap_prints_n_in_every_cell_and_greys_small_cells():
-    from qbjax import report_figures as rf
+    from qbjax.report.figures import sweep as rf
 
     xe, ye = np.array([0.0, 0.3, 0.6]), np.array([10.0, 40.0, 70.0])
     n = np.array([[25, 5], [0, 40]])

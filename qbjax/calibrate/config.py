@@ -61,8 +61,8 @@ from qbjax.calibrate.flight_tests import TABLES, FlightTests
 from qbjax.calibrate.loss import Weights, flight_targets
 from qbjax.calibrate.schema import CalibFile, ParamSection
 from qbjax.calibrate.world import LEAVES, CalibParam, Space
-from qbjax.config import Study, _read_yaml, load_gains, parse_study
 from qbjax.errors import ConfigError
+from qbjax.study import Study, load_gains, parse_study
 from qbjax.study.base import Where, did_you_mean, load_yaml, validate
 from qbjax.tune.config import controller_gains, sim_configs, stream
 
@@ -296,7 +296,7 @@ def generate_study(gen: StudyGen, sections: Mapping[str, Any], preset_path: str,
     """
     from qbjax.io import _atomic
 
-    raw = dict(_read_yaml(Path(gen.base)) or {})
+    raw = dict(load_yaml(Path(gen.base)) or {})
     raw["name"] = gen.name
     raw["output"] = f"results/{gen.name}"
     if gen.controllers is not None:

@@ -24,10 +24,10 @@ import pandas as pd
 from qbjax.calibrate.config import CalibConfig
 from qbjax.calibrate.fit import fly_stats
 from qbjax.calibrate.flight_tests import AXES, CHAPTER4, FAULT_ONSET, FlightTests, window_class
-from qbjax.config import Study, parse_study
 from qbjax.core.reference import WINDOW_NAMES
-from qbjax.sampling import sample_scenarios
+from qbjax.study import Study, parse_study
 from qbjax.study.base import load_yaml
+from qbjax.study.sampling import sample_scenarios
 from qbjax.tune.config import controller_gains, sim_configs
 
 
@@ -219,7 +219,7 @@ def report_worlds(cc: CalibConfig, sections: Mapping[str, Any] | None
                   ) -> list[tuple[Study, Study | None, tuple[str, ...]]]:
     """(today's study, calibrated study or None, flight-test controllers it flies) for each
     generated study; the controllers are those of the flight tables at its altitude."""
-    from qbjax.config import load_study
+    from qbjax.study import load_study
 
     out = []
     for g in cc.studies:
@@ -245,7 +245,7 @@ def _cached_fly(cache: Path | None, study: Study, controller: str, n: int, durat
     """`fly_world`, kept in `cache` (one .npz per study, controller, n, duration, gains)."""
     if cache is None:
         return fly_world(study, controller, n, duration, gains)
-    from qbjax.config import SCENARIO_KEYS, study_to_dict
+    from qbjax.study import SCENARIO_KEYS, study_to_dict
 
     r = study_to_dict(study)
     blob = json.dumps({"s": {k: r[k] for k in SCENARIO_KEYS}, "c": controller, "n": n,

@@ -15,8 +15,8 @@ from pydantic import Field, field_validator, model_validator
 
 from qbjax.calibrate.fit import Problem, Schedule
 from qbjax.calibrate.loss import Weights
-from qbjax.study.base import Invalid, Schema, String, count, finite
-from qbjax.tune.schema import Seed, integer, registered_controller
+from qbjax.study.base import Invalid, Schema, String, finite, integer
+from qbjax.tune.schema import Flights, Seed, Steps, registered_controller
 
 SCHEDULE = Schedule()
 WEIGHTS = Weights()
@@ -93,7 +93,7 @@ class StudyGenSection(Schema):
 class ReportSection(Schema):
     """``calibrate.report``: flights per controller and world in the report."""
 
-    rollouts: count(10_000_000, "flights", ge=1) = 200
+    rollouts: Flights = 200
 
 
 class CalibrateSection(Schema):
@@ -103,8 +103,8 @@ class CalibrateSection(Schema):
     gains: String = "default"
     tables: list[String] = Field(default_factory=lambda: list(DEFAULT_TABLES), min_length=1)
     duration: Positive | None = None  # default: 75 s, or the study's if shorter
-    steps: integer(ge=1) = SCHEDULE.steps
-    batch: integer(ge=1) = DEFAULT_BATCH
+    steps: Steps = SCHEDULE.steps
+    batch: Flights = DEFAULT_BATCH
     seed: Seed | None = None  # default: the study's seed + 101
     lr: Positive = SCHEDULE.lr
     warmup: integer(ge=0) = SCHEDULE.warmup

@@ -24,9 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from qbjax.calibrate.flight_tests import AXES
-from qbjax.config import CHANNELS
 from qbjax.core.scenario import Scenario
 from qbjax.errors import ConfigError
+from qbjax.study import CHANNELS
 
 KINDS = ("value", "std")
 

@@ -56,19 +56,12 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from qbjax.config import (
-    Study,
-    _Ctx,
-    _parse_uncertainty,
-    load_gains,
-    load_study,
-    parse_study,
-)
 from qbjax.core.controllers import get_controller
 from qbjax.core.rollout import SimConfig
 from qbjax.errors import ConfigError
-from qbjax.sampling import make_sampler
+from qbjax.study import Study, load_gains, load_study, parse_study, parse_uncertainty
 from qbjax.study.base import Where, did_you_mean, load_yaml, validate
+from qbjax.study.sampling import make_sampler
 from qbjax.tune.baseline import Baseline
 from qbjax.tune.gradient import Schedule, config_hash
 from qbjax.tune.objective import Objective, Problem
@@ -133,7 +126,7 @@ class TuneConfig:
 
     def resolved(self) -> dict[str, Any]:
         """Plain data of every setting (saved beside the results; hashed for resume)."""
-        from qbjax.config import study_to_dict
+        from qbjax.study import study_to_dict
 
         s = self.schedule
         b = self.baseline
@@ -267,7 +260,7 @@ def parse_tune_config(raw, *, file: str | None = None, base: Path | None = None,
     gains = str((base / (t.gains or f"gains/{controller}.yaml")).resolve())
     if t.remat and "remat" not in {f.name for f in dataclasses.fields(SimConfig)}:
         raise tw["remat"].error("this qbjax's rollout has no remat option")
-    train_unc = _parse_uncertainty(t.uncertainty, _Ctx(file, "tune.uncertainty"),
+    train_unc = parse_uncertainty(t.uncertainty, Where(file, "tune.uncertainty"),
                                    study.nominal())
     tc = TuneConfig(controller=controller, remat=t.remat, study=study, duration=duration,
                     batch=t.batch, seed=seed, schedule=sched, objective=objective,

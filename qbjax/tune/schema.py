@@ -16,7 +16,7 @@ from pydantic import Field, field_validator
 
 from qbjax.core.controllers import get_controller
 from qbjax.errors import ConfigError
-from qbjax.study.base import Bool, Finite, Invalid, Schema, String, count, finite
+from qbjax.study.base import Bool, Finite, Invalid, Schema, String, count, finite, integer
 from qbjax.tune.baseline import Baseline
 from qbjax.tune.gradient import Schedule
 from qbjax.tune.objective import Objective
@@ -33,13 +33,8 @@ MAX_FLIGHTS = 10_000_000
 """A count of flights beyond this is a typing error, not a plan (``1e30``)."""
 
 
-
-def integer(*, ge: int, what: str = "steps"):
-    """An integer type ``>= ge`` (a count: absurd values such as ``1e30`` refused)."""
-    return count(MAX_FLIGHTS, what, ge=ge)
-
-
 Seed = count(2**31 - 1, "as a seed", ge=0)
+Steps = count(MAX_FLIGHTS, "steps", ge=1)
 Positive = finite(gt=0)
 NonNegative = finite(ge=0)
 Flights = count(MAX_FLIGHTS, "flights", ge=1)
@@ -129,8 +124,8 @@ class TuneSection(Schema):
 
     controller: String
     duration: Positive | None = None  # default: the study's
-    steps: integer(ge=1) = SCHEDULE.steps
-    batch: integer(ge=1) = DEFAULT_BATCH
+    steps: Steps = SCHEDULE.steps
+    batch: Flights = DEFAULT_BATCH
     seed: Seed | None = None  # default: the study's seed + 1
     lr: Positive = SCHEDULE.lr
     warmup: integer(ge=0) = SCHEDULE.warmup

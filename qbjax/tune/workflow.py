@@ -60,7 +60,7 @@ def write_history(df: pd.DataFrame, folder: str | os.PathLike, stem: str) -> Non
 
 
 def write_gains(tc: TuneConfig, gains, path: str | os.PathLike, meta: Mapping[str, Any]):
-    from qbjax.config import save_gains
+    from qbjax.study import save_gains
 
     return save_gains(tc.controller, jax.device_get(gains), path, meta=dict(meta))
 
