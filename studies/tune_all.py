@@ -37,10 +37,10 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from qbjax import tune  # noqa: E402
+from qbjax import atomic, tune  # noqa: E402
+from qbjax.atomic import write_csv  # noqa: E402
 from qbjax.core.rollout import rollout_one  # noqa: E402
 from qbjax.errors import ConfigError  # noqa: E402
-from qbjax.io import write_csv  # noqa: E402
 from qbjax.study import load_gains  # noqa: E402
 
 CONTROLLERS = ("smc", "flc", "bsc", "pftc", "aftc")
@@ -170,7 +170,7 @@ def history_figure(names) -> None:
     axes[0][0].set_ylabel("loss [mm]")
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(OUT / "history.png", dpi=130)
+    atomic.write(OUT / "history.png", lambda p: fig.savefig(p, dpi=130, format="png"))
     plt.close(fig)
 
 
@@ -212,7 +212,8 @@ def tracking_figure(name: str, scenario: int = 0) -> None:
         a2.axvline(onset, color="r", lw=0.8, alpha=0.5)
     fig.suptitle(f"{name.upper()}: held-out scenario {scenario} of {tc.study.name}")
     fig.tight_layout()
-    fig.savefig(OUT / f"tracking_{name}.png", dpi=130)
+    atomic.write(OUT / f"tracking_{name}.png",
+                 lambda p: fig.savefig(p, dpi=130, format="png"))
     plt.close(fig)
 
 
@@ -222,7 +223,7 @@ def report(names) -> None:
         print("no finished tunings to report")
         return
     write_csv(df, OUT / "summary.csv")
-    (OUT / "summary.md").write_text(markdown(df))
+    atomic.write_text(markdown(df), OUT / "summary.md")
     history_figure(names)
     for name in df["controller"]:
         tracking_figure(name)

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from qbjax import atomic
 from qbjax.calibrate.config import CalibConfig
 from qbjax.calibrate.fit import fly_stats
 from qbjax.calibrate.flight_tests import AXES, CHAPTER4, FAULT_ONSET, FlightTests, window_class
@@ -210,8 +211,7 @@ def comparison_figure(table: pd.DataFrame, flown: Mapping[str, Mapping[str, Any]
     fig.suptitle("Position scatter in the constant-reference windows: simulated (5-95 %) "
                  "against the flight tests")
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    atomic.write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
     plt.close(fig)
 
 
@@ -255,10 +255,12 @@ def _cached_fly(cache: Path | None, study: Study, controller: str, n: int, durat
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
     out = fly_world(study, controller, n, duration, gains)
-    cache.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
-    np.savez(tmp, **out)
-    os.replace(tmp, path)
+
+    def save(p):
+        with open(p, "wb") as fh:  # a file object: np.savez would append .npz to a name
+            np.savez(fh, **out)
+
+    atomic.write(path, save)
     return out
 
 

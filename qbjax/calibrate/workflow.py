@@ -29,6 +29,7 @@ from typing import Any
 import pandas as pd
 import yaml
 
+from qbjax.atomic import write_csv, write_json, write_parquet, write_text, write_yaml
 from qbjax.calibrate import report as rp
 from qbjax.calibrate.config import (
     CalibConfig,
@@ -79,8 +80,6 @@ def fit_job(cc: CalibConfig, ft: FlightTests, *, stop: int | None = None,
             resume: bool = False, force: bool = False, install: bool = True,
             quiet: bool = False, log: Log | None = print) -> CalibResult:
     """The fit of `cc` and what it writes (module docstring)."""
-    from qbjax.io import write_csv, write_parquet, write_yaml
-
     say = log or (lambda _: None)
     out = Path(cc.output)
     ck = out / "checkpoints" / "calibrate.pkl"
@@ -153,8 +152,6 @@ def report_job(cc: CalibConfig, ft: FlightTests, sections: Mapping[str, Any] | N
     """Fly the worlds beside the flights (`n` flights per controller and world, every
     controller with its hand-chosen gains) and write the report into
     ``<output>/report``. Returns ``(table, targets)``."""
-    from qbjax.io import write_csv, write_json
-
     out = Path(cc.output)
     bar = progress_bar(None, 0, "report", "world", quiet)
     try:
@@ -179,7 +176,7 @@ def report_job(cc: CalibConfig, ft: FlightTests, sections: Mapping[str, Any] | N
           rp.markdown_table(table, names, quantity="offset"), ""]
     targets = {w: rp.check_targets(table, w, cc.controller) for w in names}
     md += ["## Targets", "", "```", json.dumps(targets, indent=1), "```", ""]
-    (rep / "comparison.md").write_text("\n".join(md))
+    write_text("\n".join(md), rep / "comparison.md")
     write_json(targets, rep / "targets.json")
     rp.comparison_figure(table, flown, ctrls, rep / "scatter.png")
     if log is not None:

@@ -14,7 +14,7 @@ from typing import Any
 
 import pandas as pd
 
-from qbjax import io
+from qbjax import atomic
 from qbjax.report import tables as T
 from qbjax.report.figures.style import NothingToDraw, png_bytes, save
 
@@ -200,4 +200,4 @@ def write_pages(w: Writer, meta: Mapping[str, Any], kind: str) -> None:
              "created": created, "formats": list(w.formats),
              "figures": w.figures, "tables": w.tables, "notes": w.notes,
              "files": sorted(w.files)}
-    io.write_json(index, root / "report.json")
+    atomic.write_json(index, root / "report.json")

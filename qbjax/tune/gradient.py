@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from qbjax import atomic
 from qbjax.core.rollout import SimConfig
 from qbjax.errors import ConfigError
 from qbjax.tune.objective import Objective, Problem, make_loss, validate
@@ -140,12 +141,7 @@ def save_checkpoint(path: str | os.PathLike, state: tuple,
                     meta: Mapping[str, Any] | None = None) -> None:
     """Write `state` (a NamedTuple) and `meta` atomically: a killed run leaves the previous
     checkpoint."""
-    path = os.fspath(path)
-    tmp = f"{path}.tmp{os.getpid()}"
-    payload = {"state": host(state)._asdict(), "meta": dict(meta or {})}
-    with open(tmp, "wb") as f:
-        pickle.dump(payload, f)
-    os.replace(tmp, path)
+    atomic.write_pickle({"state": host(state)._asdict(), "meta": dict(meta or {})}, path)
 
 
 def load_checkpoint(path: str | os.PathLike, kind: type[S] | None = None

@@ -30,6 +30,7 @@ from typing import Any
 import jax
 import pandas as pd
 
+from qbjax import atomic
 from qbjax.errors import ConfigError
 from qbjax.tune import heldout as ho
 from qbjax.tune.baseline import run_baseline
@@ -52,11 +53,9 @@ def history_frame(history: Sequence[Mapping[str, Any]], controller: str,
 
 
 def write_history(df: pd.DataFrame, folder: str | os.PathLike, stem: str) -> None:
-    from qbjax.io import write_csv, write_parquet
-
     folder = Path(folder)
-    write_parquet(df, folder / f"{stem}.parquet")
-    write_csv(df, folder / f"{stem}.csv")
+    atomic.write_parquet(df, folder / f"{stem}.parquet")
+    atomic.write_csv(df, folder / f"{stem}.csv")
 
 
 def write_gains(tc: TuneConfig, gains, path: str | os.PathLike, meta: Mapping[str, Any]):
@@ -85,10 +84,7 @@ def install_if_safer(folder: str | Path, target: str | Path) -> tuple[bool, str]
     n = int(s["n"])
     safer = round(float(s["crash_b"]) * n) <= round(float(s["crash_a"]) * n)
     if safer:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.name}.tmp")
-        tmp.write_text((folder / "gains.yaml").read_text())
-        tmp.replace(target)
+        atomic.copy_file(folder / "gains.yaml", target)
         return True, f"tuned gains installed as {target}"
     target.unlink(missing_ok=True)
     return False, (f"tuned gains NOT installed (held-out crash rate {float(s['crash_b']):.3f} "
@@ -207,9 +203,7 @@ def run_job(config: str | os.PathLike | TuneConfig, *, out: str | os.PathLike | 
     run_hash = tc.run_hash()
     state = resume_state(ck, run_hash, resume=resume, force=force, folder=folder)
     ck.parent.mkdir(parents=True, exist_ok=True)
-    from qbjax.io import write_yaml
-
-    write_yaml(tc.resolved(), folder / "resolved.yaml")
+    atomic.write_yaml(tc.resolved(), folder / "resolved.yaml")
 
     problem = build_problem(tc)
     sched = tc.schedule
@@ -286,15 +280,13 @@ def run_job(config: str | os.PathLike | TuneConfig, *, out: str | os.PathLike | 
         res = dataclasses.replace(res, baseline_history=bdf, baseline_gains=bgains)
 
     if test:
-        from qbjax.io import write_csv, write_parquet
-
         sc = ho.heldout_scenarios(tc, test_n)
         table = ho.heldout_table(tc, problem, jax.device_get(candidates), sc)
-        write_parquet(table, folder / "heldout.parquet")
-        write_csv(table, folder / "heldout.csv")
+        atomic.write_parquet(table, folder / "heldout.parquet")
+        atomic.write_csv(table, folder / "heldout.csv")
         rows = [ho.compare(table, "default", b) for b in candidates if b != "default"]
         summary = pd.DataFrame(rows)
-        write_csv(summary, folder / "heldout_summary.csv")
+        atomic.write_csv(summary, folder / "heldout_summary.csv")
         for r in rows:
             say(f"held-out ({r['n']} rollouts) {r['a']} -> {r['b']}: RMSE "
                 f"{r['rmse_a']:.4f} -> {r['rmse_b']:.4f} m (paired diff {r['d_rmse']:+.4f} "
