@@ -160,6 +160,19 @@ def test_every_config_kind_has_a_valid_json_schema(kind):
     assert s["type"] == "object" and s["additionalProperties"] is False
 
 
+@pytest.mark.parametrize("kind,pattern", [("tune", "tune_*.yaml"),
+                                          ("calibrate", "calibrate*.yaml")])
+def test_shipped_tuning_and_calibration_files_satisfy_their_json_schema(kind, pattern):
+    pytest.importorskip(SCHEMAS[kind].partition(":")[0])
+    files = sorted(CONFIGS.glob(pattern))
+    assert files
+    v = jsonschema.Draft202012Validator(schema(kind))
+    for f in files:
+        v.validate(yaml.safe_load(f.read_text()))
+    with pytest.raises(jsonschema.ValidationError):  # and refuses a misspelt section
+        v.validate({**yaml.safe_load(files[0].read_text()), kind + "s": {}})
+
+
 def test_cli_schema_writes_the_schema(tmp_path, capsys):
     out = tmp_path / "s" / "study.schema.json"
     assert main(["schema", "--out", str(out)]) == 0
