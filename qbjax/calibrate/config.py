@@ -33,9 +33,10 @@ free), and the fit's settings::
       report: {rollouts: 200}      # flights per controller and world in the report
 
 Every key is optional except ``study``, ``calibrate.controller`` and
-``calibrate.params``; unknown keys, wrong types, bad bounds, unknown study keys and
-correlation times outside 0.01..10 s are `ConfigError`s naming the file and the field,
-raised before anything is written.
+``calibrate.params``. The file's form is `qbjax.calibrate.schema.CalibFile` (on
+`qbjax.study.base`, as the study's and the tuning file's); unknown keys, wrong types,
+infinite values, bad bounds, unknown study keys and correlation times outside 0.01..10 s
+are `ConfigError`s naming the file and the field, raised before anything is written.
 
 The preset holds the study's ``noise:`` and ``disturbance:`` sections with the fitted
 values in place (a ``std`` parameter as ``{dist: normal, mean: 0, std: value}``); a

@@ -41,8 +41,12 @@ the tuner's own settings::
       output: results/tuning/smc   # relative to the working directory (--out overrides)
       gains: gains/smc.yaml        # where the tuned gains are installed (relative to this file)
 
-Every key is optional except ``study`` and ``tune.controller``; unknown keys, wrong types
-and out-of-range values are `ConfigError`s naming the file and the field. The three scenario
+Every key is optional except ``study`` and ``tune.controller``. The file's form (types,
+bounds, defaults) is `qbjax.tune.schema.TuneFile`, on the study's validation kit
+(`qbjax.study.base`): unknown keys (with a "did you mean"), wrong types, infinite or
+out-of-range values, absurd counts, repeated keys and files that are not UTF-8 are
+`ConfigError`s naming the file and the field; ``qbjax schema tune`` writes its JSON Schema.
+The rules that need the study or the controller are checked here. The three scenario
 streams (training, validation, test) are disjoint: their seeds must differ.
 """
 
