@@ -50,7 +50,7 @@ def installed(name: str) -> bool:
     """Whether the controller's module is present in this checkout."""
     from qbjax.core.controllers import REGISTRY
 
-    return name in REGISTRY and importlib.util.find_spec(REGISTRY[name]) is not None
+    return name in REGISTRY and importlib.util.find_spec(REGISTRY[name].module_name) is not None
 
 
 def default_gains_files(folder: Path) -> dict[str, str]:

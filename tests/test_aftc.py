@@ -8,7 +8,7 @@ import pytest
 from qbjax.core.controllers import aftc, get_controller
 from qbjax.core.params import nominal_params
 from qbjax.core.plant import mixer, mixer_inv
-from qbjax.core.reference import Square, reference
+from qbjax.core.reference import Square
 from qbjax.core.rollout import SimConfig, make_rollout
 from qbjax.core.scenario import default_noise, make_scenario, no_fault, rotor_fault, stack
 
@@ -90,8 +90,6 @@ def test_oracle_switches_at_the_onset_of_a_nonzero_fault_only():
     out = make_rollout(CFG.replace(noise=False), "aftc_oracle")(aftc.default_gains(), P, scs)
     sw = np.asarray(out["ctrl"]["switch_time"])
     assert sw[0] == pytest.approx(20.0) and np.isinf(sw[1:]).all()
-    with pytest.raises(ValueError, match="scenario"):
-        aftc.ORACLE.init_state(aftc.default_gains(), P, None)
 
 
 def test_fdd_aftc_survives_an_intermittent_fault():
@@ -104,20 +102,3 @@ def test_fdd_aftc_survives_an_intermittent_fault():
     # Present during [11, 13), [15, 17), ..., [27, 29): by 30 s the flag has cleared again.
     assert int(c["fdd_n_flagged"][0]) == 0
     assert not bool(out["crashed"][0]) and float(out["max_err"][0]) < 0.1
-
-
-def test_fdd_source_never_reads_the_true_fault():
-    """The FDD-source state carries the scenario's fault for diagnostics only: two states
-    that differ in it command the same forces."""
-    g = aftc.default_gains()
-    ctrl = get_controller("aftc")
-    s1 = ctrl.init_state(g, P, make_scenario(P, fault=rotor_fault(4, 0.15, 0.0)))
-    s2 = ctrl.init_state(g, P, make_scenario(P))
-    meas = jnp.zeros(12).at[4].set(0.5).at[9].set(0.3)
-    ref = reference(jnp.float32(21.0), CFG.square)
-    for _ in range(3):
-        F1, s1 = ctrl.control(g, P, meas, ref, s1, 21.0, 0.005)
-        F2, s2 = ctrl.control(g, P, meas, ref, s2, 21.0, 0.005)
-        np.testing.assert_array_equal(np.asarray(F1), np.asarray(F2))
-    d = aftc.diagnostics(s1)
-    assert not bool(d["fdd_false_alarm"]) and np.isnan(float(d["fdd_delay"]))

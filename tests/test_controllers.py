@@ -8,7 +8,7 @@ from qbjax.core import controllers, plant
 from qbjax.core.controllers import get_controller
 from qbjax.core.params import nominal_params
 from qbjax.core.reference import Ref
-from qbjax.core.scenario import make_scenario
+from qbjax.core.scenario import FaultKnowledge
 
 P = nominal_params()
 DTC = 0.005
@@ -26,7 +26,12 @@ def _ref(z):
 
 def _state(ctrl):
     g = ctrl.default_gains()
-    return g, ctrl.init_state(g, P, make_scenario(P))
+    return g, ctrl.init_state(g, P)
+
+
+def _told(ctrl):
+    """An oracle's fault input: no fault (the others take none)."""
+    return {"fault": FaultKnowledge(jnp.asarray(False), jnp.zeros(4))} if ctrl.oracle else {}
 
 
 def test_registry_covers_the_thesis_controllers():
@@ -42,7 +47,7 @@ def test_hover_on_the_reference_commands_the_hover_share(name):
     ctrl = get_controller(name)
     g, st = _state(ctrl)
     x = plant.hover_state(P, 1.0)[:12]
-    F, _ = ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC)
+    F, _ = ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, **_told(ctrl))
     np.testing.assert_allclose(np.asarray(F), 1.422 * 9.81 / 4, rtol=1e-5)
 
 
@@ -59,9 +64,10 @@ def test_smooth_acts_only_on_switching_laws_and_vanishes_with_its_width(name):
          .at[plant.Y].set(-0.1).at[plant.YD].set(-0.2).at[plant.Z].set(0.8)
          .at[plant.TH].set(0.02).at[plant.THD].set(-3.0).at[plant.PH].set(-0.02)
          .at[plant.PHD].set(3.0).at[plant.PS].set(0.02).at[plant.PSD].set(0.5))
-    exact = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC)[0])
-    tight = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, smooth=1e-3)[0])
-    wide = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, smooth=10.0)[0])
+    kw = _told(ctrl)
+    exact = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, **kw)[0])
+    tight = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, smooth=1e-3, **kw)[0])
+    wide = np.asarray(ctrl.control(g, P, x, _ref(1.0), st, 5.0, DTC, smooth=10.0, **kw)[0])
     if name in SWITCHING:
         np.testing.assert_allclose(tight, exact, rtol=1e-5, atol=1e-5)
         assert np.max(np.abs(wide - exact)) > 0.01

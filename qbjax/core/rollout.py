@@ -44,6 +44,7 @@ import numpy as np
 from qbjax.core import plant
 from qbjax.core.controllers import get_controller
 from qbjax.core.controllers.base import Controller
+from qbjax.core.controllers.fdd import detection_report
 from qbjax.core.integrators import INTEGRATORS
 from qbjax.core.params import Params
 from qbjax.core.reference import Square, reference, reference_window_stats, window_masks
@@ -51,6 +52,7 @@ from qbjax.core.scenario import (
     Rough,
     Scenario,
     effectiveness,
+    fault_knowledge,
     gyro_speed,
     ou_coefficients,
     ou_step,
@@ -446,13 +448,20 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     shift = jnp.asarray(np.nan_to_num(shift_np), dtype)
     smooth_kw = {"smooth": cfg.smooth} if cfg.smooth else {}
 
-    def control(gains, nominal, meas, ref, cstate, t):
-        return ctrl.control(gains, nominal, meas, ref, cstate, t, dtc, **smooth_kw)
+    def control(gains, nominal, meas, ref, cstate, t, *told):
+        # An oracle is told the fault (`told`: its `FaultKnowledge` at t); no controller is
+        # handed the scenario itself.
+        kw = {"fault": told[0]} if told else {}
+        return ctrl.control(gains, nominal, meas, ref, cstate, t, dtc, **kw, **smooth_kw)
 
     vcontrol = jax.vmap(_finite_or_no_gradient(control, checked=lambda out: out[0]),
-                        in_axes=(None, None, -1, None, -1, None), out_axes=-1)
-    cstate0 = jax.vmap(ctrl.init_state, in_axes=(None, None, 0), out_axes=-1)(
-        gains, nominal, scenarios)
+                        in_axes=(None, None, -1, None, -1, None) + (-1,) * ctrl.oracle,
+                        out_axes=-1)
+    vknowledge = jax.vmap(fault_knowledge, in_axes=(-1, None), out_axes=-1)
+    # The controller state starts alike in every rollout: it knows only gains and model.
+    cstate0 = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v)[..., None],
+                                                      (*jnp.shape(v), B)),
+                           ctrl.init_state(gains, nominal))
 
     init = sc.init.astype(dtype)  # (12, B)
     x0 = jnp.concatenate([init, jnp.zeros((4, B), dtype)])
@@ -521,7 +530,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             meas = meas_now
 
         ref = reference(t, cfg.square)
-        F_cmd, cstate_new = vcontrol(gains, nominal, meas, ref, cstate, t)
+        told = (vknowledge(sc.fault, t),) if ctrl.oracle else ()
+        F_cmd, cstate_new = vcontrol(gains, nominal, meas, ref, cstate, t, *told)
         F_sat = plant.saturate(p, F_cmd)
         cmd_ok = jnp.all(jnp.isfinite(F_cmd), axis=0)  # else a crash (nonfinite_command)
 
@@ -635,7 +645,8 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
 
     out = jax.vmap(lambda acc, s: finalize(acc, cfg, s, shift), in_axes=(-1, 0))(
         carry.acc, scenarios)
-    out["ctrl"] = jax.vmap(ctrl.diagnostics, in_axes=-1)(carry.cstate)
+    diag = jax.vmap(ctrl.diagnostics, in_axes=-1)(carry.cstate)
+    out["ctrl"] = {**diag, **fdd_verdict(diag, scenarios.fault)}
     if record is not None:
         out["record"] = record
     return out
@@ -682,6 +693,21 @@ def finalize(acc: Acc, cfg: SimConfig, sc: Scenario, shift) -> dict[str, Any]:
         # is then a censoring time (the flight ended first), not a recovery.
         "recovery_censored": ~acc.crashed & (acc.last_above + 1.5 * dtc >= acc.n * dtc),
     }
+
+
+def fdd_verdict(diag: dict[str, Any], fault) -> dict[str, jnp.ndarray]:
+    """The score of a controller's FDD record against the true fault (batched or not).
+
+    For a controller whose `diagnostics` report an FDD record (``fdd_time``, ``fdd_rotor``;
+    `qbjax.core.controllers.fdd.diagnostics`): ``fdd_delay``, ``fdd_false_alarm`` and
+    ``fdd_correct`` of `qbjax.core.controllers.fdd.detection_report`; else nothing. Computed
+    here, with the other metrics, because only the rollout knows the truth.
+    """
+    if "fdd_time" not in diag or "fdd_rotor" not in diag:
+        return {}
+    rep = detection_report(diag, fault)
+    return {"fdd_delay": rep["delay"], "fdd_false_alarm": rep["false_alarm"],
+            "fdd_correct": rep["correct"]}
 
 
 def _padded_rollout(cfg: SimConfig, ctrl: Controller, gains, nominal, scenarios):

@@ -8,6 +8,7 @@ swept under one compiled function.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -142,6 +143,28 @@ def fault_profile(fault: Fault, t) -> jnp.ndarray:
 def effectiveness(fault: Fault, t) -> jnp.ndarray:
     """(4,) effectiveness 1 - k_i * profile(t) of each rotor at time t (1 healthy, 0 lost)."""
     return 1.0 - fault.k * fault_profile(fault, t)
+
+
+class FaultKnowledge(NamedTuple):
+    """What an oracle controller is told of the fault at one instant (thesis §5.2.2).
+
+    Attributes:
+        known: whether the fault is known: from its onset on, if it has a loss.
+        loss: (4,) each rotor's current loss k_i(t) (0 before the onset).
+    """
+
+    known: jax.Array
+    loss: jax.Array
+
+
+def fault_knowledge(fault: Fault, t) -> FaultKnowledge:
+    """The `FaultKnowledge` of one rollout's true `fault` at time t.
+
+    The thesis' AFTC switches at the known time with the known magnitude; an intermittent
+    or incipient fault is told as it is at t, so the oracle compensates the current loss.
+    """
+    known = (t >= fault.onset) & jnp.any(fault.k > 0)
+    return FaultKnowledge(known, fault.k * fault_profile(fault, jnp.asarray(t, fault.k.dtype)))
 
 
 @jax.tree_util.register_dataclass

@@ -63,7 +63,7 @@ class LQRState(NamedTuple):
     int_e: jax.Array  # (6,) integral of each channel's error
 
 
-def init_state(gains: LQRGains, nominal, scenario=None) -> LQRState:
+def init_state(gains: LQRGains, nominal) -> LQRState:
     return LQRState(jnp.zeros(6, jnp.result_type(nominal.m, jnp.float32)))
 
 

@@ -9,12 +9,15 @@ Two sliding-mode controllers and a switch on the fault knowledge:
   F = (I - K)^-1 Gamma^-1 U (eq. 5-13..5-19) restores the virtual inputs U, within the
   thrust limits (`allocate`).
 
-The knowledge K comes from one of two sources, chosen when the controller is built:
+The knowledge K comes from one of two sources, chosen when the controller is built
+(``make_controller(knowledge=...)``, a study's ``knowledge:``):
 
-- ``"oracle"`` (registered as ``aftc_oracle``): told the true fault through
-  ``init_state(gains, nominal, scenario)`` (``scenario.fault``), as in the thesis, which
-  switches at the known time with the known magnitude. It switches at the onset of a
-  non-zero fault and compensates the fault's true current loss k_i(t).
+- ``"oracle"`` (registered as ``aftc_oracle``): told the true fault, as in the thesis,
+  which switches at the known time with the known magnitude. The rollout hands it, each
+  control period and as its only input beyond the measurements, the fault's
+  `qbjax.core.scenario.FaultKnowledge` (``control(..., fault=...)``; see
+  `qbjax.core.controllers.base`): it switches at the onset of a non-zero fault and
+  compensates the fault's true current loss k_i(t).
 - ``"fdd"`` (registered as ``aftc``): the effectiveness estimator of
   `qbjax.core.controllers.fdd`, fed only the measured states and the commanded forces. It
   switches at the first detection and from then on compensates the current estimated loss of
@@ -48,9 +51,9 @@ from qbjax.core.controllers.base import Controller
 from qbjax.core.controllers.smc import SMCGains, smc_inputs
 from qbjax.core.params import Params
 from qbjax.core.plant import mixer_inv
-from qbjax.core.scenario import Fault, fault_profile, no_fault
+from qbjax.core.scenario import FaultKnowledge
 
-SOURCES = ("fdd", "oracle")
+KNOWLEDGE = ("fdd", "oracle")
 K_MAX = 0.9  # largest loss the allocation compensates: (1 - k)^-1 stays <= 10
 
 
@@ -87,16 +90,13 @@ class AFTCState(NamedTuple):
 
     Attributes:
         int_e: (6,) error integral shared by both SMCs.
-        fdd: the estimator's state (it runs under either knowledge source).
-        truth: the scenario's true fault (healthy when init_state got no scenario). The
-            oracle source's knowledge reads it; under the FDD source the controller never
-            does: only `diagnostics` does, to report the detection delay and false alarms.
+        fdd: the estimator's state (it runs, and is reported, under either knowledge
+            source; only the ``"fdd"`` source acts on it).
         switch_time: time the reconfigured controller took over [s]; +inf before.
     """
 
     int_e: jnp.ndarray
     fdd: fdd.FDDState
-    truth: Fault
     switch_time: jnp.ndarray
 
 
@@ -166,35 +166,24 @@ def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndar
     return jnp.clip(Fd / eta, 0.0, p.F_max)
 
 
-def _init_state(gains: AFTCGains, nominal: Params, scenario, source: str) -> AFTCState:
+def init_state(gains: AFTCGains, nominal: Params) -> AFTCState:
     dtype = jnp.result_type(nominal.m, jnp.float32)
-    if scenario is None:
-        if source == "oracle":
-            raise ValueError("aftc_oracle: init_state needs the scenario (its fault)")
-        truth = no_fault(dtype)
-    else:
-        truth = jax.tree.map(lambda v: jnp.asarray(v), scenario.fault)
     return AFTCState(
         int_e=jnp.zeros(6, dtype),
         fdd=fdd.init(gains.fdd, nominal, dtype),
-        truth=truth,
         switch_time=jnp.asarray(jnp.inf, dtype),
     )
 
 
-def knowledge(state: AFTCState, fdd_state: fdd.FDDState, t, source: str):
-    """(known, k): whether a fault is known at time t and the loss to compensate (4,)."""
-    if source == "oracle":
-        f = state.truth
-        known = (t >= f.onset) & jnp.any(f.k > 0)
-        return known, f.k * fault_profile(f, jnp.asarray(t, f.k.dtype))
-    return fdd.detected(fdd_state), fdd.known_loss(fdd_state)
-
-
 def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, dt,
-             smooth=False, *, source: str):
+             smooth=False, fault: FaultKnowledge | None = None):
+    """One period; with `fault` (the oracle's knowledge) the switch and loss are its own,
+    else the estimator's first detection and its estimated loss of the flagged rotors."""
     fdd_state = fdd.update(gains.fdd, nominal, state.fdd, meas, t, dt)
-    known, k = knowledge(state, fdd_state, t, source)
+    if fault is None:
+        known, k = fdd.detected(fdd_state), fdd.known_loss(fdd_state)
+    else:
+        known, k = fault.known, fault.loss
 
     U_n, int_n = smc_inputs(gains.nominal, nominal, meas, ref, state.int_e, dt, smooth)
     U_r, int_r = smc_inputs(gains.reconf, nominal, meas, ref, state.int_e, dt, smooth)
@@ -210,37 +199,38 @@ def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, 
 
 
 def diagnostics(state: AFTCState) -> dict[str, jnp.ndarray]:
-    """FDD record (`qbjax.core.controllers.fdd.diagnostics`), its verdict against the true
-    fault, and the time the reconfigured SMC took over.
-
-    Adds ``fdd_delay`` (detection - onset; NaN without a detection after the onset),
-    ``fdd_false_alarm`` (a detection before the onset, or any detection in a fault-free
-    flight) and ``fdd_correct`` (detected after the onset on a rotor that has a loss).
-    """
+    """FDD record (`qbjax.core.controllers.fdd.diagnostics`) and the time the reconfigured
+    SMC took over. The rollout scores the record against the true fault
+    (`qbjax.core.metrics.fdd_verdict`)."""
     out = fdd.diagnostics(state.fdd)
-    rep = fdd.detection_report(out, state.truth)
-    out["fdd_delay"] = rep["delay"]
-    out["fdd_false_alarm"] = rep["false_alarm"]
-    out["fdd_correct"] = rep["correct"]
     out["switch_time"] = state.switch_time
     return out
 
 
-def make_controller(source: str = "fdd") -> Controller:
-    """AFTC with the given knowledge source, ``"fdd"`` or ``"oracle"``."""
-    if source not in SOURCES:
-        raise ValueError(f"source: must be one of {SOURCES}, got {source!r}")
-    name = "aftc" if source == "fdd" else "aftc_oracle"
-
-    def init_state(gains, nominal, scenario=None):
-        return _init_state(gains, nominal, scenario, source)
-
-    def control(gains, nominal, meas, ref, state, t, dt, smooth=False):
-        return _control(gains, nominal, meas, ref, state, t, dt, smooth, source=source)
-
-    return Controller(name=name, gains_type=AFTCGains, default_gains=default_gains,
-                      init_state=init_state, control=control, diagnostics=diagnostics)
+def control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, dt,
+            smooth=False):
+    """AFTC on its own FDD: commands from measurements and its own past commands only."""
+    return _control(gains, nominal, meas, ref, state, t, dt, smooth)
 
 
-CONTROLLER = make_controller("fdd")
-ORACLE = make_controller("oracle")
+def control_oracle(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, dt,
+                   smooth=False, *, fault: FaultKnowledge):
+    """AFTC told the fault: `fault` is the rollout's `FaultKnowledge` of this period."""
+    return _control(gains, nominal, meas, ref, state, t, dt, smooth, fault)
+
+
+CONTROLLER = Controller(name="aftc", gains_type=AFTCGains, default_gains=default_gains,
+                        init_state=init_state, control=control, diagnostics=diagnostics)
+"""AFTC on the effectiveness estimator (registered ``aftc``)."""
+
+ORACLE = Controller(name="aftc_oracle", gains_type=AFTCGains, default_gains=default_gains,
+                    init_state=init_state, control=control_oracle, diagnostics=diagnostics,
+                    oracle=True)
+"""The thesis' AFTC, told the fault (registered ``aftc_oracle``)."""
+
+
+def make_controller(knowledge: str = "fdd") -> Controller:
+    """The registry's factory: AFTC with the fault knowledge ``"fdd"`` or ``"oracle"``."""
+    if knowledge not in KNOWLEDGE:
+        raise ValueError(f"knowledge: must be one of {KNOWLEDGE}, got {knowledge!r}")
+    return ORACLE if knowledge == "oracle" else CONTROLLER

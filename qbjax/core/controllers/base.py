@@ -4,19 +4,32 @@ The controller protocol. A controller is a set of pure functions; gains travel a
 explicit pytree so that `jax.grad` reaches them:
 
     default_gains() -> gains                          # the hand-chosen gains pytree
-    init_state(gains, nominal, scenario) -> ctrl_state
+    init_state(gains, nominal) -> ctrl_state
     control(gains, nominal, meas, ref, ctrl_state, t, dt) -> (F_cmd, ctrl_state)
     diagnostics(ctrl_state) -> dict[str, scalar]     # recorded per rollout
 
-`nominal` is the controller's model (never the sampled truth, a `qbjax.core.params.Params`),
-`meas` the (12,) measured rigid-body state ``[x, xd, y, yd, z, zd, theta, thetad, phi,
-phid, psi, psid]``, `ref` a `qbjax.core.reference.Ref` (position, its four derivatives and yaw),
-`t` the time [s], `dt` the control period [s], and `F_cmd` the (4,) rotor force commands
-[N] before saturation. `scenario` is the rollout's `qbjax.core.scenario.Scenario` (most
-controllers ignore it; the oracle AFTC reads its fault). Each function sees one rollout:
-the rollout vmaps them over the batch and jits the whole flight, so they must be
-traceable (no Python branching on traced values, no host callbacks); `ctrl_state` is any
-pytree of arrays with a shape that does not change over the flight.
+A controller sees only what a flying vehicle knows: `nominal` is its model (never the
+sampled truth, a `qbjax.core.params.Params`), `meas` the (12,) measured rigid-body state
+``[x, xd, y, yd, z, zd, theta, thetad, phi, phid, psi, psid]``, `ref` a
+`qbjax.core.reference.Ref` (position, its four derivatives and yaw), `t` the time [s], `dt`
+the control period [s], and `F_cmd` the (4,) rotor force commands [N] before saturation.
+It never receives the scenario (true parameters, fault, disturbances).
+
+An oracle (``Controller.oracle``, e.g. the thesis' AFTC ``aftc_oracle``) is told the fault:
+the rollout passes ``control(..., fault=knowledge)`` each control period, a
+`qbjax.core.scenario.FaultKnowledge` (whether a fault is present and each rotor's current
+loss, `qbjax.core.scenario.fault_knowledge`): what the thesis assumes a perfect FDD
+delivers, and no more (not the onset to come, nor the fault's shape).
+
+A controller that diagnoses faults itself reports its record in `diagnostics` under the
+keys of `qbjax.core.controllers.fdd.diagnostics` (at least ``fdd_time`` and ``fdd_rotor``);
+the rollout scores it against the true fault with the other metrics (``fdd_delay``,
+``fdd_false_alarm``, ``fdd_correct``; `qbjax.core.metrics.fdd_verdict`).
+
+Each function sees one rollout: the rollout vmaps them over the batch and jits the whole
+flight, so they must be traceable (no Python branching on traced values, no host
+callbacks); `ctrl_state` is any pytree of arrays with a shape that does not change over
+the flight.
 
 The gains are a frozen dataclass registered as a pytree (``jax.tree_util.register_dataclass``)
 or a NamedTuple, whose fields are arrays (or nested gains of the same kind): gains files
@@ -52,6 +65,8 @@ class Controller(NamedTuple):
     init_state: Callable[..., Any]
     control: Callable[..., tuple[jnp.ndarray, Any]]
     diagnostics: Callable[[Any], dict[str, jnp.ndarray]]
+    oracle: bool = False
+    """True: `control` takes the keyword ``fault``, the true fault's `FaultKnowledge`."""
 
 
 PROTOCOL: tuple[str, ...] = ("default_gains", "init_state", "control", "diagnostics")
@@ -71,7 +86,7 @@ def as_controller(obj) -> Controller:
     """`obj` as a `Controller`, checked against the protocol (module docstring).
 
     Accepts a `Controller`, or any object with the protocol's functions (and optionally
-    ``name`` and ``gains_type``), e.g. a module or a class instance.
+    ``name``, ``gains_type`` and ``oracle``), e.g. a module or a class instance.
 
     Raises:
         TypeError: what is missing or wrong.
@@ -85,7 +100,8 @@ def as_controller(obj) -> Controller:
         name = getattr(obj, "name", None) or getattr(obj, "__name__", type(obj).__name__)
         obj = Controller(name=str(name), gains_type=getattr(obj, "gains_type", object),
                          default_gains=obj.default_gains, init_state=obj.init_state,
-                         control=obj.control, diagnostics=obj.diagnostics)
+                         control=obj.control, diagnostics=obj.diagnostics,
+                         oracle=bool(getattr(obj, "oracle", False)))
     bad = [f for f in PROTOCOL if not callable(getattr(obj, f))]
     if bad:
         raise TypeError(f"{', '.join(bad)} must be callable")

@@ -79,7 +79,7 @@ class BSCState(NamedTuple):
     floored: jnp.ndarray
 
 
-def init_state(gains: BSCGains, nominal: Params, scenario=None) -> BSCState:
+def init_state(gains: BSCGains, nominal: Params) -> BSCState:
     return BSCState(floored=jnp.zeros((), jnp.result_type(nominal.m, jnp.float32)))
 
 
@@ -239,3 +239,8 @@ FF = Controller(
     diagnostics=diagnostics,
 )
 """BSC with the desired pitch and roll derivatives along the model (registered ``bsc_ff``)."""
+
+
+def make_controller(att_ff: bool = False) -> Controller:
+    """The registry's factory: BSC (``bsc``) or, with `att_ff`, ``bsc_ff``."""
+    return FF if att_ff else CONTROLLER

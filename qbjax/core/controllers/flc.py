@@ -136,7 +136,7 @@ class FLCState(NamedTuple):
     clipped: jnp.ndarray
 
 
-def init_state(gains: FLCGains, nominal: Params, scenario=None) -> FLCState:
+def init_state(gains: FLCGains, nominal: Params) -> FLCState:
     """The extension at hover (u1 = g, i.e. m g of thrust, no rate), counters at zero."""
     dtype = jnp.result_type(nominal.m, jnp.float32)
     z = jnp.zeros((), dtype)
@@ -266,3 +266,8 @@ CONTROLLER = Controller(
     control=control,
     diagnostics=diagnostics,
 )
+
+
+def make_controller() -> Controller:
+    """The registry's factory (no options)."""
+    return CONTROLLER

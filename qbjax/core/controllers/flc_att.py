@@ -130,7 +130,7 @@ class FLCAttState(NamedTuple):
     limited: jnp.ndarray
 
 
-def init_state(gains: FLCAttGains, nominal: Params, scenario=None) -> FLCAttState:
+def init_state(gains: FLCAttGains, nominal: Params) -> FLCAttState:
     z = jnp.zeros((), jnp.result_type(nominal.m, jnp.float32))
     return FLCAttState(guarded=z, limited=z)
 
@@ -273,3 +273,8 @@ CONTROLLER = Controller(
     control=control,
     diagnostics=diagnostics,
 )
+
+
+def make_controller() -> Controller:
+    """The registry's factory (no options)."""
+    return CONTROLLER

@@ -138,7 +138,7 @@ def as_smc_gains(gains: PFTCGains) -> SMCGains:
     return SMCGains(lam=gains.lam, kp=gains.kp, ks=gains.kps * gains.delta, delta=gains.delta)
 
 
-def init_state(gains: PFTCGains, nominal: Params, scenario=None) -> SMCState:
+def init_state(gains: PFTCGains, nominal: Params) -> SMCState:
     return SMCState(int_e=jnp.zeros(6, jnp.result_type(nominal.m, jnp.float32)))
 
 
@@ -159,3 +159,8 @@ CONTROLLER = Controller(
     control=control,
     diagnostics=diagnostics,
 )
+
+
+def make_controller() -> Controller:
+    """The registry's factory (no options)."""
+    return CONTROLLER

@@ -80,7 +80,7 @@ class SMCState(NamedTuple):
     int_e: jnp.ndarray
 
 
-def init_state(gains: SMCGains, nominal: Params, scenario=None) -> SMCState:
+def init_state(gains: SMCGains, nominal: Params) -> SMCState:
     return SMCState(int_e=jnp.zeros(6, jnp.result_type(nominal.m, jnp.float32)))
 
 
@@ -211,7 +211,7 @@ def smc_inputs(gains: SMCGains, nominal: Params, meas, ref, int_e, dt, smooth=Fa
     return U, jnp.stack(int_p + int_a)
 
 
-def make_controller(att_ff: bool = False) -> Controller:
+def _build(att_ff: bool) -> Controller:
     """SMC (``smc``) or SMC with the desired attitude's derivatives (``smc_ff``)."""
 
     def control(gains: SMCGains, nominal: Params, meas, ref, state: SMCState, t, dt,
@@ -242,5 +242,10 @@ CONTROLLER = Controller(
     diagnostics=diagnostics,
 )
 
-FF = make_controller(att_ff=True)
+FF = _build(att_ff=True)
 """SMC with the desired pitch and roll derivatives along the model (registered ``smc_ff``)."""
+
+
+def make_controller(att_ff: bool = False) -> Controller:
+    """The registry's factory: SMC (``smc``) or, with `att_ff`, ``smc_ff``."""
+    return FF if att_ff else CONTROLLER
