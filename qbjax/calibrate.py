@@ -84,10 +84,10 @@ def _leaf_table() -> dict[str, tuple[tuple[str, ...], int | None]]:
         t[f"noise.{c}.sigma"] = (("noise", "sigma"), j)
         t[f"noise.{c}.bias"] = (("noise", "bias"), j)
     for j, ax in enumerate(AXES):
-        t[f"disturbance.wind_{ax}"] = (("dist", "wind_mean"), j)
-        t[f"disturbance.gust_{ax}"] = (("dist", "gust_amp"), j)
+        t[f"disturbance.wind_{ax}"] = (("disturbance", "wind_mean"), j)
+        t[f"disturbance.gust_{ax}"] = (("disturbance", "gust_amp"), j)
     for f in ("gyro_mean", "gyro_amp", "gyro_freq", "gust_freq"):
-        t[f"disturbance.{f}"] = (("dist", f), None)
+        t[f"disturbance.{f}"] = (("disturbance", f), None)
     # The disturbances of a real indoor flight (`qbjax.core.scenario.Rough`); a study flies a
     # term only when its intensity is given and not 0, so the calibration's own study
     # gives every fitted intensity its starting value.

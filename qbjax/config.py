@@ -1012,7 +1012,7 @@ REFERENCE_KEYS: dict[str, tuple[str, ...]] = {
     "waypoints": ("points", "takeoff", "landing", "smooth"),
     "csv": ("file", "smoothing", "sha256"),
 }
-"""Keys of each ``reference.kind`` (`qbjax.core.reference.TRAJECTORIES`); altitude and duration
+"""Keys of each ``reference.kind`` (`qbjax.core.trajectories.TRAJECTORIES`); altitude and duration
 come from ``sim``."""
 
 
@@ -1021,7 +1021,7 @@ def parse_reference(raw, ctx: _Ctx, base: Path, sim: SimSpec):
 
     A bare kind (``reference: circle``) takes that kind's defaults.
     """
-    from qbjax.core import reference as refmod
+    from qbjax.core import trajectories as refmod
 
     if raw is None:
         return None

@@ -268,7 +268,7 @@ def _sample_one(study: Study, dtype, i: jax.Array) -> tuple[Scenario, dict[str, 
 
     # Sensor noise sequence of the flight: its own stream, shared by every controller.
     sensor = jax.random.key_data(jax.random.fold_in(key_i, factor_id("sensor")))
-    sc = Scenario(params=params, fault=fault, noise=noise, dist=dist, init=init, key=sensor,
+    sc = Scenario(params=params, fault=fault, noise=noise, disturbance=dist, init=init, key=sensor,
                   rough=rough)
     return sc, {"fault_rotor": rotor, "fault_k": k}
 
@@ -326,7 +326,7 @@ def factor_table(scenarios: Scenario, extra: dict[str, Any], dt_control: float,
     for j, c in enumerate(CHANNELS):
         cols[f"noise_bias_{c}"] = bias[:, j].astype(np.float64)
     cols["noise_delay"] = a(scenarios.noise.delay).astype(np.float64) * dt_control
-    d = scenarios.dist
+    d = scenarios.disturbance
     dcols = {
         "gyro_mean": d.gyro_mean, "gyro_amp": d.gyro_amp, "gyro_freq": d.gyro_freq,
         "gyro_phase": d.gyro_phase, "gust_freq": d.gust_freq, "gust_phase": d.gust_phase,

@@ -113,11 +113,11 @@ def build_cases(seeds: int):
     scs, names = [], []
     scs.append(make_scenario(p0)), names.append("nominal")
     scs.append(make_scenario(p1)), names.append("drag")
-    scs.append(make_scenario(p1, dist=gyro(0.0))), names.append("drag+gyro")
+    scs.append(make_scenario(p1, disturbance=gyro(0.0))), names.append("drag+gyro")
     for s in range(seeds):
         scs.append(make_scenario(p0, noise=default_noise(), seed=s)), names.append("noise")
     for s in range(seeds):
-        scs.append(make_scenario(p1, noise=default_noise(), dist=gyro(float(phases[s])),
+        scs.append(make_scenario(p1, noise=default_noise(), disturbance=gyro(float(phases[s])),
                                  seed=s))
         names.append("drag+gyro+noise")
     return stack(scs), names

@@ -125,7 +125,7 @@ def build_cases(seeds: int):
         names.append("fault")
     for s in range(seeds):
         p, dist = disturbed(key, nominal, s)
-        scs.append(make_scenario(p, noise=default_noise(), seed=s, fault=fault, dist=dist))
+        scs.append(make_scenario(p, noise=default_noise(), seed=s, fault=fault, disturbance=dist))
         names.append("fault+dist")
     return stack(scs), names
 

@@ -79,7 +79,7 @@ def window_shift(cfg: SimConfig, ref: Reference) -> np.ndarray:
 
 
 def smc_control(g, nom, meas, ref_pos, ref_vel, ref_acc, int_e, dt):
-    """qbjax.core.controllers.smc.control on (12, B) measurements: rotor forces (4, B)."""
+    """The SMC law (`qbjax.core.controllers.smc`) on (12, B) measurements: forces (4, B)."""
     lam, kp, ks, delta = (v[:, None] for v in (g.lam, g.kp, g.ks, g.delta))
     pos, vel = meas[[X, Y, Z]], meas[[XD, YD, ZD]]
     th, ph, ps = meas[TH], meas[PH], meas[PS]
@@ -170,7 +170,7 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
         seed: seed of the NumPy noise generator.
 
     Returns:
-        The metrics of `qbjax.core.rollout.finalize` (rmse, max_err, win_mean, ...), batch first.
+        The metrics of `qbjax.core.metrics.finalize` (rmse, max_err, win_mean, ...), batch first.
     """
     if cfg.max_delay or cfg.integrator != "rk4" or cfg.smooth:
         raise ValueError("the NumPy baseline models RK4, no delay, true switching laws")
@@ -184,7 +184,7 @@ def simulate(cfg: SimConfig, gains, nominal, scenarios, seed: int = 0) -> dict[s
     g = type(gains)(**{k: f(v) for k, v in vars(_np_tree(gains)).items()})
     fault = type(sc.fault)(**{k: T(v).astype(dt_ if k != "shape" else np.int32)
                               for k, v in vars(sc.fault).items()})
-    d = type(sc.dist)(**{k: T(f(v)) for k, v in vars(sc.dist).items()})
+    d = type(sc.disturbance)(**{k: T(f(v)) for k, v in vars(sc.disturbance).items()})
     sigma, bias = T(f(sc.noise.sigma)), T(f(sc.noise.bias))
     rng = np.random.default_rng(seed)
     ref = Reference(cfg, dt_)

@@ -12,15 +12,12 @@ import pytest
 from qbjax.config import parse_study
 from qbjax.core.reference import (
     WINDOWS,
-    Circle,
-    CsvTrajectory,
-    FigureEight,
     Square,
-    Waypoints,
     reference,
     reference_window_stats,
     window_masks,
 )
+from qbjax.core.trajectories import Circle, CsvTrajectory, FigureEight, Waypoints
 from qbjax.errors import ConfigError
 
 NAN = math.nan

@@ -74,3 +74,30 @@ def test_smooth_acts_only_on_switching_laws_and_vanishes_with_its_width(name):
     else:
         np.testing.assert_array_equal(tight, exact)
         np.testing.assert_array_equal(wide, exact)
+
+
+def test_registry_maps_names_to_factories_with_options():
+    """A variant is its family's factory with options: the same object under either name,
+    no module of its own, and `resolve` names what a study's options fly as."""
+    import importlib.util
+
+    from qbjax.errors import ConfigError
+
+    for name in NAMES:
+        assert get_controller(name).name == name
+    assert get_controller("aftc", knowledge="oracle") is get_controller("aftc_oracle")
+    assert get_controller("smc", att_ff=True) is get_controller("smc_ff")
+    assert controllers.resolve("aftc", knowledge="oracle") == "aftc_oracle"
+    assert controllers.resolve("aftc_oracle", knowledge="fdd") == "aftc"
+    assert controllers.resolve("bsc", att_ff=True) == "bsc_ff"
+    assert controllers.resolve("mylab.lqr:CONTROLLER") == "mylab.lqr:CONTROLLER"
+    assert controllers.options("aftc_oracle") == {"knowledge": ("fdd", "oracle")}
+    assert controllers.options("flc") == {}
+    with pytest.raises(ConfigError, match="only the aftc has the option 'knowledge', not smc"):
+        controllers.resolve("smc", knowledge="oracle")
+    with pytest.raises(ConfigError, match="knowledge: must be one of fdd, oracle, got 'x'"):
+        controllers.resolve("aftc", knowledge="x")
+    with pytest.raises(ConfigError, match="controller: only the aftc"):
+        get_controller("pftc", knowledge="fdd")
+    for shim in ("aftc_oracle", "smc_ff", "bsc_ff"):
+        assert importlib.util.find_spec(f"qbjax.core.controllers.{shim}") is None

@@ -12,14 +12,8 @@ from qbjax.core import plant
 from qbjax.core.controllers import get_controller
 from qbjax.core.params import Params
 from qbjax.core.reference import Square
-from qbjax.core.rollout import (
-    ROUGH_SLOTS,
-    SimConfig,
-    make_rollout,
-    rotor_gains,
-    rough_noise,
-    sensor_noise,
-)
+from qbjax.core.rng import ROUGH_SLOTS, rotor_gains, rough_noise, sensor_noise
+from qbjax.core.rollout import SimConfig, make_rollout
 from qbjax.core.scenario import (
     OU,
     GroundEffect,

@@ -182,8 +182,8 @@ def test_no_false_alarm_in_300_uncertain_windy_healthy_flights():
 
     study = fdd_study.study_with_wind()
     batch = fdd_study.healthy_scenarios(study, np.arange(5000, 5000 + N_HEALTHY))
-    assert float(np.max(np.abs(np.asarray(batch.dist.wind_mean[:, :2])))) > 0.15
-    assert float(np.max(np.abs(np.asarray(batch.dist.gust_amp[:, :2])))) > 0.25
+    assert float(np.max(np.abs(np.asarray(batch.disturbance.wind_mean[:, :2])))) > 0.15
+    assert float(np.max(np.abs(np.asarray(batch.disturbance.gust_amp[:, :2])))) > 0.25
     assert float(np.std(np.asarray(batch.params.m))) > 0.05  # the uncertainty is there
     import aftc_compensation
 

@@ -35,7 +35,7 @@ def _healthy_batch():
         make_scenario(p.replace(m=1.6, Jx=0.035, Jz=0.045)),
         make_scenario(p.replace(c=0.03), fault=rotor_fault(2, 0.2, 2.0, "incipient", 1.0),
                       init=jnp.zeros(12).at[0].set(0.05).at[2].set(-0.03)),
-        make_scenario(p, dist=dist),
+        make_scenario(p, disturbance=dist),
     ])
 
 

@@ -8,7 +8,8 @@ import pytest
 from qbjax.core.controllers import get_controller
 from qbjax.core.params import nominal_params
 from qbjax.core.reference import Square
-from qbjax.core.rollout import SimConfig, make_rollout, sensor_noise
+from qbjax.core.rng import sensor_noise
+from qbjax.core.rollout import SimConfig, make_rollout
 from qbjax.core.scenario import Noise, make_scenario, stack
 
 SMC = get_controller("smc")

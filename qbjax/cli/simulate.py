@@ -169,7 +169,7 @@ def run(args) -> int:
         dist = Disturbance(z, jnp.asarray(args.gyro), jnp.asarray(0.5), z, jnp.zeros(3),
                            jnp.zeros(3), z, z)
     sc = make_scenario(
-        p, fault=fault, dist=dist, seed=args.seed, rough=rough,
+        p, fault=fault, disturbance=dist, seed=args.seed, rough=rough,
         noise=default_noise(args.noise) if args.noise > 0 else no_noise(),
     )
     gains = _load_gains(args.controller, args.gains)

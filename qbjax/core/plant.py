@@ -23,7 +23,6 @@ N_STATE = 16
 # static slice, and no JAX array is built at import (that would start the JAX backend,
 # which must wait for `jax.distributed.initialize()` and the CPU device count).
 POS = slice(X, Z + 1, 2)
-VEL = slice(XD, ZD + 1, 2)
 
 
 def mixer(p: Params, F: jnp.ndarray) -> jnp.ndarray:

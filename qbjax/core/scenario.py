@@ -404,10 +404,10 @@ class Scenario:
         params: the true (sampled) plant parameters.
         fault: actuator faults.
         noise: sensor model.
-        dist: gyroscopic and wind disturbances.
+        disturbance: gyroscopic and wind disturbances.
         init: (12,) initial rigid-body state; zeros = resting on the ground at the origin.
         key: PRNG key data (2,) uint32 of the sensor noise; the rollout derives the
-            streams of `rough` from it too (separate streams, see `qbjax.core.rollout`).
+            streams of `rough` from it too (separate streams, see `qbjax.core.rng`).
         rough: turbulence, rotor noise and gain errors, ground effect; None (or None
             terms) for none.
     """
@@ -415,7 +415,7 @@ class Scenario:
     params: Params
     fault: Fault
     noise: Noise
-    dist: Disturbance
+    disturbance: Disturbance
     init: jax.Array
     key: jax.Array
     rough: Rough | None = None
@@ -425,7 +425,7 @@ class Scenario:
 
 
 def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
-                  noise: Noise | None = None, dist: Disturbance | None = None,
+                  noise: Noise | None = None, disturbance: Disturbance | None = None,
                   init=None, seed: int = 0, rough: Rough | None = None,
                   dtype=jnp.float32) -> Scenario:
     """One scenario, healthy, noiseless and undisturbed unless told otherwise."""
@@ -434,7 +434,7 @@ def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
         params=params,
         fault=fault if fault is not None else no_fault(dtype),
         noise=noise if noise is not None else no_noise(dtype),
-        dist=dist if dist is not None else no_disturbance(dtype),
+        disturbance=disturbance if disturbance is not None else no_disturbance(dtype),
         init=jnp.zeros(N_RIGID, dtype) if init is None else jnp.asarray(init, dtype),
         key=jax.random.key_data(jax.random.key(seed)),
         rough=rough,

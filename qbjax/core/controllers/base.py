@@ -115,10 +115,6 @@ def as_controller(obj) -> Controller:
     return obj
 
 
-def no_diagnostics(ctrl_state) -> dict[str, jnp.ndarray]:
-    return {}
-
-
 def switch(s: jnp.ndarray, delta: jnp.ndarray, smooth: bool | float = False) -> jnp.ndarray:
     """Switching function of a sliding-mode law.
 

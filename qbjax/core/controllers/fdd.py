@@ -60,7 +60,6 @@ from qbjax.core.scenario import DEFAULT_SENSOR_SIGMA
 
 VEL_IDX = (5, 7, 9, 11)  # zd, thetad, phid, psid in the 12-state measurement
 N_V = 4  # measured velocity channels
-N_X = 8  # estimator state: 4 velocities + 4 effectivenesses
 
 
 @jax.tree_util.register_dataclass
@@ -366,7 +365,8 @@ def diagnostics(st: FDDState) -> dict[str, jnp.ndarray]:
     """Per-rollout FDD record: detection time, isolated rotor, estimated losses.
 
     ``fdd_delay`` and ``fdd_false_alarm`` need the true onset, which the estimator never
-    sees; `detection_report` computes them from these values and the scenario's fault.
+    sees; the rollout computes them from these values and the scenario's fault
+    (`detection_report`, through `qbjax.core.metrics.fdd_verdict`).
     """
     k_hat = loss_estimate(st)
     rotor = st.det_rotor

@@ -224,23 +224,12 @@ def _build(att_ff: bool) -> Controller:
                       diagnostics=diagnostics)
 
 
-def control(gains: SMCGains, nominal: Params, meas, ref, state: SMCState, t, dt, smooth=False):
-    U, int_e = smc_inputs(gains, nominal, meas, ref, state.int_e, dt, smooth)
-    return mixer_inv(nominal, U), SMCState(int_e)
-
-
 def diagnostics(state: SMCState) -> dict[str, jnp.ndarray]:
     return {}
 
 
-CONTROLLER = Controller(
-    name="smc",
-    gains_type=SMCGains,
-    default_gains=default_gains,
-    init_state=init_state,
-    control=control,
-    diagnostics=diagnostics,
-)
+CONTROLLER = _build(att_ff=False)
+"""SMC of the thesis, eq. 4-24 (registered ``smc``)."""
 
 FF = _build(att_ff=True)
 """SMC with the desired pitch and roll derivatives along the model (registered ``smc_ff``)."""
