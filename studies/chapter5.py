@@ -73,8 +73,8 @@ from qbjax.core.scenario import (  # noqa: E402
     rotor_fault,
     stack,
 )
-from qbjax.plotting import STYLE, flight_figures  # noqa: E402
-from qbjax.tables import fmt_sig, to_markdown, window_table  # noqa: E402
+from qbjax.report.figures import STYLE, flight_figures  # noqa: E402
+from qbjax.report.tables import fmt_sig, to_markdown, window_table  # noqa: E402
 
 CONTROLLERS = ("smc", "pftc", "aftc_oracle", "aftc")
 LABELS = {"smc": "SMC", "pftc": "PFTC", "aftc_oracle": "AFTC-oracle", "aftc": "AFTC-FDD"}
@@ -328,9 +328,9 @@ def pftc_design(out_dir: Path) -> pd.DataFrame:
 def fdd_under_uncertainty(out_dir: Path, n: int, study_path: str) -> pd.DataFrame:
     """The FDD in the study `study_path` (configs/fault15.yaml: parameter uncertainty, noise,
     gyroscopic disturbance), its first n sampled flights with their fault and without."""
-    from qbjax.config import load_study
     from qbjax.core.scenario import no_fault
-    from qbjax.sampling import sample_scenarios
+    from qbjax.study import load_study
+    from qbjax.study.sampling import sample_scenarios
 
     study = load_study(study_path)
     faulty, _ = sample_scenarios(study, np.arange(n))

@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qbjax.config import parse_study
 from qbjax.core.reference import (
     WINDOWS,
     Square,
@@ -19,6 +18,7 @@ from qbjax.core.reference import (
 )
 from qbjax.core.trajectories import Circle, CsvTrajectory, FigureEight, Waypoints
 from qbjax.errors import ConfigError
+from qbjax.study import parse_study
 
 NAN = math.nan
 
@@ -247,7 +247,7 @@ def test_bad_reference_sections_are_named(ref, match):
 
 
 def test_a_reference_section_is_resolved_and_hashed():
-    from qbjax.config import study_hashes, study_to_dict
+    from qbjax.study import study_hashes, study_to_dict
 
     plain = parse_study({"controllers": ["smc"]})
     circ = parse_study({"controllers": ["smc"], "reference": {"kind": "circle", "radius": 1}})

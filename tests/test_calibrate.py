@@ -15,9 +15,9 @@ import pytest
 import yaml
 
 from qbjax import calibrate as cal
-from qbjax import calibrate_io as cio
+from qbjax.calibrate import config as cio
+from qbjax.calibrate.flight_tests import load_flight_tests
 from qbjax.errors import ConfigError
-from qbjax.flight_tests import load_flight_tests
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -102,7 +102,7 @@ def test_preset_study_flies_the_calibrations_scenarios(ft, tmp_path):
     vals = {"sensor_xy": 0.004, "sensor_z": 0.003, "bias_xy": 0.007}
     unit = pb.sampler(0, 3)
     got = pb.space.apply(jnp.asarray([vals[n] for n in pb.space.names]), unit)
-    from qbjax.sampling import make_sampler
+    from qbjax.study.sampling import make_sampler
 
     st = cio.calibrated_study(cc, vals).replace(seed=cc.seed)
     direct = make_sampler(st)(jnp.arange(3, dtype=jnp.int32))[0]
@@ -242,6 +242,28 @@ def test_bad_configs_are_refused_with_the_field(tmp_path, change, field):
     with pytest.raises(ConfigError) as e:
         cio.parse_calib_config(raw, file="bad.yaml")
     assert "bad.yaml" in str(e.value) and field in str(e.value)
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"lr": math.inf}, "calibrate.lr: must be a finite number"),
+    ({"duration": -math.inf}, "calibrate.duration: must be a finite number"),
+    ({"report": {"rollouts": 1e30}}, "calibrate.report.rollouts: at most"),
+    ({"stepz": 3}, "did you mean 'steps'"),
+])
+def test_non_finite_and_absurd_values_are_refused(tmp_path, change, match):
+    with pytest.raises(ConfigError, match=match) as e:
+        cio.parse_calib_config(_config(tmp_path, **change), file="bad.yaml")
+    assert "bad.yaml" in str(e.value)
+
+
+def test_duplicate_keys_and_non_utf8_files_are_refused(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("study: s.yaml\ncalibrate: {controller: smc, controller: flc}\n")
+    with pytest.raises(ConfigError, match="calibrate.controller: duplicate key"):
+        cio.load_calib_config(p)
+    p.write_bytes(b"study: s.yaml\ncalibrate: {controller: \xe9}\n")
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        cio.load_calib_config(p)
 
 
 def test_cli_refuses_a_bad_config_and_writes_nothing(tmp_path):
