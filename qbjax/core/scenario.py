@@ -8,6 +8,7 @@ swept under one compiled function.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -142,6 +143,28 @@ def fault_profile(fault: Fault, t) -> jnp.ndarray:
 def effectiveness(fault: Fault, t) -> jnp.ndarray:
     """(4,) effectiveness 1 - k_i * profile(t) of each rotor at time t (1 healthy, 0 lost)."""
     return 1.0 - fault.k * fault_profile(fault, t)
+
+
+class FaultKnowledge(NamedTuple):
+    """What an oracle controller is told of the fault at one instant (thesis §5.2.2).
+
+    Attributes:
+        known: whether the fault is known: from its onset on, if it has a loss.
+        loss: (4,) each rotor's current loss k_i(t) (0 before the onset).
+    """
+
+    known: jax.Array
+    loss: jax.Array
+
+
+def fault_knowledge(fault: Fault, t) -> FaultKnowledge:
+    """The `FaultKnowledge` of one rollout's true `fault` at time t.
+
+    The thesis' AFTC switches at the known time with the known magnitude; an intermittent
+    or incipient fault is told as it is at t, so the oracle compensates the current loss.
+    """
+    known = (t >= fault.onset) & jnp.any(fault.k > 0)
+    return FaultKnowledge(known, fault.k * fault_profile(fault, jnp.asarray(t, fault.k.dtype)))
 
 
 @jax.tree_util.register_dataclass
@@ -413,10 +436,10 @@ class Scenario:
         params: the true (sampled) plant parameters.
         fault: actuator faults.
         noise: sensor model.
-        dist: gyroscopic and wind disturbances.
+        disturbance: gyroscopic and wind disturbances.
         init: (12,) initial rigid-body state; zeros = resting on the ground at the origin.
         key: PRNG key data (2,) uint32 of the sensor noise; the rollout derives the
-            streams of `rough` from it too (separate streams, see `qbjax.core.rollout`).
+            streams of `rough` from it too (separate streams, see `qbjax.core.rng`).
         rough: turbulence, rotor noise and gain errors, ground effect; None (or None
             terms) for none.
     """
@@ -424,7 +447,7 @@ class Scenario:
     params: Params
     fault: Fault
     noise: Noise
-    dist: Disturbance
+    disturbance: Disturbance
     init: jax.Array
     key: jax.Array
     rough: Rough | None = None
@@ -434,7 +457,7 @@ class Scenario:
 
 
 def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
-                  noise: Noise | None = None, dist: Disturbance | None = None,
+                  noise: Noise | None = None, disturbance: Disturbance | None = None,
                   init=None, seed: int = 0, rough: Rough | None = None,
                   dtype=jnp.float32) -> Scenario:
     """One scenario, healthy, noiseless and undisturbed unless told otherwise."""
@@ -443,7 +466,7 @@ def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
         params=params,
         fault=fault if fault is not None else no_fault(dtype),
         noise=noise if noise is not None else no_noise(dtype),
-        dist=dist if dist is not None else no_disturbance(dtype),
+        disturbance=disturbance if disturbance is not None else no_disturbance(dtype),
         init=jnp.zeros(N_RIGID, dtype) if init is None else jnp.asarray(init, dtype),
         key=jax.random.key_data(jax.random.key(seed)),
         rough=rough,

@@ -111,7 +111,7 @@ def parse_reference(raw, where: Where, base: Path, sim):
         base: the folder a CSV file is relative to.
         sim: the flight's altitude and duration (a `qbjax.study.Sim`).
     """
-    from qbjax.core import reference as refmod
+    from qbjax.core import trajectories as refmod
 
     if raw is None:
         return None
