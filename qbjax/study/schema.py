@@ -31,6 +31,7 @@ from pydantic import (
     model_validator,
 )
 
+from qbjax.core.controllers import STUDY_OPTIONS, options
 from qbjax.core.params import PARAM_NAMES, Params
 from qbjax.core.scenario import CHANNEL_GROUPS, CHANNELS, DISTURBANCE_FIELDS, FAULT_SHAPE_NAMES
 from qbjax.study.base import (
@@ -200,19 +201,25 @@ class Sim(Section):
 # --- controllers -----------------------------------------------------------------------
 
 
+assert STUDY_OPTIONS == ("knowledge",), "ControllerEntry lists each study option"
+
+
 class ControllerEntry(Schema):
-    """One controller: a registry name, ``module:attribute`` or an entry point name."""
+    """One controller: a registry name, ``module:attribute`` or an entry point name, with
+    the options of `qbjax.core.controllers.STUDY_OPTIONS` (the registry checks which name
+    takes which)."""
 
     name: String
+    """Built-in (smc, aftc, ...), module:attribute, or a qbjax.controllers entry point."""
     label: String | None = None
-    knowledge: Literal["fdd", "oracle"] | None = None
+    """Its name in the results (default: the registered name it flies as)."""
+    knowledge: Literal[options("aftc")["knowledge"]] | None = None
+    """The aftc's fault knowledge: its own FDD, or the truth (oracle)."""
     gains: String | None = None
+    """Gains file, relative to the study file (default: gains_dir, else the defaults)."""
 
     @model_validator(mode="after")
     def _check(self):
-        if self.knowledge is not None and self.name not in ("aftc", "aftc_oracle"):
-            raise Invalid(f"only the aftc has a fault-knowledge source, not {self.name}",
-                          "knowledge")
         if self.label is not None and not _NAME_RE.match(self.label):
             raise Invalid("letters, digits, '_', '-' and '.' only", "label")
         return self

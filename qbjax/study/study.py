@@ -291,17 +291,21 @@ def resolve_study(f: StudyFile, *, file: str | None = None, base: Path | None = 
 
 
 def _controllers(entries, where: Where, base: Path, check_registry: bool):
-    from qbjax.core.controllers import REGISTRY
+    from qbjax.core.controllers import REGISTRY, STUDY_OPTIONS
     from qbjax.core.controllers import default_label as controller_label
+    from qbjax.core.controllers import resolve as registered_name
 
     specs = []
     for i, e in enumerate(entries):
         c = where[i]
         if isinstance(e, str):
             e = ControllerEntry(name=e)
-        name = e.name
-        if e.knowledge is not None:
-            name = "aftc_oracle" if e.knowledge == "oracle" else "aftc"
+        # Options (the aftc's fault knowledge) select the registered name it flies as.
+        opts = {k: getattr(e, k) for k in STUDY_OPTIONS if getattr(e, k) is not None}
+        try:
+            name = registered_name(e.name, **opts)
+        except ConfigError as exc:
+            raise c[next(iter(opts))].error(str(exc)) from None
         default_label = name
         if check_registry and name not in REGISTRY:
             # module:attribute or an entry point: imported and checked now, so that a typo
