@@ -73,8 +73,8 @@ from qbjax.core.scenario import (  # noqa: E402
     no_disturbance,
     stack,
 )
-from qbjax.plotting import REF_STYLE, STYLE  # noqa: E402
-from qbjax.tables import to_markdown, window_table  # noqa: E402
+from qbjax.report.figures import REF_STYLE, STYLE  # noqa: E402
+from qbjax.report.tables import to_markdown, window_table  # noqa: E402
 
 try:  # run as a script (studies/ on sys.path) or imported as studies.chapter4
     from flight_world import World, add_world_args, load_world  # noqa: E402
@@ -127,11 +127,11 @@ def build_cases(seeds: int, world: World | None = None):
     scs, names = [], []
     scs.append(make_scenario(p0, rough=calm)), names.append("nominal")
     scs.append(make_scenario(p1, rough=calm)), names.append("drag")
-    scs.append(make_scenario(p1, dist=gyro(0.0), rough=calm)), names.append("drag+gyro")
+    scs.append(make_scenario(p1, disturbance=gyro(0.0), rough=calm)), names.append("drag+gyro")
     for s in range(seeds):
         scs.append(make_scenario(p0, noise=noise, seed=s, rough=rough)), names.append("noise")
     for s in range(seeds):
-        scs.append(make_scenario(p1, noise=noise, dist=gyro(float(phases[s])),
+        scs.append(make_scenario(p1, noise=noise, disturbance=gyro(float(phases[s])),
                                  seed=s, rough=rough))
         names.append("drag+gyro+noise")
     return stack(scs), names

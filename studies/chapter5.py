@@ -80,8 +80,8 @@ from qbjax.core.scenario import (  # noqa: E402
     rotor_fault,
     stack,
 )
-from qbjax.plotting import STYLE, flight_figures  # noqa: E402
-from qbjax.tables import fmt_sig, to_markdown, window_table  # noqa: E402
+from qbjax.report.figures import STYLE, flight_figures  # noqa: E402
+from qbjax.report.tables import fmt_sig, to_markdown, window_table  # noqa: E402
 
 try:  # run as a script (studies/ on sys.path) or imported as studies.chapter5
     from flight_world import World, add_world_args, load_world  # noqa: E402
@@ -141,7 +141,8 @@ def build_cases(seeds: int, world: World | None = None):
         names.append("fault")
     for s in range(seeds):
         p, dist = disturbed(key, nominal, s)
-        scs.append(make_scenario(p, noise=noise, seed=s, fault=fault, dist=dist, rough=rough))
+        scs.append(make_scenario(p, noise=noise, seed=s, fault=fault, disturbance=dist,
+                                 rough=rough))
         names.append("fault+dist")
     return stack(scs), names
 
@@ -344,9 +345,9 @@ def pftc_design(out_dir: Path) -> pd.DataFrame:
 def fdd_under_uncertainty(out_dir: Path, n: int, study_path: str) -> pd.DataFrame:
     """The FDD in the study `study_path` (configs/fault15.yaml: parameter uncertainty, noise,
     gyroscopic disturbance), its first n sampled flights with their fault and without."""
-    from qbjax.config import load_study
     from qbjax.core.scenario import no_fault
-    from qbjax.sampling import sample_scenarios
+    from qbjax.study import load_study
+    from qbjax.study.sampling import sample_scenarios
 
     study = load_study(study_path)
     faulty, _ = sample_scenarios(study, np.arange(n))

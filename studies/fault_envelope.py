@@ -43,8 +43,8 @@ from qbjax.core.params import nominal_params  # noqa: E402
 from qbjax.core.reference import Square  # noqa: E402
 from qbjax.core.rollout import SimConfig, make_rollout  # noqa: E402
 from qbjax.core.scenario import make_scenario, rotor_fault, stack  # noqa: E402
-from qbjax.plotting import STYLE  # noqa: E402
-from qbjax.tables import to_markdown  # noqa: E402
+from qbjax.report.figures import STYLE  # noqa: E402
+from qbjax.report.tables import to_markdown  # noqa: E402
 
 try:  # run as a script (studies/ on sys.path) or imported as studies.fault_envelope
     from flight_world import add_world_args, load_world  # noqa: E402

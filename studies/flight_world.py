@@ -9,8 +9,8 @@ turbulent force and torque, per-rotor thrust noise and gain error, ground effect
 ``turb_*``, ``rotor_*`` and ``ground_effect_*`` keys). The preset's gyroscopic entries are
 the random Omega of the sweep studies; the thesis studies keep their own Omega design.
 
-The preset is read through the study parser and sampler (`qbjax.config.parse_study`,
-`qbjax.sampling.sample_scenarios`), so its keys mean exactly what they mean in a study
+The preset is read through the study parser and sampler (`qbjax.study.parse_study`,
+`qbjax.study.sampling.sample_scenarios`), so its keys mean exactly what they mean in a study
 file. ``--world calm`` (the default) builds `default_noise()` and no rough terms: the
 scenarios, and so the results, of the scripts as they were.
 """
@@ -79,8 +79,8 @@ def load_world(name: str = "calm", preset: str | Path = DEFAULT_PRESET) -> World
         return World("calm", None, default_noise(), None)
     if name != "flight":
         raise ValueError(f"--world: one of {WORLDS}, got {name!r}")
-    from qbjax.config import parse_study
-    from qbjax.sampling import sample_scenarios
+    from qbjax.study import parse_study
+    from qbjax.study.sampling import sample_scenarios
 
     path = Path(preset).resolve()
     data = yaml.safe_load(path.read_text()) or {}

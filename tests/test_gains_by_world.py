@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-from qbjax import calibrate_io as cio
-from qbjax.config import load_gains, load_study, study_hashes
+from qbjax.calibrate import config as cio
 from qbjax.core.controllers import get_controller
+from qbjax.study import load_gains, load_study, study_hashes
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIGS = REPO / "configs"

@@ -10,12 +10,13 @@ import pandas as pd
 import pytest
 import yaml
 
-from qbjax import tables as T
 from qbjax.cli.main import main
-from qbjax.config import parse_study
 from qbjax.core.rollout import reference_rows
 from qbjax.report import build_report, spearman
-from qbjax.sweep import sim_config, sweep
+from qbjax.report import tables as T
+from qbjax.study import parse_study
+from qbjax.sweep import run as sweep
+from qbjax.sweep import sim_config
 
 TINY = {
     "name": "tiny",
@@ -259,7 +260,7 @@ def test_a_study_without_faults_or_traces_leaves_those_figures_out(results, tmp_
 
 
 def test_tuning_folder_gives_history_and_before_after(tmp_path):
-    from qbjax.tune_io import compare
+    from qbjax.tune import compare
 
     folder = tmp_path / "tuning"
     folder.mkdir()
@@ -297,9 +298,9 @@ def test_tuning_folder_gives_history_and_before_after(tmp_path):
 
 
 def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
-    from qbjax.config import save_gains
     from qbjax.core.controllers import get_controller
     from qbjax.report import gains_flown, load_sweep
+    from qbjax.study import save_gains
 
     res = tmp_path / "res"
     shutil.copytree(results, res, ignore=shutil.ignore_patterns("parts"))
@@ -309,6 +310,16 @@ def test_gains_flown_are_checked_against_the_defaults(results, tmp_path):
     save_gains("bsc", type(g)(**{f: 2 * getattr(g, f) for f in g.__dataclass_fields__}),
                res / "gains" / "bsc.yaml")
     assert gains_flown(load_sweep(res))["bsc"] != "default"
+
+
+def test_the_report_reads_a_sweep_through_the_sweeps_folder_model(results):
+    # One model of a results folder: the report's loader returns the sweep's SweepResult
+    # itself, not a copy of its fields (test_sweep checks that both read the same data).
+    from qbjax.report import load_sweep
+    from qbjax.sweep import SweepResult
+
+    loaded = load_sweep(results)
+    assert type(loaded) is SweepResult and loaded.complete
 
 
 def test_sensitivity_enters_phases_as_sine_and_cosine_and_corrects_for_many_tests():
@@ -342,7 +353,7 @@ def test_sensitivity_enters_phases_as_sine_and_cosine_and_corrects_for_many_test
 
 
 def test_heatmap_prints_n_in_every_cell_and_greys_small_cells():
-    from qbjax import report_figures as rf
+    from qbjax.report.figures import sweep as rf
 
     xe, ye = np.array([0.0, 0.3, 0.6]), np.array([10.0, 40.0, 70.0])
     n = np.array([[25, 5], [0, 40]])

@@ -69,7 +69,7 @@ def add_parser(sub) -> None:
 
 
 def _arguments(p) -> None:
-    p.add_argument("config", help="study YAML file (see qbjax.config)")
+    p.add_argument("config", help="study YAML file (see qbjax.study)")
     p.add_argument("--out", default=None, help="results folder (overrides `output`)")
     p.add_argument("--n", type=int, default=None, help="rollouts per controller")
     p.add_argument("--chunk", type=int, default=None,
@@ -116,7 +116,7 @@ def _default_host_devices() -> None:
     """One CPU device per core (up to 8): a sweep on a laptop then flies on every core.
 
     Only where it is still possible and nobody chose otherwise: not once the JAX backend has
-    started (e.g. `qbjax.sweep` called from a program that used JAX), and not when XLA_FLAGS
+    started (e.g. `qbjax.sweep.run` called from a program that used JAX), and not when XLA_FLAGS
     sets a host device count. Results do not depend on the device count.
     """
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
@@ -229,7 +229,7 @@ def run(args) -> int:
     _setup_backend(args)
     if args.no_compile_cache and args.compile_cache:
         raise ConfigError("--compile-cache and --no-compile-cache: choose one")
-    from qbjax.config import load_study
+    from qbjax.study import load_study
 
     if args.n is not None and args.n < 1:
         raise ConfigError(f"--n: must be >= 1, got {args.n}")
@@ -250,8 +250,8 @@ def run(args) -> int:
         SweepOutputError,
         SweepPartError,
         format_summary,
-        sweep,
     )
+    from qbjax.sweep import run as sweep
 
     if args.shard is not None:
         i, k = args.shard

@@ -8,6 +8,7 @@ swept under one compiled function.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -144,6 +145,28 @@ def effectiveness(fault: Fault, t) -> jnp.ndarray:
     return 1.0 - fault.k * fault_profile(fault, t)
 
 
+class FaultKnowledge(NamedTuple):
+    """What an oracle controller is told of the fault at one instant (thesis §5.2.2).
+
+    Attributes:
+        known: whether the fault is known: from its onset on, if it has a loss.
+        loss: (4,) each rotor's current loss k_i(t) (0 before the onset).
+    """
+
+    known: jax.Array
+    loss: jax.Array
+
+
+def fault_knowledge(fault: Fault, t) -> FaultKnowledge:
+    """The `FaultKnowledge` of one rollout's true `fault` at time t.
+
+    The thesis' AFTC switches at the known time with the known magnitude; an intermittent
+    or incipient fault is told as it is at t, so the oracle compensates the current loss.
+    """
+    known = (t >= fault.onset) & jnp.any(fault.k > 0)
+    return FaultKnowledge(known, fault.k * fault_profile(fault, jnp.asarray(t, fault.k.dtype)))
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Noise:
@@ -172,6 +195,38 @@ DEFAULT_SENSOR_SIGMA: tuple[float, ...] = (
 (the Qball-X4's position source); 5 mrad (0.3 deg) on attitude and 0.02 rad/s on rates are
 those of a MEMS IMU after the usual complementary filtering.
 """
+
+
+CHANNELS: tuple[str, ...] = (
+    "x", "xd", "y", "yd", "z", "zd", "theta", "thetad", "phi", "phid", "psi", "psid",
+)
+"""Rigid-body state channels in the plant's order: what the sensors measure (`Noise`) and
+the initial state; a study file names them."""
+
+CHANNEL_GROUPS: dict[str, tuple[str, ...]] = {
+    "position": ("x", "y", "z"),
+    "velocity": ("xd", "yd", "zd"),
+    "attitude": ("theta", "phi", "psi"),
+    "rates": ("thetad", "phid", "psid"),
+    "all": CHANNELS,
+}
+"""Named groups of `CHANNELS` (a study's noise section sets a group at once)."""
+
+FAULT_SHAPE_NAMES: tuple[str, ...] = tuple(FAULT_SHAPES)
+"""The fault shapes by name, in the order of their codes (`Fault.shape`)."""
+
+DISTURBANCE_FIELDS: tuple[str, ...] = (
+    "gyro_mean", "gyro_amp", "gyro_freq", "gyro_phase",
+    "wind_x", "wind_y", "wind_z", "gust_x", "gust_y", "gust_z", "gust_freq", "gust_phase",
+    "turb_force_sigma_x", "turb_force_sigma_y", "turb_force_sigma_z", "turb_force_tau",
+    "turb_torque_sigma_theta", "turb_torque_sigma_phi", "turb_torque_sigma_psi",
+    "turb_torque_tau", "rotor_noise_sigma", "rotor_noise_tau", "rotor_gain_std",
+    "ground_effect_radius", "ground_effect_height",
+)
+"""The scalar disturbance factors by name: `Disturbance` with wind and gust split by axis,
+then the terms of a real indoor flight (`Rough`: turbulent force and torque per axis, rotor
+thrust noise, thrust-gain error, ground effect). Study files and the ``dist_*`` columns
+use these names."""
 
 
 def default_noise(scale: float = 1.0, dtype=jnp.float32) -> Noise:
@@ -381,10 +436,10 @@ class Scenario:
         params: the true (sampled) plant parameters.
         fault: actuator faults.
         noise: sensor model.
-        dist: gyroscopic and wind disturbances.
+        disturbance: gyroscopic and wind disturbances.
         init: (12,) initial rigid-body state; zeros = resting on the ground at the origin.
         key: PRNG key data (2,) uint32 of the sensor noise; the rollout derives the
-            streams of `rough` from it too (separate streams, see `qbjax.core.rollout`).
+            streams of `rough` from it too (separate streams, see `qbjax.core.rng`).
         rough: turbulence, rotor noise and gain errors, ground effect; None (or None
             terms) for none.
     """
@@ -392,7 +447,7 @@ class Scenario:
     params: Params
     fault: Fault
     noise: Noise
-    dist: Disturbance
+    disturbance: Disturbance
     init: jax.Array
     key: jax.Array
     rough: Rough | None = None
@@ -402,7 +457,7 @@ class Scenario:
 
 
 def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
-                  noise: Noise | None = None, dist: Disturbance | None = None,
+                  noise: Noise | None = None, disturbance: Disturbance | None = None,
                   init=None, seed: int = 0, rough: Rough | None = None,
                   dtype=jnp.float32) -> Scenario:
     """One scenario, healthy, noiseless and undisturbed unless told otherwise."""
@@ -411,7 +466,7 @@ def make_scenario(params: Params | None = None, *, fault: Fault | None = None,
         params=params,
         fault=fault if fault is not None else no_fault(dtype),
         noise=noise if noise is not None else no_noise(dtype),
-        dist=dist if dist is not None else no_disturbance(dtype),
+        disturbance=disturbance if disturbance is not None else no_disturbance(dtype),
         init=jnp.zeros(N_RIGID, dtype) if init is None else jnp.asarray(init, dtype),
         key=jax.random.key_data(jax.random.key(seed)),
         rough=rough,
