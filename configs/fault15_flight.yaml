@@ -5,7 +5,12 @@
 name: fault15_flight
 seed: 2011
 rollouts: 1000
-controllers: [flc, smc, bsc, pftc, aftc]
+controllers:
+- {name: flc, gains: gains/flc.yaml}
+- smc
+- bsc
+- {name: pftc, gains: gains/pftc.yaml}
+- {name: aftc, gains: gains/aftc.yaml}
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:
   m: {dist: uniform, pct: 10}

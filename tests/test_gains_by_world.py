@@ -95,6 +95,15 @@ def test_shipped_studies_pick_their_world():
         assert calm["tune"] == rough["tune"], c
 
 
+def _absolute_gains(file):
+    """A study file's data with its explicit gains paths made absolute."""
+    data = yaml.safe_load(Path(file).read_text())
+    data["controllers"] = [e if isinstance(e, str) else
+                           {**e, "gains": str((Path(file).parent / e["gains"]).resolve())}
+                           for e in data["controllers"]]
+    return data
+
+
 def test_generator_writes_the_worlds_gains_dir(tmp_path):
     """`qbjax calibrate`'s study writer names gains_<preset stem>; the shipped calibrated
     studies are what it writes from the shipped preset (apart from the header)."""
@@ -106,7 +115,15 @@ def test_generator_writes_the_worlds_gains_dir(tmp_path):
         g = dataclasses.replace(gen, file=str(tmp_path / Path(gen.file).name))
         raw = cio.generate_study(g, sections, cc.preset, f"Study {g.name}.")
         assert raw["gains_dir"] == "gains_flight"
-        assert yaml.safe_load(Path(g.file).read_text()) == shipped
+        assert _absolute_gains(g.file) == _absolute_gains(gen.file)
+        # A controller not tuned in this world flies its calm-tuned gains, named in the file.
+        for entry in shipped["controllers"]:
+            name = entry if isinstance(entry, str) else entry["name"]
+            tuned = (CONFIGS / "gains_flight" / f"{name}.yaml").is_file()
+            calm = (CONFIGS / "gains" / f"{name}.yaml").is_file()
+            assert isinstance(entry, dict) == (calm and not tuned), entry
+            if isinstance(entry, dict):
+                assert Path(gen.file).parent / entry["gains"] == CONFIGS / "gains" / f"{name}.yaml"
     other = tmp_path / "windy.yaml"
     raw = cio.generate_study(dataclasses.replace(cc.studies[0], file=str(tmp_path / "w.yaml")),
                              sections, str(other), "Study w.")
