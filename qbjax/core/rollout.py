@@ -35,6 +35,9 @@ Physics step: 2.5 ms RK4, control at 200 Hz (2 substeps). `studies/convergence.p
 step: the airborne SMC square then moves by under 3e-7 m (float64), far below sensor noise;
 touchdown is resolved to first order only (the ground contact is not located within a step),
 so the whole flight, landing included, moves by up to 2e-4 m.
+
+The module is the rollout's settings and its time loop, one program traced as a whole:
+what could stand alone (noise streams, crash rules, metrics, FDD scoring) lives beside it.
 """
 
 from __future__ import annotations
