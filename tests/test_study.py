@@ -172,7 +172,7 @@ def test_cli_schema_writes_the_schema(tmp_path, capsys):
 def test_sim_config_is_built_from_the_sim_section():
     import math
 
-    from qbjax.core.reference import Circle
+    from qbjax.core.trajectories import Circle
 
     s = parse_study({"controllers": ["smc"], "sim": {"duration": 40.0, "physics_rate": 800,
                                                      "control_rate": 200, "tilt_crash": 45},
