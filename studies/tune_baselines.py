@@ -282,13 +282,14 @@ def markdown(fin: pd.DataFrame) -> str:
                      for _, r in g[~g["complete"]].iterrows()]
         partial_note |= bool((~g["complete"]).any())
         reach = g["flights_to_cmaes_median"].to_numpy()
-        rs = ", ".join("never" if not math.isfinite(r) and c else
+        no_target = bool(g["cmaes_median_final"].isna().all())  # no finished CMA-ES cell
+        rs = "no CMA-ES run" if no_target else ", ".join("never" if not math.isfinite(r) and c else
                        "not yet*" if not math.isfinite(r) else str(int(r))
                        for r, c in zip(reach, g["complete"], strict=True))
         rd = done["flights_to_cmaes_median"].to_numpy()
         med = np.median(np.where(np.isfinite(rd), rd, np.inf)) if len(rd) else math.nan
-        med_s = ("never" if med == math.inf else "-" if not math.isfinite(med)
-                 else f"{med:.0f}")
+        med_s = ("-" if no_target or not math.isfinite(med) and med != math.inf
+                 else "never" if med == math.inf else f"{med:.0f}")
         stat = (f"{_mm(float(np.median(v)))} [{_mm(float(v.min()))}, {_mm(float(v.max()))}]"
                 if len(v) else "-")
         lines.append(
