@@ -323,10 +323,13 @@ def figure(cur: pd.DataFrame, path: Path) -> None:
                     label=f"{LABELS[method]} (median of {int(c['n_seeds'].iloc[0])})")
             ax.fill_between(c["flights"], c["min"] * 1e3, c["max"] * 1e3, step="post",
                             color=col, alpha=0.2, lw=0)
-            for k in [x for x in c.columns if x.endswith("_partial")]:
+            # (the concatenated curves carry every partial column: only this cell's count)
+            for k in [x for x in c.columns if x.endswith("_partial") and c[x].notna().any()]:
                 ax.step(c["flights"], c[k] * 1e3, where="post", color=col, lw=0.8, ls="--",
                         label=f"{LABELS[method]}, {k[:-8]} (stopped early)")
         ax.set_title(name.upper())
+        if ax is not axes[0][0] and any(ln.get_linestyle() == "--" for ln in ax.get_lines()):
+            ax.legend(fontsize=6)  # a run stopped early: say which, where it is drawn
         ax.set_xlabel("training flights flown")
         ax.set_yscale("log")
         fmt = matplotlib.ticker.FormatStrFormatter("%.3g")
