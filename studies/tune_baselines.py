@@ -297,9 +297,31 @@ def markdown(fin: pd.DataFrame) -> str:
             f"| {_mm(float(g['val_start'].iloc[0]))} | {', '.join(per_seed)} "
             f"| {stat} | {rs} | {med_s} |")
     if partial_note:
-        lines += ["", "\\* a gradient run stopped before its budget (the afternoon's CPU): "
+        lines += ["", "\\* a gradient run stopped before its budget (time on a shared CPU): "
                   "its best validated loss at the flights it reached; it enters neither the "
                   "medians nor the seed counts."]
+    return "\n".join(lines) + "\n"
+
+
+def along_the_way(cur: pd.DataFrame, at=(20, 60, 120, 240, 480)) -> str:
+    """The loss against flights flown as a table: median [min, max] over the finished seeds
+    of the best validated loss after each of `at` training flights."""
+    lines = ["Best validated loss [mm] after a number of training flights: median [min, max] "
+             "over the finished seeds (the curves of `loss.png`, `curves.csv`).", "",
+             "| controller | method | seeds | " + " | ".join(f"{a} flights" for a in at) + " |",
+             "|---|---|---|" + "---|" * len(at)]
+    for (name, method), c in cur.groupby(["controller", "method"], sort=False):
+        c = c.set_index("flights")
+        cells = []
+        for a in at:
+            if a not in c.index:
+                cells.append("-")
+                continue
+            r = c.loc[a]
+            cells.append(f"{_mm(r['median'])} [{_mm(r['min'])}, {_mm(r['max'])}]"
+                         if r["n_seeds"] > 1 else _mm(r["median"]))
+        lines.append(f"| {name} | {LABELS.get(method, method)} | {int(c['n_seeds'].iloc[0])} | "
+                     + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -358,7 +380,7 @@ def report(names) -> None:
     fin = finals(cells)
     write_csv(cur, OUT / "curves.csv")
     write_csv(fin, OUT / "final.csv")
-    md = markdown(fin)
+    md = markdown(fin) + "\n" + along_the_way(cur)
     (OUT / "summary.md").write_text(md)
     figure(cur, OUT / "loss.png")
     print(md)
