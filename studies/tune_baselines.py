@@ -26,7 +26,8 @@ against flights flown is that best validated loss so far.
 Writes ``results/tuning/baselines/``: ``<name>/<method>_s<k>.csv`` (the history of one
 cell) and ``<name>/<method>_s<k>_gains.yaml`` (its best gains); ``curves.csv`` (the best
 validated loss of every cell on a grid of flights, with the median, min and max over
-seeds), ``final.csv`` (final losses per cell), ``summary.md`` (table) and ``loss.png``
+seeds), ``final.csv`` (final losses per cell), ``summary.md`` (tables: the final losses, and
+the loss after 20 to 480 flights) and ``loss.png``
 (median line and min-max band per method, one panel per controller). A cell whose history
 exists is not run again (a killed batch resumes where it stopped; the gradient cells also
 from their checkpoint). A gradient cell not finished when the report is made enters it
