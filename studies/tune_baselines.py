@@ -26,7 +26,8 @@ against flights flown is that best validated loss so far.
 Writes ``results/tuning/baselines/``: ``<name>/<method>_s<k>.csv`` (the history of one
 cell) and ``<name>/<method>_s<k>_gains.yaml`` (its best gains); ``curves.csv`` (the best
 validated loss of every cell on a grid of flights, with the median, min and max over
-seeds), ``final.csv`` (final losses per cell), ``summary.md`` (table) and ``loss.png``
+seeds), ``final.csv`` (final losses per cell), ``summary.md`` (tables: the final losses, and
+the loss after 20 to 480 flights) and ``loss.png``
 (median line and min-max band per method, one panel per controller). A cell whose history
 exists is not run again (a killed batch resumes where it stopped; the gradient cells also
 from their checkpoint). A gradient cell not finished when the report is made enters it
@@ -282,13 +283,14 @@ def markdown(fin: pd.DataFrame) -> str:
                      for _, r in g[~g["complete"]].iterrows()]
         partial_note |= bool((~g["complete"]).any())
         reach = g["flights_to_cmaes_median"].to_numpy()
-        rs = ", ".join("never" if not math.isfinite(r) and c else
+        no_target = bool(g["cmaes_median_final"].isna().all())  # no finished CMA-ES cell
+        rs = "no CMA-ES run" if no_target else ", ".join("never" if not math.isfinite(r) and c else
                        "not yet*" if not math.isfinite(r) else str(int(r))
                        for r, c in zip(reach, g["complete"], strict=True))
         rd = done["flights_to_cmaes_median"].to_numpy()
         med = np.median(np.where(np.isfinite(rd), rd, np.inf)) if len(rd) else math.nan
-        med_s = ("never" if med == math.inf else "-" if not math.isfinite(med)
-                 else f"{med:.0f}")
+        med_s = ("-" if no_target or not math.isfinite(med) and med != math.inf
+                 else "never" if med == math.inf else f"{med:.0f}")
         stat = (f"{_mm(float(np.median(v)))} [{_mm(float(v.min()))}, {_mm(float(v.max()))}]"
                 if len(v) else "-")
         lines.append(
@@ -296,9 +298,31 @@ def markdown(fin: pd.DataFrame) -> str:
             f"| {_mm(float(g['val_start'].iloc[0]))} | {', '.join(per_seed)} "
             f"| {stat} | {rs} | {med_s} |")
     if partial_note:
-        lines += ["", "\\* a gradient run stopped before its budget (the afternoon's CPU): "
+        lines += ["", "\\* a gradient run stopped before its budget (time on a shared CPU): "
                   "its best validated loss at the flights it reached; it enters neither the "
                   "medians nor the seed counts."]
+    return "\n".join(lines) + "\n"
+
+
+def along_the_way(cur: pd.DataFrame, at=(20, 60, 120, 240, 480)) -> str:
+    """The loss against flights flown as a table: median [min, max] over the finished seeds
+    of the best validated loss after each of `at` training flights."""
+    lines = ["Best validated loss [mm] after a number of training flights: median [min, max] "
+             "over the finished seeds (the curves of `loss.png`, `curves.csv`).", "",
+             "| controller | method | seeds | " + " | ".join(f"{a} flights" for a in at) + " |",
+             "|---|---|---|" + "---|" * len(at)]
+    for (name, method), c in cur.groupby(["controller", "method"], sort=False):
+        c = c.set_index("flights")
+        cells = []
+        for a in at:
+            if a not in c.index:
+                cells.append("-")
+                continue
+            r = c.loc[a]
+            cells.append(f"{_mm(r['median'])} [{_mm(r['min'])}, {_mm(r['max'])}]"
+                         if r["n_seeds"] > 1 else _mm(r["median"]))
+        lines.append(f"| {name} | {LABELS.get(method, method)} | {int(c['n_seeds'].iloc[0])} | "
+                     + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -322,10 +346,13 @@ def figure(cur: pd.DataFrame, path: Path) -> None:
                     label=f"{LABELS[method]} (median of {int(c['n_seeds'].iloc[0])})")
             ax.fill_between(c["flights"], c["min"] * 1e3, c["max"] * 1e3, step="post",
                             color=col, alpha=0.2, lw=0)
-            for k in [x for x in c.columns if x.endswith("_partial")]:
+            # (the concatenated curves carry every partial column: only this cell's count)
+            for k in [x for x in c.columns if x.endswith("_partial") and c[x].notna().any()]:
                 ax.step(c["flights"], c[k] * 1e3, where="post", color=col, lw=0.8, ls="--",
                         label=f"{LABELS[method]}, {k[:-8]} (stopped early)")
         ax.set_title(name.upper())
+        if ax is not axes[0][0] and any(ln.get_linestyle() == "--" for ln in ax.get_lines()):
+            ax.legend(fontsize=6)  # a run stopped early: say which, where it is drawn
         ax.set_xlabel("training flights flown")
         ax.set_yscale("log")
         fmt = matplotlib.ticker.FormatStrFormatter("%.3g")
@@ -354,7 +381,7 @@ def report(names) -> None:
     fin = finals(cells)
     write_csv(cur, OUT / "curves.csv")
     write_csv(fin, OUT / "final.csv")
-    md = markdown(fin)
+    md = markdown(fin) + "\n" + along_the_way(cur)
     (OUT / "summary.md").write_text(md)
     figure(cur, OUT / "loss.png")
     print(md)
