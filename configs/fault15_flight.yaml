@@ -9,7 +9,7 @@ controllers:
 - {name: flc, gains: gains/flc.yaml}
 - smc
 - bsc
-- {name: pftc, gains: gains/pftc.yaml}
+- pftc
 - {name: aftc, gains: gains/aftc.yaml}
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:

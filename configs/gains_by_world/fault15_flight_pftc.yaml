@@ -1,11 +1,12 @@
-# PFTC with its calm-tuned gains (configs/gains/pftc.yaml) alone
-# (no flight-tuned ones), on 1000 scenarios of fault15_flight.yaml.
-# Written by `python studies/gains_by_world.py write --single`.
+# PFTC with its calm-tuned (configs/gains/pftc.yaml) and its flight-tuned (configs/gains_flight/pftc.yaml) gains,
+# paired on the same 1000 scenarios of fault15_flight.yaml (flight world).
+# Written by `python studies/gains_by_world.py write`.
 name: fault15_flight_pftc
 seed: 2011
 rollouts: 1000
 controllers:
 - {name: pftc, label: pftc_calm, gains: ../gains/pftc.yaml}
+- {name: pftc, label: pftc_flight, gains: ../gains_flight/pftc.yaml}
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:
   m: {dist: uniform, pct: 10}

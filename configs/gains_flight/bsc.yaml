@@ -23,7 +23,6 @@ meta:
   heldout: {rollouts: 200, crash_start: 0.0, crash_tuned: 0.0}
   installed_by: qbjax tune configs/tune_bsc_flight.yaml --install
   tuned_at: '2026-12-15T22:30:48Z'
-  log: results/tuning_flight/bsc.log
 alpha1: [4.736947536468506, 4.6994948387146, 12.249300956726074, 15.192708969116211, 15.496622085571289,
   2.0013275146484375]
 alpha2: [4.7369489669799805, 4.6994948387146, 12.249300956726074, 15.192708969116211, 15.496622085571289,

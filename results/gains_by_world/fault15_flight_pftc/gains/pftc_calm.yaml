@@ -1,4 +1,4 @@
-meta: {controller: pftc, label: pftc_calm, source: /work/wt/flightgains/configs/gains_by_world/../gains/pftc.yaml}
+meta: {controller: pftc, label: pftc_calm, source: /work/main/configs/gains_by_world/../gains/pftc.yaml}
 lam: [2.0238802433013916, 2.5699894428253174, 12.753687858581543, 8.007675170898438,
   8.00749397277832, 0.5233298540115356]
 kp: [0.21436388790607452, 2.3424413204193115, 11.645885467529297, 20.01847267150879,
