@@ -10,7 +10,7 @@ controllers:
 - smc
 - bsc
 - pftc
-- {name: aftc, gains: gains/aftc.yaml}
+- aftc
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:
   m: {dist: uniform, pct: 10}

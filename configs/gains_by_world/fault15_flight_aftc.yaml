@@ -1,11 +1,12 @@
-# AFTC with its calm-tuned gains (configs/gains/aftc.yaml) alone
-# (no flight-tuned ones), on 1000 scenarios of fault15_flight.yaml.
-# Written by `python studies/gains_by_world.py write --single`.
+# AFTC with its calm-tuned (configs/gains/aftc.yaml) and its flight-tuned (configs/gains_flight/aftc.yaml) gains,
+# paired on the same 1000 scenarios of fault15_flight.yaml (flight world).
+# Written by `python studies/gains_by_world.py write`.
 name: fault15_flight_aftc
 seed: 2011
 rollouts: 1000
 controllers:
 - {name: aftc, label: aftc_calm, gains: ../gains/aftc.yaml}
+- {name: aftc, label: aftc_flight, gains: ../gains_flight/aftc.yaml}
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:
   m: {dist: uniform, pct: 10}

@@ -1,4 +1,4 @@
-meta: {controller: aftc, label: aftc_calm, source: /work/wt/flightgains/configs/gains_by_world/../gains/aftc.yaml}
+meta: {controller: aftc, label: aftc_calm, source: /work/main/configs/gains_by_world/../gains/aftc.yaml}
 nominal:
   lam: [2.461622714996338, 0.6757587790489197, 8.575514793395996, 8.007333755493164,
     8.007621765136719, 0.5981889963150024]

@@ -1,0 +1,137 @@
+study:
+  name: fault15_flight
+  seed: 2011
+  rollouts: 1000
+  controllers:
+  - {name: flc, label: flc, gains: /work/main/configs/gains/flc.yaml}
+  - {name: smc, label: smc}
+  - {name: bsc, label: bsc}
+  - {name: pftc, label: pftc}
+  - {name: aftc, label: aftc, gains: /work/main/configs/gains/aftc.yaml}
+  sim: {duration: 84.0, physics_rate: 400.0, control_rate: 200.0, altitude: 0.5, drag: true,
+    dtype: float32, integrator: rk4, tilt_crash: 60.0, touchdown_crash: 1.0, flyaway: 3.0,
+    recovery_tol: 0.05}
+  params: {}
+  uncertainty:
+    m: {dist: uniform, low: 1.2797999999999998, high: 1.5642}
+    Jx: {dist: uniform, low: 0.027, high: 0.033}
+    Jy: {dist: uniform, low: 0.027, high: 0.033}
+    Jz: {dist: uniform, low: 0.036000000000000004, high: 0.044}
+    l: {dist: uniform, low: 0.19, high: 0.21000000000000002}
+    omega_act: {dist: uniform, low: 12.0, high: 18.0}
+    c: {dist: lognormal, median: 0.02, sigma: 0.28891787199461444, clip: 2.0}
+    Jr: {dist: uniform, low: 1.7e-05, high: 5.1e-05}
+    dx: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dy: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dz: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dtheta: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dphi: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+    dpsi: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+  noise:
+    delay: 0.0
+    x: {sigma: 0.002784359036013484, bias: 0.0}
+    xd: {sigma: 0.01, bias: 0.0}
+    y: {sigma: 0.002784359036013484, bias: 0.0}
+    yd: {sigma: 0.01, bias: 0.0}
+    z: {sigma: 0.0015922336606308818, bias: 0.0}
+    zd: {sigma: 0.01, bias: 0.0}
+    theta: {sigma: 0.005, bias: 0.0}
+    thetad: {sigma: 0.02, bias: 0.0}
+    phi: {sigma: 0.005, bias: 0.0}
+    phid: {sigma: 0.02, bias: 0.0}
+    psi: {sigma: 0.005, bias: 0.0}
+    psid: {sigma: 0.02, bias: 0.0}
+  disturbance:
+    gyro_mean: {dist: uniform, low: -50.0, high: 50.0}
+    gyro_amp: {dist: uniform, low: 0.0, high: 50.0}
+    gyro_freq: {dist: uniform, low: 0.1, high: 1.0}
+    gyro_phase: {dist: uniform, low: 0.0, high: 6.283185307179586}
+    turb_force_sigma_x: 0.11017012596130371
+    turb_force_sigma_y: 0.11017012596130371
+    turb_force_sigma_z: 0.15890344977378845
+    turb_force_tau: 5.318755626678467
+    turb_torque_sigma_theta: 0.28284990787506104
+    turb_torque_sigma_phi: 0.28284990787506104
+    turb_torque_sigma_psi: 0.1
+    turb_torque_tau: 0.1
+    rotor_noise_sigma: 0.042850397527217865
+    rotor_noise_tau: 0.05
+    rotor_gain_std: 0.02
+    ground_effect_radius: 0.127
+    ground_effect_height: 0.15
+  initial: {}
+  fault:
+    rotor: [4]
+    magnitude: 0.15
+    onset: 20.0
+    shape: [abrupt]
+    ramp: 1.0
+    period: 1.0
+    duty: 0.5
+    probability: 1.0
+  success: {crash_free: true, max_err: 0.5, rmse: null, pf_rmse: null, pf_max_err: null,
+    recovery_time: null}
+  groups: []
+  stats: {confidence: 0.95, bootstrap: 2000, baseline: smc}
+  record: {rollouts: 20, every: 0.1}
+  execution: {chunk: 1000}
+  output: results/fault15_flight
+  gains_dir: /work/main/configs/gains_flight
+tune:
+  controller: aftc
+  duration: 84.0
+  steps: 120
+  batch: 4
+  seed: 2012
+  lr: 0.1
+  warmup: 2
+  final_lr: 0.1
+  clip: 1.0
+  explode: 100.0
+  explode_window: 10
+  rollback: 0.5
+  smooth:
+  - [0.0, 1.0]
+  - [0.5, 0.0]
+  start: default
+  objective: {effort_weight: 0.02, envelope: 0.3, envelope_scale: 0.05, envelope_weight: 1.0,
+    crash_weight: 1.0, rate_weight: 0.02, aggregate: mean, alpha: 0.2}
+  bounds:
+    ratio: 10.0
+    fields:
+      fdd: {fixed: true}
+      k_max: {fixed: true}
+      nominal.lam:
+        lo: [0.2, 0.2, 0.4, 0.8, 0.8, 0.4]
+        hi: [20, 20, 40, 8.008, 8.008, 40]
+      nominal.kp:
+        lo: [0.05, 0.05, 0.2, 0.8, 0.8, 0.2]
+        hi: [5, 5, 20, 8.008, 8.008, 20]
+      nominal.ks:
+        lo: [0.003, 0.003, 0.2, 2, 2, 2]
+        hi: [0.3, 0.3, 20, 20.02, 20.02, 200]
+      nominal.delta:
+        lo: [0.01, 0.01, 0.05, 0.4995, 0.4995, 0.02]
+        hi: [1, 1, 5, 5, 5, 2]
+      reconf.lam:
+        lo: [0.2, 0.2, 0.4, 0.8, 0.8, 0.4]
+        hi: [20, 20, 40, 8.008, 8.008, 40]
+      reconf.kp:
+        lo: [0.1, 0.1, 0.4, 2, 2, 0.2]
+        hi: [10, 10, 40, 20.02, 20.02, 20]
+      reconf.ks:
+        lo: [0.0101937, 0.0101937, 0.110363, 5.23118, 5.23118, 3.92339]
+        hi: [1.01937, 1.01937, 11.0363, 52.3641, 52.3641, 392.339]
+      reconf.delta:
+        lo: [0.0333333, 0.0333333, 0.0275906, 1.04519, 1.04519, 0.0392339]
+        hi: [3.33333, 3.33333, 2.75906, 10.4624, 10.4624, 3.92339]
+  validation: {rollouts: 64, every: 5, seed: 2013}
+  test: {rollouts: 1000}
+  baseline: {method: cmaes, batch: 1, popsize: 0, sigma0: 0.5, seed: 2014, every: 20,
+    rollouts: 480}
+  checkpoint_every: 5
+  remat: false
+  uncertainty:
+    omega_act: {dist: uniform, low: 11.25, high: 18.75}
+  output: results/tuning_flight/aftc
+  gains: configs/gains_flight/aftc.yaml
