@@ -5,12 +5,7 @@
 name: fault15_flight
 seed: 2011
 rollouts: 1000
-controllers:
-- {name: flc, gains: gains/flc.yaml}
-- smc
-- bsc
-- pftc
-- aftc
+controllers: [flc, smc, bsc, pftc, aftc]
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:
   m: {dist: uniform, pct: 10}

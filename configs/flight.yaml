@@ -5,11 +5,7 @@
 name: flight
 seed: 4
 rollouts: 200
-controllers:
-- {name: flc, gains: gains/flc.yaml}
-- smc
-- bsc
-- flc_att
+controllers: [flc, smc, bsc, flc_att]
 sim: {duration: 84.0, altitude: 0.4, drag: true}
 uncertainty:
   drag: {dist: uniform, pct: 50}

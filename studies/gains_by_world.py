@@ -31,6 +31,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import yaml
 
@@ -179,7 +180,7 @@ def _leaves(data, prefix=""):
         if isinstance(v, dict):
             yield from _leaves(v, f"{prefix}{k}.")
         else:
-            yield f"{prefix}{k}", [float(x) for x in (v if isinstance(v, list) else [v])]
+            yield f"{prefix}{k}", [float(x) for x in np.ravel(v)]  # matrices row by row
 
 
 def gains_side_by_side() -> str:

@@ -1,11 +1,12 @@
-# FLC with its calm-tuned gains (configs/gains/flc.yaml) alone
-# (no flight-tuned ones), on 1000 scenarios of fault15_flight.yaml.
-# Written by `python studies/gains_by_world.py write --single`.
+# FLC with its calm-tuned (configs/gains/flc.yaml) and its flight-tuned (configs/gains_flight/flc.yaml) gains,
+# paired on the same 1000 scenarios of fault15_flight.yaml (flight world).
+# Written by `python studies/gains_by_world.py write`.
 name: fault15_flight_flc
 seed: 2011
 rollouts: 1000
 controllers:
 - {name: flc, label: flc_calm, gains: ../gains/flc.yaml}
+- {name: flc, label: flc_flight, gains: ../gains_flight/flc.yaml}
 sim: {duration: 84.0, altitude: 0.5, drag: true}
 uncertainty:
   m: {dist: uniform, pct: 10}

@@ -3,6 +3,7 @@ seed: 2011
 rollouts: 1000
 controllers:
 - {name: flc, label: flc_calm, gains: gains/flc_calm.yaml}
+- {name: flc, label: flc_flight, gains: gains/flc_flight.yaml}
 sim: {duration: 84.0, physics_rate: 400.0, control_rate: 200.0, altitude: 0.5, drag: true,
   dtype: float32, integrator: rk4, tilt_crash: 60.0, touchdown_crash: 1.0, flyaway: 3.0,
   recovery_tol: 0.05}
@@ -71,4 +72,4 @@ stats: {confidence: 0.95, bootstrap: 2000, baseline: flc_calm}
 record: {rollouts: 0, every: 0.1}
 execution: {chunk: 1000}
 output: results/gains_by_world/fault15_flight_flc
-gains_dir: /work/wt/flightgains/configs/gains
+gains_dir: /work/main/configs/gains

@@ -1,4 +1,4 @@
-meta: {controller: flc, label: flc_calm, source: /work/wt/flightgains/configs/gains_by_world/../gains/flc.yaml}
+meta: {controller: flc, label: flc_calm, source: /work/main/configs/gains_by_world/../gains/flc.yaml}
 k:
 - [7.311892986297607, 38.21369552612305, 108.98515319824219, 109.96104431152344]
 - [6.477273941040039, 34.17842102050781, 85.05728912353516, 99.15288543701172]

@@ -1,0 +1,62 @@
+name: fault15_flc
+seed: 2011
+rollouts: 1000
+controllers:
+- {name: flc, label: flc_calm, gains: gains/flc_calm.yaml}
+- {name: flc, label: flc_flight, gains: gains/flc_flight.yaml}
+sim: {duration: 84.0, physics_rate: 400.0, control_rate: 200.0, altitude: 0.5, drag: true,
+  dtype: float32, integrator: rk4, tilt_crash: 60.0, touchdown_crash: 1.0, flyaway: 3.0,
+  recovery_tol: 0.05}
+params: {}
+uncertainty:
+  m: {dist: uniform, low: 1.2797999999999998, high: 1.5642}
+  Jx: {dist: uniform, low: 0.027, high: 0.033}
+  Jy: {dist: uniform, low: 0.027, high: 0.033}
+  Jz: {dist: uniform, low: 0.036000000000000004, high: 0.044}
+  l: {dist: uniform, low: 0.19, high: 0.21000000000000002}
+  omega_act: {dist: uniform, low: 12.0, high: 18.0}
+  c: {dist: lognormal, median: 0.02, sigma: 0.28891787199461444, clip: 2.0}
+  Jr: {dist: uniform, low: 1.7e-05, high: 5.1e-05}
+  dx: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+  dy: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+  dz: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+  dtheta: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+  dphi: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+  dpsi: {dist: uniform, low: 0.025, high: 0.07500000000000001}
+noise:
+  delay: 0.0
+  x: {sigma: 0.002, bias: 0.0}
+  xd: {sigma: 0.01, bias: 0.0}
+  y: {sigma: 0.002, bias: 0.0}
+  yd: {sigma: 0.01, bias: 0.0}
+  z: {sigma: 0.002, bias: 0.0}
+  zd: {sigma: 0.01, bias: 0.0}
+  theta: {sigma: 0.005, bias: 0.0}
+  thetad: {sigma: 0.02, bias: 0.0}
+  phi: {sigma: 0.005, bias: 0.0}
+  phid: {sigma: 0.02, bias: 0.0}
+  psi: {sigma: 0.005, bias: 0.0}
+  psid: {sigma: 0.02, bias: 0.0}
+disturbance:
+  gyro_mean: {dist: uniform, low: -50.0, high: 50.0}
+  gyro_amp: {dist: uniform, low: 0.0, high: 50.0}
+  gyro_freq: {dist: uniform, low: 0.1, high: 1.0}
+  gyro_phase: {dist: uniform, low: 0.0, high: 6.283185307179586}
+initial: {}
+fault:
+  rotor: [4]
+  magnitude: 0.15
+  onset: 20.0
+  shape: [abrupt]
+  ramp: 1.0
+  period: 1.0
+  duty: 0.5
+  probability: 1.0
+success: {crash_free: true, max_err: 0.5, rmse: null, pf_rmse: null, pf_max_err: null,
+  recovery_time: null}
+groups: []
+stats: {confidence: 0.95, bootstrap: 2000, baseline: flc_calm}
+record: {rollouts: 0, every: 0.1}
+execution: {chunk: 1000}
+output: results/gains_by_world/fault15_flc
+gains_dir: /work/main/configs/gains
