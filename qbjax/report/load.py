@@ -19,7 +19,7 @@ import pandas as pd
 import yaml
 
 from qbjax.errors import ConfigError
-from qbjax.sweep.folder import FINISHED_FILES, Layout, SweepResult, read_parquet
+from qbjax.sweep.folder import FINISHED_FILES, Layout, SweepResult, read_table, read_text
 
 TUNING_HISTORY = ("history.parquet", "history.csv")
 
@@ -27,20 +27,6 @@ TUNING_HISTORY = ("history.parquet", "history.csv")
 def _missing(folder: Path, name: str, what: str) -> ConfigError:
     return ConfigError(f"{folder / name}: missing; {folder} is not a complete {what} results "
                        f"folder (a report needs {name})")
-
-
-def _read_table(path: Path) -> pd.DataFrame:
-    try:
-        return read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
-    except Exception as exc:  # noqa: BLE001 - any reader failure is a bad input file
-        raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
-
-
-def _read_text(path: Path, parse):
-    try:
-        return parse(path.read_text(encoding="utf-8"))
-    except Exception as exc:  # noqa: BLE001
-        raise ConfigError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
 
 def result_kind(folder: str | os.PathLike) -> str:
@@ -81,7 +67,7 @@ def gains_flown(s: SweepResult) -> dict[str, str]:
             continue
         path = Layout(s.folder).gains(spec.label)
         try:
-            flown = _read_text(path, yaml.safe_load) if path.is_file() else None
+            flown = read_text(path, yaml.safe_load) if path.is_file() else None
             default = gains_to_data(get_controller(spec.name).default_gains())
         except (ConfigError, ImportError):
             flown, default = None, None
@@ -133,7 +119,7 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
     def first(stem, exts=(".parquet", ".csv")):
         for ext in exts:
             if (folder / f"{stem}{ext}").is_file():
-                return _read_table(folder / f"{stem}{ext}")
+                return read_table(folder / f"{stem}{ext}")
         return None
 
     hist = first("history")
@@ -160,7 +146,7 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
     gains = {}
     for label, name in (("tuned", "gains.yaml"), ("baseline", "baseline_gains.yaml")):
         if (folder / name).is_file():
-            g = _read_text(folder / name, yaml.safe_load)
+            g = read_text(folder / name, yaml.safe_load)
             if isinstance(g, Mapping):
                 gains[label] = {k: v for k, v in g.items() if k != "meta"}
                 controller = controller or (g.get("meta") or {}).get("controller")
@@ -179,6 +165,6 @@ def load_tuning(folder: str | os.PathLike) -> TuningData:
         except (ConfigError, ImportError):
             pass  # the starting gains are unknown here; the table shows what was tuned
     man = folder / "manifest.json"
-    manifest = _read_text(man, json.loads) if man.is_file() else {}
+    manifest = read_text(man, json.loads) if man.is_file() else {}
     return TuningData(folder, histories, heldout, summary, gains, controller, config_text,
                       manifest)

@@ -233,14 +233,14 @@ def read_runs(folder: Path) -> list[dict[str, Any]]:
 # --- The loaded model --------------------------------------------------------------------
 
 
-def _read_table(path: Path) -> pd.DataFrame:
+def read_table(path: Path) -> pd.DataFrame:
     try:
         return read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a bad input file
         raise FolderError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
 
-def _read_text(path: Path, parse):
+def read_text(path: Path, parse):
     try:
         return parse(path.read_text(encoding="utf-8"))
     except Exception as exc:  # noqa: BLE001
@@ -317,21 +317,21 @@ class SweepResult:
             if not (folder / name).is_file():
                 raise _missing(folder, name)
         cfg_path = folder / CONFIG
-        config_text = _read_text(cfg_path, str)
-        config = _read_text(cfg_path, yaml.safe_load)
+        config_text = read_text(cfg_path, str)
+        config = read_text(cfg_path, yaml.safe_load)
         if not isinstance(config, Mapping):
             raise FolderError(f"{cfg_path}: not a study config")
         study = parse_study(config, file=str(cfg_path), base=folder, check_registry=False)
         if finished:
-            manifest = _read_text(folder / MANIFEST, json.loads)
-            rollouts = _read_table(folder / ROLLOUTS)
-            summary = _read_table(folder / SUMMARY)
-            paired = _read_table(folder / PAIRED)
+            manifest = read_text(folder / MANIFEST, json.loads)
+            rollouts = read_table(folder / ROLLOUTS)
+            summary = read_table(folder / SUMMARY)
+            paired = read_table(folder / PAIRED)
             traces = None
             if study.record.rollouts > 0:
                 if not (folder / TRACES).is_file():
                     raise _missing(folder, TRACES)
-                traces = _read_table(folder / TRACES)
+                traces = read_table(folder / TRACES)
         else:
             manifest = summary = paired = traces = None
             rollouts = _partial_rollouts(folder, study)

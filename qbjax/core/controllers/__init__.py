@@ -39,7 +39,8 @@ _PKG = "qbjax.core.controllers"
 
 @dataclasses.dataclass(frozen=True)
 class Factory:
-    """A built-in controller: ``<module>.make_controller(**options)``, imported on first use.
+    """A built-in controller: ``<module>.make_controller(**options)`` (or, for a module
+    whose controller takes no options, its ``CONTROLLER``), imported on first use.
 
     Attributes:
         module: the module of this package (e.g. ``"aftc"``).
@@ -54,8 +55,10 @@ class Factory:
         return f"{_PKG}.{self.module}"
 
     def __call__(self) -> Controller:
-        build = importlib.import_module(self.module_name).make_controller
-        return build(**dict(self.options))
+        module = importlib.import_module(self.module_name)
+        if not self.options and not hasattr(module, "make_controller"):
+            return module.CONTROLLER  # a controller without options is its module's one
+        return module.make_controller(**dict(self.options))
 
 
 def _factory(module: str, **options) -> Factory:

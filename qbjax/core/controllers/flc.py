@@ -266,8 +266,3 @@ CONTROLLER = Controller(
     control=control,
     diagnostics=diagnostics,
 )
-
-
-def make_controller() -> Controller:
-    """The registry's factory (no options)."""
-    return CONTROLLER
