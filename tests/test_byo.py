@@ -336,13 +336,15 @@ def test_every_column_of_the_written_tables_is_documented(swept):
     assert undocumented(["rmse", "win_mean_5_15_x", "made_up"]) == ["made_up"]
     assert (ROOT / "docs" / "columns.md").read_text() == markdown()
     # So do the summary and paired tables (tests/test_columns.py: every family of columns).
-    for name in ("summary", "paired"):
+    for name in ("summary", "paired", "envelope"):
         t = pd.read_parquet(swept / f"{name}.parquet")
         assert undocumented(t.columns, name) == [], name
         assert set(json.loads(t.attrs["columns"])) == set(t.columns), name
     docs = json.loads(pd.read_parquet(swept / "summary.parquet").attrs["columns"])
     assert docs["rmse_mean_nocrash_hi"]["unit"] == "m"
     assert docs["recovery_km_median"]["unit"] == "s"
+    docs = json.loads(pd.read_parquet(swept / "envelope.parquet").attrs["columns"])
+    assert docs["rollout"]["unit"] == "" and docs["0.5"]["unit"] == "m"
 
 
 def test_a_result_shows_its_summary_as_html_in_notebooks(swept):

@@ -162,17 +162,31 @@ def test_figure_data_match_the_rollouts(results, report):
     y = np.where(d["crashed"], np.inf, d["rmse"])
     got = sens[(sens["controller"] == "bsc") & (sens["factor"] == "fault_k")].iloc[0]
     assert got["rho"] == pytest.approx(spearmanr(d["fault_k"], y).statistic, abs=1e-12)
+    # The envelope is over every rollout (12 per controller), not the 3 recorded ones.
     env = pd.read_csv(report / "tables" / "envelope.csv")
+    assert set(env["controller"]) == {"smc", "bsc"} and env["n"].max() == 12
+    wide = pd.read_parquet(results / "envelope.parquet")
     tr = pd.read_parquet(results / "traces.parquet")
-    assert set(env["controller"]) == {"smc", "bsc"} and env["n"].max() == 3
     crash = r.set_index(["controller", "rollout"])["crash_time"]
     t0 = tr[(tr["controller"] == "smc")]
     t0 = t0[t0["t"].to_numpy() <= crash.loc[list(zip(t0["controller"], t0["rollout"],
                                                       strict=True))].to_numpy()]
-    med = t0.groupby(t0["t"].astype(float).round(6))["err"].median()
+    long = (wide[wide["controller"] == "smc"].drop(columns="controller")
+            .melt(id_vars="rollout", var_name="t", value_name="err").dropna())
+    long["t"] = long["t"].astype(float).round(4)
+    # its rows of the recorded rollouts are their trajectories' error, up to each crash
+    mine = long.set_index(["rollout", "t"])["err"]
+    key = list(zip(t0["rollout"], t0["t"].astype(float).round(4), strict=True))
+    np.testing.assert_allclose(mine.loc[key].to_numpy(), t0["err"].to_numpy(), rtol=1e-6)
+    assert len(mine) > len(t0)
+    # and the drawn median is the median over the rollouts still flying at each time
+    med = long.groupby("t")["err"].median()
     e = env[env["controller"] == "smc"]
-    e = e.set_index(e["t"].round(6))["q50"]
+    e = e.set_index(e["t"].round(4))["q50"]
     np.testing.assert_allclose(e.loc[med.index].to_numpy(), med.to_numpy(), rtol=1e-6)
+    n = long.groupby("t")["err"].count()
+    np.testing.assert_array_equal(n.loc[e.index].to_numpy(),
+                                  env.loc[env["controller"] == "smc", "n"].to_numpy())
 
 
 def test_spearman_interval_brackets_the_estimate():
@@ -184,7 +198,8 @@ def test_spearman_interval_brackets_the_estimate():
 
 
 @pytest.mark.parametrize("name", ["summary.parquet", "rollouts.parquet", "manifest.json",
-                                  "config.resolved.yaml", "traces.parquet"])
+                                  "config.resolved.yaml", "traces.parquet",
+                                  "envelope.parquet"])
 def test_a_missing_file_is_named_and_nothing_is_written(results, tmp_path, capsys, name):
     bad = tmp_path / "res"
     shutil.copytree(results, bad, ignore=shutil.ignore_patterns("parts"))

@@ -78,9 +78,12 @@ def test_result_tables_and_layout(reference):
     assert s.loc[s.group == "fault_k", "n"].sum() == 20
     names = {p.name for p in r.folder.iterdir()}
     assert {"rollouts.parquet", "summary.parquet", "summary.csv", "paired.parquet",
-            "paired.csv", "manifest.json", "config.resolved.yaml", "parts", "gains"} <= names
+            "paired.csv", "manifest.json", "config.resolved.yaml", "parts", "gains",
+            "envelope.parquet"} <= names
     parts = sorted(p.name for p in (r.folder / "parts" / "smc").iterdir())
-    assert parts == ["c000000.parquet", "c000001.parquet", "c000002.parquet"]
+    assert parts == ["c000000.parquet", "c000001.parquet", "c000002.parquet",
+                     "envelope-0.1-c000000.parquet", "envelope-0.1-c000001.parquet",
+                     "envelope-0.1-c000002.parquet"]
     csv = pd.read_csv(r.folder / "summary.csv")
     assert csv["success_rate"].to_numpy() == pytest.approx(s["success_rate"].to_numpy())
     m = r.manifest
@@ -174,7 +177,8 @@ def test_the_report_and_the_sweep_read_a_folder_alike(reference):
 def test_shards_split_the_chunks_and_merge(reference, tmp_path):
     out = tmp_path / "sharded"
     assert sweep(STUDY, out=out, shard=(1, 2)) is None  # chunk 1 only; 0 and 2 remain
-    assert sorted(p.name for p in (out / "parts" / "smc").iterdir()) == ["c000001.parquet"]
+    assert sorted(p.name for p in (out / "parts" / "smc").iterdir()) == [
+        "c000001.parquet", "envelope-0.1-c000001.parquet"]
     frames_equal(sweep(STUDY, out=out, shard=(0, 2)), reference)
 
 

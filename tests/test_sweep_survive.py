@@ -35,6 +35,9 @@ from qbjax.cli.main import main
 from qbjax.sweep import FolderBusy, FolderLock, SweepOutputError, SweepResult, parts
 from qbjax.sweep import run as sweep
 
+# Parts of chunks only: the full-disk tests count the files a sweep writes (the envelope's
+# parts are written by the same writer; tests/test_envelope.py resumes and repairs them).
+STUDY = {**STUDY, "record": {"rollouts": 0, "envelope": False}}
 ROOT = Path(__file__).resolve().parent.parent
 CHUNKS = ["c000000.parquet", "c000001.parquet", "c000002.parquet"]
 

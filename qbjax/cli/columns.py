@@ -13,8 +13,8 @@ from qbjax.sweep.columns import TABLES, markdown
 
 def add_parser(sub) -> None:
     p = sub.add_parser("columns", help="units and meanings of the columns of a sweep's tables",
-                       description="List every column of a sweep's rollouts, summary, paired "
-                       "and traces tables (<table>.parquet) with its unit and meaning.")
+                       description="List every column of a sweep's rollouts, summary, paired, "
+                       "traces and envelope tables (<table>.parquet) with its unit and meaning.")
     p.add_argument("--table", choices=("all", *TABLES), default="all",
                    help="the table to describe")
     p.add_argument("--format", default="text", choices=("text", "md"),

@@ -84,6 +84,82 @@ def envelope_table(errors: pd.DataFrame) -> pd.DataFrame:
     return q[["controller", "t", "n", "q05", "q50", "q95"]]
 
 
+def envelope_errors(s, labels: Sequence[str], rollouts: pd.DataFrame | None = None,
+                    align_onset: bool = False, before: float = 5.0) -> dict:
+    """Each controller's error envelope from the folder's envelope table, as matrices.
+
+    Args:
+        s: the loaded folder (`qbjax.sweep.folder.SweepResult` with an envelope).
+        labels: the controllers.
+        rollouts: the rollouts to keep (default: all); with `align_onset`, their own fault
+            onsets (rollouts without a fault are left out).
+        align_onset: time relative to each rollout's fault onset, on the envelope's
+            sampling grid, from `before` seconds before the onset.
+
+    Returns:
+        label -> (t (samples,) [s], rollout indices (n,), E (n, samples) [m], NaN where a
+        rollout is not flying: crashed, or outside its flight once aligned).
+    """
+    out = {}
+    for lab in labels:
+        m = s.envelope_matrix(lab)
+        if m is None:
+            continue
+        t, ids, E = m
+        if rollouts is not None:
+            rr = rollouts[rollouts["controller"] == lab]
+            keep = np.isin(ids, rr["rollout"].to_numpy())
+            ids, E = ids[keep], E[keep]
+        if align_onset:
+            on = (rollouts if rollouts is not None else s.rollouts)
+            on = on[on["controller"] == lab].set_index("rollout")["fault_onset"]
+            onset = on.reindex(ids).to_numpy(float)
+            ok = np.isfinite(onset)
+            ids, E, onset = ids[ok], E[ok], onset[ok]
+            dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+            off = np.round(onset / dt).astype(np.int64)
+            k0 = -int(round(before / dt))
+            k1 = t.size - 1 - (int(off.min()) if off.size else 0)
+            ks = np.arange(k0, max(k1, k0) + 1)
+            J = ks[None, :] + off[:, None]
+            valid = (J >= 0) & (J < t.size)
+            E = np.where(valid, E[np.arange(len(ids))[:, None], np.clip(J, 0, t.size - 1)],
+                         np.float32(np.nan))
+            t = ks * dt
+        out[lab] = (t, ids, E)
+    return out
+
+
+def matrix_envelope_table(mats: Mapping[str, tuple]) -> pd.DataFrame:
+    """5 %, 50 % and 95 % quantiles of |position error| at each time, over the rollouts
+    still flying (`envelope_errors`); the columns of `envelope_table`."""
+    import warnings
+
+    frames = []
+    for lab, (t, _, E) in mats.items():
+        n = np.sum(~np.isnan(E), axis=0)
+        with warnings.catch_warnings():  # times at which no rollout flies: NaN quantiles
+            warnings.simplefilter("ignore", RuntimeWarning)
+            q = np.nanquantile(E.astype(np.float64), [0.05, 0.5, 0.95], axis=0)
+        frames.append(pd.DataFrame({"controller": lab, "t": t, "n": n.astype(np.int64),
+                                    "q05": q[0], "q50": q[1], "q95": q[2]})[n > 0])
+    cols = ["controller", "t", "n", "q05", "q50", "q95"]
+    return (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=cols))
+
+
+def matrix_per_rollout(mats: Mapping[str, tuple], rollouts: pd.DataFrame):
+    """label -> the (t, err, crashed) of each rollout in `mats` (`per_rollout`)."""
+    crashed = rollouts.set_index(["controller", "rollout"])["crashed"]
+    out = {}
+    for lab, (t, ids, E) in mats.items():
+        rows = []
+        for rid, e in zip(ids, E, strict=True):
+            m = ~np.isnan(e)
+            rows.append((t[m], e[m].astype(float), bool(crashed.get((lab, rid), False))))
+        out[lab] = rows
+    return out
+
+
 def per_rollout(errors: pd.DataFrame, rollouts: pd.DataFrame, labels: Sequence[str]):
     crashed = rollouts.set_index(["controller", "rollout"])["crashed"]
     return {lab: [(g["t"].to_numpy(float), g["err"].to_numpy(float),

@@ -24,12 +24,15 @@ from qbjax.report.analysis import (
     auto_edges,
     binned_success,
     compare_heldout,
+    envelope_errors,
     envelope_table,
     error_traces,
     fault_rows,
     fdd_tables,
     gains_table,
     group_edges,
+    matrix_envelope_table,
+    matrix_per_rollout,
     per_rollout,
     sensitivity_table,
     sensitivity_terms,
@@ -91,11 +94,15 @@ def sweep_sections(s: SweepResult, w: Writer, min_n: int = 20) -> dict[str, Any]
 
 
 def _envelopes(c: _Sweep, w: Writer) -> None:
-    """The error envelopes of the recorded trajectories."""
+    """The error envelopes: of every rollout (the folder's envelope table), or, in a folder
+    without one, of the recorded trajectories."""
     s, r, labels, names, n_per = c.s, c.r, c.labels, c.names, c.n_per
+    if s.envelope is not None:
+        _envelopes_of_every_rollout(c, w)
+        return
     if s.traces is None or s.traces.empty:
-        w.note("error_envelope", "the study recorded no trajectories (record.rollouts: 0); "
-               "set record.rollouts to keep a decimated trajectory of the first rollouts")
+        w.note("error_envelope", "the study recorded no error envelope (record.envelope: "
+               "false) and no trajectories (record.rollouts: 0)")
     else:
         rec_ids = np.unique(s.traces["rollout"].to_numpy())
         rec = r[r["rollout"].isin(rec_ids)]
@@ -109,17 +116,13 @@ def _envelopes(c: _Sweep, w: Writer) -> None:
         few = per_rollout(errs, r, labels)
         w.data("envelope", env)
         n_rec = len(rec_ids)
-        mark = ("" if onset is None else " The red dotted line marks the fault onset."
-                if onset[1] - onset[0] < 1e-9 else
-                " The red bar along the top of each panel spans the fault onsets of the "
-                "recorded rollouts (the figure aligned on each rollout's onset follows).")
         w.figure("error_envelope",
                  f"Norm of the position error against time for the first {n_rec} rollouts of each "
                  f"controller (n = {n_rec}, the same scenarios for each; of {n_per} flown): "
                  "median and 5–95 % band over the "
                  "rollouts still flying (a crashed rollout leaves the envelope at its crash "
                  "time; times at which under a quarter of them fly are not drawn), or each "
-                 f"rollout when there are under 10.{mark}",
+                 f"rollout when there are under 10.{_onset_mark(onset, 'recorded rollouts')}",
                  lambda: rf.envelope_figure(env, labels, names, onset, crashed, few))
         if onset is not None and onset[1] - onset[0] > 1e-9:
             errs_on = error_traces(s.traces, rec_f, align_onset=True)
@@ -136,6 +139,56 @@ def _envelopes(c: _Sweep, w: Writer) -> None:
                      lambda: rf.envelope_figure(env_on, labels, names, (0.0, 0.0), crashed_f,
                                                 few_on, x_label="time since fault onset [s]",
                                                 title_suffix=" (aligned on fault onset)"))
+
+
+def _onset_mark(onset, which: str) -> str:
+    if onset is None:
+        return ""
+    if onset[1] - onset[0] < 1e-9:
+        return " The red dotted line marks the fault onset."
+    return (" The red bar along the top of each panel spans the fault onsets of the "
+            f"{which} (the figure aligned on each rollout's onset follows).")
+
+
+def _few(mats, r: pd.DataFrame):
+    """The individual rollouts of the controllers with under 10 (drawn instead of a band)."""
+    return matrix_per_rollout({lab: m for lab, m in mats.items() if len(m[1]) < 10}, r)
+
+
+def _envelopes_of_every_rollout(c: _Sweep, w: Writer) -> None:
+    s, r, labels, names, faults = c.s, c.r, c.labels, c.names, c.faults
+    every = s.study.record.every
+    mats = envelope_errors(s, labels)
+    env = matrix_envelope_table(mats)
+    on = faults["fault_onset"].to_numpy(float)
+    onset = (float(on.min()), float(on.max())) if on.size else None
+    crashed = {lab: int(r.loc[r["controller"] == lab, "crashed"].sum()) for lab in labels}
+    w.data("envelope", env)
+    ns = sorted({len(m[1]) for m in mats.values()})
+    n_txt = f"n = {ns[0]}" if len(ns) == 1 else f"n = {ns[0]}–{ns[-1]}"
+    w.figure("error_envelope",
+             f"Norm of the position error against time over every rollout of each controller "
+             f"({n_txt} per controller, the same scenarios for each; sampled every {every:g} s "
+             "inside the flight): median and 5–95 % band over the rollouts still flying (a "
+             "crashed rollout leaves the envelope at its crash time; times at which under a "
+             "quarter of them fly are not drawn), or each rollout when there are under 10."
+             f"{_onset_mark(onset, 'rollouts')}",
+             lambda: rf.envelope_figure(env, labels, names, onset, crashed, _few(mats, r)))
+    if onset is not None and onset[1] - onset[0] > 1e-9:
+        mats_on = envelope_errors(s, labels, faults, align_onset=True)
+        env_on = matrix_envelope_table(mats_on)
+        crashed_f = {lab: int(faults.loc[faults["controller"] == lab, "crashed"].sum())
+                     for lab in labels}
+        w.data("envelope_onset", env_on)
+        w.figure("error_envelope_onset",
+                 "Norm of the position error against time since each rollout's own fault onset "
+                 "(at 0, red line): median and 5–95 % band over every faulty rollout still "
+                 "flying, from 5 s before the onset; late onsets leave little flight after "
+                 "them, so the band ends where under a quarter of the rollouts fly.",
+                 lambda: rf.envelope_figure(env_on, labels, names, (0.0, 0.0), crashed_f,
+                                            _few(mats_on, r),
+                                            x_label="time since fault onset [s]",
+                                            title_suffix=" (aligned on fault onset)"))
 
 
 def _overall(c: _Sweep, w: Writer) -> None:

@@ -543,14 +543,18 @@ class Stats(Section):
 
 @section
 class Record(Section):
-    """Decimated trajectories of the first `rollouts` scenarios, every `every` seconds.
+    """Decimated trajectories of the first `rollouts` scenarios, every `every` seconds, and
+    the |position error| of every rollout at the same times (`envelope`).
 
-    By default every rollout up to 1,000 is recorded: error envelopes drawn from a few tens
-    of traces put their 5-95 % band on two or three flights.
+    The envelope is what error envelopes are drawn from: every flight of the study, recorded
+    inside the same compiled program that flies it. The trajectories (state, reference,
+    commands, rotor forces) are kept for the first `rollouts` scenarios, by default every
+    rollout up to 1,000.
     """
 
     rollouts: count(1000, "recorded rollouts") = 1000
     every: finite(gt=0) = 0.1
+    envelope: Bool = True
 
 
 @section

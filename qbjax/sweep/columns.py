@@ -227,8 +227,16 @@ def traces_columns() -> list[tuple[str, str, str]]:
     return rows
 
 
+def envelope_columns() -> list[tuple[str, str, str]]:
+    """(column or pattern, unit, meaning) of the envelope table (`envelope_frame`)."""
+    return [("controller", "", "the controller's label in the study"),
+            ("rollout", "", "scenario index (as in the rollouts table)"),
+            ("<t>", "m", "|reference - position| at the time the column is named after [s]; "
+             "NaN after the rollout's crash")]
+
+
 TABLES = {"rollouts": rollouts_columns, "summary": summary_columns,
-          "paired": paired_columns, "traces": traces_columns}
+          "paired": paired_columns, "traces": traces_columns, "envelope": envelope_columns}
 """Each written table's column documentation, by the table's file stem."""
 
 
@@ -268,6 +276,9 @@ _INTRO = {
               "`qbjax.stats.paired_table`.",
     "traces": "One row per (controller, rollout, sample) of the recorded rollouts "
               "(`record.rollouts`, every `record.every` s); float32.",
+    "envelope": "One row per (controller, rollout) of every rollout flown (`record.envelope`), "
+                "one column per sample time (every `record.every` s, named by the time in "
+                "seconds); float32. What the error envelopes are drawn from.",
 }
 
 
@@ -394,6 +405,27 @@ def trace_table(label: str, record: Mapping[str, Any], indices: np.ndarray,
     for j in range(4):
         cols[f"F{j + 1}"] = F[:, j].astype(np.float32)
     return pd.DataFrame(cols)
+
+
+def envelope_frame(label: str, err: np.ndarray, indices: np.ndarray,
+                   crash_time: np.ndarray, every: float) -> pd.DataFrame:
+    """Wide table of the error envelope of some rollouts (one row each, a column per time).
+
+    `err` (rollouts, samples): |position error| at t = k * `every`. Samples after a
+    rollout's crash (the vehicle frozen where it fell) are NaN: they say nothing of
+    tracking, and an envelope is over the rollouts still flying.
+    """
+    from qbjax.sweep.folder import envelope_times
+
+    err = np.asarray(err, np.float32)
+    r, s = err.shape
+    t = np.arange(s, dtype=np.float64) * every
+    alive = t[None, :] <= np.asarray(crash_time, np.float64)[:r, None] + 1e-9
+    wide = pd.DataFrame(np.where(alive, err, np.float32(np.nan)),
+                        columns=envelope_times(every, s))
+    head = pd.DataFrame({"controller": np.full(r, label, dtype=object),
+                         "rollout": np.asarray(indices, np.int64)[:r]})
+    return pd.concat([head, wide], axis=1)
 
 
 def success_column(df: pd.DataFrame, study) -> np.ndarray:

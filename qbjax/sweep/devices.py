@@ -58,6 +58,28 @@ def process_share(shard: tuple[int, int] | None) -> tuple[int, int, bool]:
     return i, k, False
 
 
+def with_envelope(fn, keep: int):
+    """A recording rollout `fn` whose record is cut down inside the same program.
+
+    Every rollout keeps the norm of its position error at the recorded samples
+    (``out["envelope"]``, batch x samples, what error envelopes are drawn from); only the
+    first `keep` rollouts of the batch keep the whole record (``out["record"]``, absent when
+    `keep` is 0). Outputs the program no longer returns are not kept by XLA either.
+    """
+    import jax.numpy as jnp
+
+    def run(gains, nominal, scenarios):
+        out = dict(fn(gains, nominal, scenarios))
+        rec = out.pop("record")
+        pos = rec["state"][..., jnp.array([0, 2, 4])]
+        out["envelope"] = jnp.sqrt(jnp.sum((rec["ref"] - pos) ** 2, axis=-1))
+        if keep:
+            out["record"] = jax.tree.map(lambda r: r[:keep], rec)
+        return out
+
+    return jax.jit(run)
+
+
 class DeviceRunner:
     """One controller's rollout over the local devices: each device flies its slice.
 
@@ -69,15 +91,20 @@ class DeviceRunner:
     bits of some metrics; the single-device program keeps every number independent of the
     device count. It is compiled once, for the first device (or loaded from the on-disk
     cache), and the same executable is loaded onto the others (`on_device`).
+
+    With `keep` (a recording `cfg`), the program is `with_envelope` of the rollout: the
+    error envelope of every rollout, the whole record of the first `keep` of each device's
+    slice.
     """
 
     def __init__(self, cfg: SimConfig, name: str, gains, nominal, mesh,
-                 disk: DiskCache | None = None):
+                 disk: DiskCache | None = None, keep: int | None = None):
         from jax.sharding import NamedSharding
         from jax.sharding import PartitionSpec as P
 
-        self.cfg, self.name, self.mesh, self.disk = cfg, name, mesh, disk
-        self.fn = make_rollout(cfg, name, split=False)  # this runner splits the batch itself
+        self.cfg, self.name, self.mesh, self.disk, self.keep = cfg, name, mesh, disk, keep
+        fn = make_rollout(cfg, name, split=False)  # this runner splits the batch itself
+        self.fn = fn if keep is None else with_envelope(fn, keep)
         self.devices = list(mesh.devices.flat)
         self.batch = NamedSharding(mesh, P("batch"))
         self.gains = [jax.device_put(gains, d) for d in self.devices]
@@ -117,7 +144,7 @@ class DeviceRunner:
         b = jax.tree.leaves(shards[0])[0].shape[0]
 
         def key(i):
-            return ("rollout", self.cfg, self.name, b, self.devices[i].id,
+            return ("rollout", self.cfg, self.name, self.keep, b, self.devices[i].id,
                     jax.tree.structure(self.gains[i]),
                     str(jax.tree.map(lambda x: x.dtype, shards[i])))
 

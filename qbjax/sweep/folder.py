@@ -13,10 +13,14 @@ folder has one description::
     summary.parquet, .csv    per (group, bin, controller): `qbjax.stats.summarize`
     paired.parquet, .csv     paired differences of every two controllers (`paired_table`)
     traces.parquet           decimated trajectories of the first `record.rollouts` scenarios
+    envelope.parquet         |position error| of every rollout every `record.every` seconds
+                             (one row per (controller, rollout), one column per time; NaN
+                             after a crash)
     parts/state.json         scenario hash and chunk size the parts belong to
     parts/<label>/c000000.parquet   one chunk of one controller (rollouts rows; checksum
                                     and provenance in the Parquet metadata)
     parts/<label>/traces-<n>-<every>.parquet   that controller's recorded trajectories
+    parts/<label>/envelope-<every>-c000000.parquet   one chunk's error envelope rows
     parts/run-<role>.json    each run of a role (all, shard-I-of-N, process-I-of-N): timing,
                              pid, host, the chunks it flew, parts flown again, its stop
     .sweep.lock, .sweep.lock.d/<role>   the folder's locks (`qbjax.sweep.lock`)
@@ -59,11 +63,12 @@ ROLLOUTS = "rollouts.parquet"
 SUMMARY = "summary.parquet"
 PAIRED = "paired.parquet"
 TRACES = "traces.parquet"
+ENVELOPE = "envelope.parquet"
 GAINS = "gains"
 PARTS = "parts"
 
-OUTPUT_FILES = (ROLLOUTS, SUMMARY, "summary.csv", PAIRED, "paired.csv", TRACES, MANIFEST,
-                CONFIG)
+OUTPUT_FILES = (ROLLOUTS, SUMMARY, "summary.csv", PAIRED, "paired.csv", TRACES, ENVELOPE,
+                MANIFEST, CONFIG)
 """The files a sweep writes at the top of its folder (besides ``gains/`` and ``parts/``)."""
 
 FINISHED_FILES = (CONFIG, MANIFEST, ROLLOUTS, SUMMARY, PAIRED)
@@ -111,6 +116,9 @@ class Layout:
     def traces_part(self, label: str, name: str) -> Path:
         return self.root / PARTS / label / name
 
+    def envelope_part(self, label: str, name: str, chunk: int) -> Path:
+        return self.root / PARTS / label / f"{name}-c{chunk:06d}.parquet"
+
     def run_record(self, role: str) -> Path:
         return self.root / PARTS / f"run-{role}.json"
 
@@ -118,6 +126,18 @@ class Layout:
 def traces_part_name(rollouts: int, every: float) -> str:
     """The traces part of a record setting (another setting records anew)."""
     return f"traces-{rollouts}-{every:g}.parquet"
+
+
+def envelope_part_name(every: float) -> str:
+    """The stem of the envelope parts of a record step (another step records anew)."""
+    return f"envelope-{every:g}"
+
+
+def envelope_times(every: float, samples: int) -> list[str]:
+    """Column names of the envelope table: the sample times [s], as short decimals."""
+    import numpy as np
+
+    return [np.format_float_positional(round(k * every, 9), trim="-") for k in range(samples)]
 
 
 def package_version() -> str:
@@ -202,13 +222,17 @@ def clear(folder: Path) -> None:
             shutil.rmtree(folder / sub)
 
 
-def complete(folder: Path, labels: Iterable[str], n_chunks: int, traces: str | None) -> bool:
+def complete(folder: Path, labels: Iterable[str], n_chunks: int, traces: str | None,
+             envelope: str | None = None) -> bool:
     """Whether every part of the sweep is there (each one is checked at the merge)."""
     lay = Layout(folder)
     for lab in labels:
         if traces and not lay.traces_part(lab, traces).is_file():
             return False
         if not all(lay.part(lab, c).is_file() for c in range(n_chunks)):
+            return False
+        if envelope and not all(lay.envelope_part(lab, envelope, c).is_file()
+                                for c in range(n_chunks)):
             return False
     return True
 
@@ -265,6 +289,10 @@ class SweepResult:
             in a partial load.
         traces: decimated trajectories of the recorded rollouts, or None (none recorded,
             or a partial load).
+        envelope: |position error| of every rollout at the recorded times (columns
+            controller, rollout, then one per time [s], NaN once the rollout has crashed;
+            `envelope_matrix`), or None (``record.envelope`` off, a folder of a qbjax
+            before it, or a partial load).
         manifest: provenance, timings and throughput (`qbjax.sweep.manifest`); None in a
             partial load.
         config: the resolved study, as plain data (``config.resolved.yaml``).
@@ -286,6 +314,7 @@ class SweepResult:
     study: Study
     labels: list[str]
     complete: bool = True
+    envelope: pd.DataFrame | None = None
 
     @classmethod
     def load(cls, folder: str | os.PathLike, *, partial: bool = False) -> SweepResult:
@@ -332,8 +361,14 @@ class SweepResult:
                 if not (folder / TRACES).is_file():
                     raise _missing(folder, TRACES)
                 traces = read_table(folder / TRACES)
+            envelope = None
+            # (a folder of a qbjax before the envelope has no `record.envelope` key)
+            if study.record.envelope and "envelope" in (config.get("record") or {}):
+                if not (folder / ENVELOPE).is_file():
+                    raise _missing(folder, ENVELOPE)
+                envelope = read_table(folder / ENVELOPE)
         else:
-            manifest = summary = paired = traces = None
+            manifest = summary = paired = traces = envelope = None
             rollouts = _partial_rollouts(folder, study)
         for c in REQUIRED_COLUMNS:
             if c not in rollouts.columns:
@@ -345,7 +380,26 @@ class SweepResult:
             raise FolderError(f"{folder / ROLLOUTS}: no rows of the study's controllers")
         return cls(folder=folder, rollouts=rollouts, summary=summary, paired=paired,
                    traces=traces, manifest=manifest, config=dict(config),
-                   config_text=config_text, study=study, labels=labels, complete=finished)
+                   config_text=config_text, study=study, labels=labels, complete=finished,
+                   envelope=envelope)
+
+    def envelope_matrix(self, label: str):
+        """One controller's error envelope as arrays: ``(t, rollouts, E)``.
+
+        ``t`` (samples,) [s]; ``rollouts`` (n,) the rollout indices; ``E`` (n, samples)
+        float32 |position error| [m], NaN once the rollout has crashed. None when the
+        folder has no envelope or no rows of `label`.
+        """
+        import numpy as np
+
+        if self.envelope is None:
+            return None
+        rows = self.envelope[self.envelope["controller"] == label]
+        if rows.empty:
+            return None
+        cols = [c for c in self.envelope.columns if c not in ("controller", "rollout")]
+        return (np.asarray(cols, dtype=np.float64), rows["rollout"].to_numpy(np.int64),
+                rows[cols].to_numpy(np.float32))
 
     def _repr_html_(self) -> str:
         """The whole-study summary as an HTML table (what Jupyter shows for a result)."""

@@ -43,7 +43,7 @@ from qbjax.study import (
 from qbjax.study.sampling import factor_table
 from qbjax.sweep import folder as F
 from qbjax.sweep import parts as P
-from qbjax.sweep.columns import metric_table, trace_table
+from qbjax.sweep.columns import envelope_frame, metric_table, trace_table
 from qbjax.sweep.compile_cache import DiskCache
 from qbjax.sweep.compile_cache import compiled as compiled_program
 from qbjax.sweep.devices import DeviceRunner, compiled_batch, padded, process_share
@@ -85,6 +85,17 @@ def _sampler(study: Study, batch: int, disk: DiskCache | None):
     compiled = compiled_program(
         key, lambda: jax.jit(sample).lower(seed, np.zeros(batch, np.int32)), disk)
     return lambda idx: compiled(seed, idx)
+
+
+def _recorded_rows(record, crash_time, keep: int, ndev: int, per: int, lo: int, rows: int,
+                   rec_n: int):
+    """(rollout indices, record, crash times) of the recorded rollouts among a chunk's
+    rows: each device returns the whole record of the first `keep` rollouts of its slice
+    of `per` (`qbjax.sweep.devices.with_envelope`)."""
+    pos = (np.arange(ndev)[:, None] * per + np.arange(keep)[None, :]).reshape(-1)
+    sel = np.flatnonzero((pos < rows) & (lo + pos < rec_n))
+    return (lo + pos[sel], jax.tree.map(lambda r: np.asarray(r)[sel], record),
+            np.asarray(crash_time)[pos[sel]])
 
 
 # --- The sweep -------------------------------------------------------------------------
@@ -199,7 +210,7 @@ def run(config, *, out: str | os.PathLike | None = None, n: int | None = None,
     F.check_folder(folder, hashes["scenario"], force)  # refuse a foreign folder untouched
     cfg = sim_config(study)  # may still refuse the settings
     rcfg = None
-    if study.record.rollouts:
+    if study.record.rollouts or study.record.envelope:
         rcfg = sim_config(study, record_every=int(round(study.record.every
                                                         / study.sim.dt_control)))
     # Nothing is written before this point: a bad config leaves the disk untouched.
@@ -231,6 +242,7 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
     F.write_study(folder, study, gains, gains_src)
     rec_n = study.record.rollouts
     traces_name = F.traces_part_name(rec_n, study.record.every) if rec_n else None
+    env_name = F.envelope_part_name(study.record.every) if study.record.envelope else None
     meta = P.PartMeta(study.rollouts, chunk_rows, hashes["scenario"],
                       F.package_version(), traces_name)
 
@@ -252,11 +264,24 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
             reflown.append(str(rel))
             return True
 
+    def unit_todo(lab: str, c: int) -> bool:
+        need = todo(lay.part(lab, c), meta.chunk(lab, c))
+        if env_name:  # both checked: a damaged part is removed either way
+            need = todo(lay.envelope_part(lab, env_name, c),
+                        meta.envelope(lab, c, env_name)) or need
+        return need
+
     mine = [c for c in range(n_chunks) if c % pc == pi]
-    units = [(c, lab) for c in mine for lab in labels
-             if todo(lay.part(lab, c), meta.chunk(lab, c))]
+    units = [(c, lab) for c in mine for lab in labels if unit_todo(lab, c)]
     traces_todo = [lab for lab in labels if rec_n and pi == 0
                    and todo(lay.traces_part(lab, traces_name), meta.traces(lab))]
+    # A controller whose recorded rollouts all lie in chunks this run flies records them in
+    # the chunks' own program; the others (a resumed run, another record setting) fly them
+    # in a program of their own.
+    rec_chunks = range(-(-rec_n // chunk_rows)) if rec_n else range(0)
+    unit_set = set(units)
+    folded = [lab for lab in traces_todo if all((c, lab) in unit_set for c in rec_chunks)]
+    traces_sep = [lab for lab in traces_todo if lab not in folded]
     skipped = len(mine) * len(labels) - len(units)
 
     from jax.sharding import Mesh
@@ -284,11 +309,14 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
     written = 0
     sampler = None
     t0 = time.perf_counter()
-    rb = padded(rec_n, ndev) if traces_todo else 0
+    rb = padded(rec_n, ndev) if traces_sep else 0
+    per = batch // ndev
+    keep = {lab: min(rec_n, per) for lab in folded}  # whole records kept per device slice
+    pieces: dict[str, list] = {lab: [] for lab in folded}
     # Every program this run compiles (the scenario samplers and each controller's rollout),
     # with a bar of its own: a cold compile of a five-controller study takes minutes.
-    n_programs = (bool(units) + len(dict.fromkeys(lab for _, lab in units)) + len(traces_todo)
-                  + bool(traces_todo and (not units or rb > batch)))
+    n_programs = (bool(units) + len(dict.fromkeys(lab for _, lab in units)) + len(traces_sep)
+                  + bool(traces_sep and (not units or rb > batch)))
     try:
         with _compile_bar(n_programs, progress, study.name) as cbar:
             if units:
@@ -296,11 +324,16 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
                 cbar.update(1)
             compile_jobs = []
             for lab in dict.fromkeys(lab for _, lab in units):
-                runners[lab] = DeviceRunner(cfg, by_name[lab], gains[lab], nominal, mesh, disk)
+                if env_name or lab in keep:  # the recording program, its record cut down
+                    runners[lab] = DeviceRunner(rcfg, by_name[lab], gains[lab], nominal, mesh,
+                                                disk, keep=keep.get(lab, 0))
+                else:
+                    runners[lab] = DeviceRunner(cfg, by_name[lab], gains[lab], nominal, mesh,
+                                                disk)
                 compile_jobs.append((runners[lab], lambda c=units[0][0]: sampler(
                     np.arange(c * chunk_rows, c * chunk_rows + batch, dtype=np.int32))[0]))
             rec_runners: dict[str, DeviceRunner] = {}
-            if traces_todo:
+            if traces_sep:
                 rec_idx = np.arange(rb, dtype=np.int32)
                 if sampler is None or rb > batch:
                     rec_scen = _sampler(study, rb, disk)(rec_idx)[0]
@@ -308,7 +341,7 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
                 else:  # the first rows of the chunk sampler's batch: no other sampler
                     rec_scen = jax.tree.map(lambda v: v[:rb],
                                             sampler(np.arange(batch, dtype=np.int32))[0])
-                for lab in traces_todo:
+                for lab in traces_sep:
                     rec_runners[lab] = DeviceRunner(rcfg, by_name[lab], gains[lab], nominal, mesh,
                                                disk)
                     compile_jobs.append((rec_runners[lab], lambda: rec_scen))
@@ -318,7 +351,7 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
                 key=lambda job: -sum(np.size(x) for x in jax.tree.leaves(job[0].gains[0])))
             _compile_all([lambda job=job: job[0].compile(job[1]()) for job in compile_jobs],
                          cbar)
-        bar = tqdm(total=len(units) + len(traces_todo), disable=not progress, unit="chunk",
+        bar = tqdm(total=len(units) + len(traces_sep), disable=not progress, unit="chunk",
                    desc=study.name, dynamic_ncols=True, leave=True)
         run_rec["compile_s"] += time.perf_counter() - t0
         run_rec["compile_cache"] = disk.stats()
@@ -335,10 +368,27 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
                 current = (c, scen, factors, rows, idx[:rows])
             _, scen, factors, rows, ridx = current
             out = runners[lab](scen)
+            env, rec = out.pop("envelope", None), out.pop("record", None)
             df = pd.DataFrame({"controller": np.full(rows, lab, dtype=object),
                                "rollout": ridx.astype(np.int64), **factors,
                                **metric_table(out, rows)})
+            if env_name:  # first: the chunk's part, written last, marks the unit done
+                P.write_part(envelope_frame(lab, env[:rows], ridx, out["crash_time"][:rows],
+                                            study.record.every),
+                             lay.envelope_part(lab, env_name, c),
+                             meta.envelope(lab, c, env_name))
             P.write_part(df, lay.part(lab, c), meta.chunk(lab, c))
+            if lab in pieces and c in rec_chunks:
+                pieces[lab].append(_recorded_rows(rec, out["crash_time"], keep[lab], ndev,
+                                                  per, c * chunk_rows, rows, rec_n))
+                if len(pieces[lab]) == len(rec_chunks):  # all recorded rollouts flown
+                    got = pieces.pop(lab)
+                    idx_r = np.concatenate([g[0] for g in got])
+                    rec_r = jax.tree.map(lambda *a: np.concatenate(a), *[g[1] for g in got])
+                    ct_r = np.concatenate([g[2] for g in got])
+                    P.write_part(trace_table(lab, rec_r, idx_r, ct_r),
+                                 lay.traces_part(lab, traces_name), meta.traces(lab))
+                    run_rec["traces_run"] += 1
             run_rec["fly_s"] += time.perf_counter() - t0
             run_rec["unit_s"].append(round(time.perf_counter() - t0, 4))
             run_rec["units_run"] += 1
@@ -353,7 +403,7 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
             signals.release()  # raises SweepInterrupted if a signal came meanwhile
             if stop_after is not None and written >= stop_after:
                 raise KeyboardInterrupt(f"stopped after {written} parts (stop_after)")
-        for lab in traces_todo:
+        for lab in traces_sep:
             signals.hold()
             t0 = time.perf_counter()
             out = rec_runners[lab](rec_scen)
@@ -368,7 +418,7 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
         run_rec["stopped"] = getattr(exc, "name", "KeyboardInterrupt")
         if isinstance(exc, SweepInterrupted):
             exc.written = written
-            exc.remaining = len(units) + len(traces_todo) - written
+            exc.remaining = len(units) + len(traces_sep) - written
         raise
     finally:
         if bar is not None:
@@ -393,7 +443,7 @@ def _sweep_locked(study, folder, gains, gains_src, hashes, force, progress, proc
                 result = merge(*merged)
         multihost_utils.sync_global_devices("qbjax-sweep-merged")
         return result if pi == 0 else F.SweepResult.load(folder)
-    if not F.complete(folder, labels, n_chunks, traces_name):
+    if not F.complete(folder, labels, n_chunks, traces_name, env_name):
         return None
     # Shards finishing together both merge, one after the other (the same tables).
     with signals.merging(), FolderLock(folder, "merge"):

@@ -86,6 +86,15 @@ def merge(study, folder: Path, labels, chunk_rows: int, n_chunks: int, hashes: d
         atomic.write_parquet(traces, folder / F.TRACES)
     else:
         (folder / F.TRACES).unlink(missing_ok=True)
+    if study.record.envelope:
+        name = F.envelope_part_name(study.record.every)
+        env = pd.concat([_read_part(folder, lay.envelope_part(lab, name, c),
+                                    meta.envelope(lab, c, name))
+                         for lab in labels for c in range(n_chunks)], ignore_index=True)
+        env.attrs = {"columns": json.dumps(describe(env.columns, "envelope"))}
+        atomic.write_parquet(env, folder / F.ENVELOPE)
+    else:
+        (folder / F.ENVELOPE).unlink(missing_ok=True)
     # Units and meanings in each table's schema metadata; one JSON string, as pandas copies
     # attrs along with every frame derived from this one.
     df.attrs["columns"] = json.dumps(describe(df.columns))

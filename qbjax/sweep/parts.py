@@ -125,3 +125,6 @@ class PartMeta:
 
     def traces(self, label: str) -> dict:
         return {**self.base, "controller": label, "traces": self.traces_name}
+
+    def envelope(self, label: str, c: int, name: str) -> dict:
+        return {**self.chunk(label, c), "envelope": name}

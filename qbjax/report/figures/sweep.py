@@ -129,8 +129,8 @@ def envelope_figure(env: pd.DataFrame, labels: Sequence[str], names: Mapping[str
             if k % cols == 0:
                 ax.set_ylabel("|position error| [m]")
         if log:  # errors under the floor (1e-5 m or the 1st percentile) run off the axis
-            top = max(float(pos.max()), *(float(np.nanmax(ee)) for tr in (traces or {}).values()
-                                          for _, ee, _ in tr if ee.size)) if pos.size else 1.0
+            top = max([float(pos.max()), *(float(np.nanmax(ee)) for tr in (traces or {}).values()
+                                           for _, ee, _ in tr if ee.size)]) if pos.size else 1.0
             axs[0, 0].set_ylim(floor, top * 1.6)
         for ax in axs[-1, :]:
             ax.set_xlabel(x_label)
