@@ -36,8 +36,8 @@ success:
   crash_free: true
   max_err: 0.5                   # m: within a third of the square's side at all times
 stats: {baseline: smc}
-# Traces of 20 scenarios, not the default 1,000: at 1,000 rollouts x 5 controllers the
-# default made the quick start peak at 3.8 GiB (1.7 GiB with 20), its folder 772 MiB
-# (25 MiB) and 1.7x its CPU time. For envelopes from more flights: --set record.rollouts=1000.
+# The error envelope of every rollout (record.envelope, on by default), and the whole
+# trajectories of 20 scenarios, not the default 1,000: at 1,000 rollouts x 5 controllers
+# those made the quick start peak at 3.8 GiB (1.7 GiB with 20) and its folder 772 MiB.
 record: {rollouts: 20, every: 0.1}
 output: results/fault15
