@@ -17,8 +17,10 @@ The report (``results/tuning/``):
 - ``summary.csv`` / ``summary.md``: per controller, held-out mean RMSE and crash rate with
   the hand-chosen, the gradient-tuned and the baseline's gains (95 % intervals; paired
   differences), the validated losses, and the rollouts each method needed;
-- ``history.png``: validated loss against training rollouts, gradient tuner and baseline
-  (one seed each; the comparison over seeds is `studies/tune_baselines.py`);
+- ``history.png``: the gradient tuner's validated and training loss against training
+  rollouts (the comparison with gradient-free search, over seeds, is
+  `studies/tune_baselines.py`; the one-seed baseline columns of ``summary.md`` are marked
+  superseded there);
 - ``tracking_<name>.png``: one held-out flight with the hand-chosen and the tuned gains.
 """
 
@@ -108,8 +110,21 @@ def summary(names) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+SUPERSEDED = (
+    "Held-out results of the installed gains, made by `python studies/tune_all.py`. The "
+    "columns `baseline RMSE`, the third validated loss and `rollouts to baseline's final "
+    "loss` are the **former comparison, superseded**: they come from a hand-written CMA-ES "
+    "that ran 5-7 generations of 66-90 flights with its step size barely moving "
+    "(0.5 -> 0.41-0.59), one seed (`<ctrl>/baseline_history.csv`). They do not measure what "
+    "a gradient-free tuner reaches; the comparison against pycma's CMA-ES with its defaults "
+    "and a random search, over seeds, is `baselines/summary.md`.")
+"""The note atop ``summary.md``: its baseline columns are kept, and said to be superseded."""
+
+
 def markdown(df: pd.DataFrame) -> str:
     lines = [
+        SUPERSEDED,
+        "",
         "| controller | held-out flights | held-out RMSE, hand-chosen [mm] | tuned [mm] | "
         "paired diff [mm] | crashes hand-chosen | tuned | baseline RMSE [mm] | validated loss "
         "hand / tuned / baseline | rollouts to baseline's final loss |",
@@ -157,12 +172,8 @@ def history_figure(names) -> None:
         tr = h.dropna(subset=["loss"])
         ax.plot(tr["rollouts"], tr["loss"] * 1e3, "-", alpha=0.35, lw=0.8,
                 label="gradient (training batch)")
-        bp = OUT / name / "baseline_history.csv"
-        if bp.is_file():
-            b = pd.read_csv(bp).dropna(subset=["val_loss"])
-            method = str(b["method"].iloc[0]) if len(b) else "baseline"
-            ax.plot(b["rollouts"], b["val_loss"] * 1e3, "s-", ms=3,
-                    label=f"{method} (validated)")
+        # The one-seed baseline of each folder is not drawn: the comparison with gradient-free
+        # search over seeds is `studies/tune_baselines.py` (baselines/loss.png).
         ax.set_title(name.upper())
         ax.set_xlabel("training rollouts")
         ax.set_yscale("log")
