@@ -552,6 +552,7 @@ def test_bad_tune_configs_are_rejected(tmp_path, change, match):
     ({}, "tune: {controller: smc, steps: 2, steps: 3}\nstudy: x.yaml\n",
      "tune.steps: duplicate key 'steps'"),
     ({}, b"tune: {controller: \xe9}\nstudy: x.yaml\n", "not UTF-8"),
+    ({}, "tune: {controller: smc}\nstudy: 3\n", "study: expected a file name or a mapping"),
 ])
 def test_bad_tuning_files_are_refused_before_anything_runs(tmp_path, change, text, match):
     """Non-finite numbers, absurd counts, misspelt and repeated keys, a file that is not

@@ -15,7 +15,7 @@ from pydantic import Field, field_validator, model_validator
 
 from qbjax.calibrate.fit import Problem, Schedule
 from qbjax.calibrate.loss import Weights
-from qbjax.study.base import Invalid, Schema, String, finite, integer
+from qbjax.study.base import Invalid, Schema, String, StudyRef, finite, integer
 from qbjax.tune.schema import Flights, Seed, Steps, registered_controller
 
 SCHEDULE = Schedule()
@@ -135,12 +135,5 @@ class CalibrateSection(Schema):
 class CalibFile(Schema):
     """A calibration file: a study (a file name or inline) and the ``calibrate`` section."""
 
-    study: Any
+    study: StudyRef
     calibrate: CalibrateSection
-
-    @field_validator("study")
-    @classmethod
-    def _study(cls, v: Any) -> Any:
-        if not isinstance(v, str | dict):
-            raise Invalid(f"expected a file name or a mapping, got {v!r}")
-        return v

@@ -399,6 +399,18 @@ String = Annotated[str, BeforeValidator(_to_str)]
 """A string (a number is not silently turned into one)."""
 
 
+def _to_study_ref(v: Any) -> Any:
+    if not isinstance(v, str | dict):
+        raise Invalid(f"expected a file name or a mapping, got {v!r}")
+    return v
+
+
+StudyRef = Annotated[Any, BeforeValidator(_to_study_ref,
+                                          json_schema_input_type=str | dict[str, Any])]
+"""The ``study:`` of a tuning or calibration file: a study file's name (relative to the file
+naming it) or the study inline; checked as a study by `qbjax.study` afterwards."""
+
+
 # --- The base model --------------------------------------------------------------------
 
 

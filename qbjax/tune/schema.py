@@ -16,7 +16,7 @@ from pydantic import Field, field_validator
 
 from qbjax.core.controllers import get_controller
 from qbjax.errors import ConfigError
-from qbjax.study.base import Bool, Finite, Invalid, Schema, String, count, finite, integer
+from qbjax.study.base import Bool, Finite, Invalid, Schema, String, StudyRef, count, finite, integer
 from qbjax.tune.baseline import Baseline
 from qbjax.tune.gradient import Schedule
 from qbjax.tune.objective import Objective
@@ -157,12 +157,5 @@ class TuneSection(Schema):
 class TuneFile(Schema):
     """A tuning file: a study (a file name or inline) and the ``tune`` section."""
 
-    study: Any
+    study: StudyRef
     tune: TuneSection
-
-    @field_validator("study")
-    @classmethod
-    def _study(cls, v: Any) -> Any:
-        if not isinstance(v, str | dict):
-            raise Invalid(f"expected a file name or a mapping, got {v!r}")
-        return v
