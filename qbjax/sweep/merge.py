@@ -20,13 +20,14 @@ from qbjax.stats import paired_table, summarize
 from qbjax.sweep import folder as F
 from qbjax.sweep import manifest as M
 from qbjax.sweep.columns import describe, success_column
-from qbjax.sweep.parts import PartError, PartMeta, read_part
+from qbjax.sweep.parts import PartError, PartMeta, read_part, read_part_table
 from qbjax.sweep.stops import SweepPartError
 
 
-def _read_part(folder: Path, path: Path, expect: dict) -> pd.DataFrame:
+def _read_part(folder: Path, path: Path, expect: dict, arrow: bool = False):
+    """A checked part (a DataFrame, or with `arrow` its pyarrow table)."""
     try:
-        return read_part(path, expect)
+        return (read_part_table if arrow else read_part)(path, expect)
     except PartError as exc:
         path.unlink(missing_ok=True)
         raise SweepPartError(
@@ -64,6 +65,25 @@ def rollouts_table(study, folder: Path, labels, n_chunks: int,
     return df
 
 
+def _merge_envelope(study, folder: Path, labels, n_chunks: int, meta: PartMeta) -> None:
+    """``envelope.parquet`` from the envelope parts, as Arrow tables end to end: at 10,000
+    rollouts x 5 controllers the table is 170 MB, and pandas would hold it twice more."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    lay = F.Layout(folder)
+    name = F.envelope_part_name(study.record.every)
+    tables = [_read_part(folder, lay.envelope_part(lab, name, c), meta.envelope(lab, c, name),
+                         arrow=True) for lab in labels for c in range(n_chunks)]
+    env = pa.concat_tables(tables)
+    del tables
+    # Columns documented as every table's are (pandas reads them back into `attrs`); the
+    # parts' own metadata (checksums, pandas' index of one chunk) is not the table's.
+    doc = json.dumps({"columns": json.dumps(describe(env.column_names, "envelope"))})
+    env = env.replace_schema_metadata({b"PANDAS_ATTRS": doc.encode()})
+    atomic.write(folder / F.ENVELOPE, lambda p: pq.write_table(env, p))
+
+
 def merge(study, folder: Path, labels, chunk_rows: int, n_chunks: int, hashes: dict,
           gains_src: dict, meta: PartMeta) -> F.SweepResult:
     """Assemble the parts into the results tables and the manifest; the loaded result."""
@@ -87,12 +107,7 @@ def merge(study, folder: Path, labels, chunk_rows: int, n_chunks: int, hashes: d
     else:
         (folder / F.TRACES).unlink(missing_ok=True)
     if study.record.envelope:
-        name = F.envelope_part_name(study.record.every)
-        env = pd.concat([_read_part(folder, lay.envelope_part(lab, name, c),
-                                    meta.envelope(lab, c, name))
-                         for lab in labels for c in range(n_chunks)], ignore_index=True)
-        env.attrs = {"columns": json.dumps(describe(env.columns, "envelope"))}
-        atomic.write_parquet(env, folder / F.ENVELOPE)
+        _merge_envelope(study, folder, labels, n_chunks, meta)
     else:
         (folder / F.ENVELOPE).unlink(missing_ok=True)
     # Units and meanings in each table's schema metadata; one JSON string, as pandas copies

@@ -68,6 +68,19 @@ def read_part(path: str | os.PathLike, expect: Mapping[str, Any]) -> pd.DataFram
     """A part written by `write_part`, checked against its checksum and `expect`.
 
     Raises:
+        PartError: as `read_part_table`.
+    """
+    table = read_part_table(path, expect)
+    try:
+        return table.to_pandas()
+    except Exception as exc:  # noqa: BLE001
+        raise PartError(f"damaged ({_one_line(exc)})") from exc
+
+
+def read_part_table(path: str | os.PathLike, expect: Mapping[str, Any]):
+    """A part as the pyarrow table it was written as, checked as `read_part` checks it.
+
+    Raises:
         PartError: saying what is wrong (unreadable or truncated, no qbjax metadata,
             another format or version, a metadata field not as expected, or the checksum).
     """
@@ -93,12 +106,11 @@ def read_part(path: str | os.PathLike, expect: Mapping[str, Any]) -> pd.DataFram
             raise PartError(f"{key} is {info.get(key)!r}, expected {want!r}")
     try:
         digest = table_digest(table)
-        df = table.to_pandas()
     except Exception as exc:  # noqa: BLE001
         raise PartError(f"damaged ({_one_line(exc)})") from exc
     if digest != info.get("sha256"):
         raise PartError("checksum mismatch (the file changed after it was written)")
-    return df
+    return table
 
 
 class PartMeta:
