@@ -53,6 +53,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from qbjax.core.controllers.base import gyro_coupling
 from qbjax.core.params import Params
@@ -305,12 +306,15 @@ def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, 
                          prm.q_eta**2 * dt * jnp.ones(N_V, dtype)]).astype(dtype)
     r = (prm.sigma_v**2).astype(dtype)
     x_new, P_new = _kalman_step(st.xhat, st.P, G, b, y, q, r)
-    R = jnp.diag(r)
 
     # On the ground (or before the first measurement) the free-flight model does not hold:
-    # keep eta, restart the velocity estimate from the measurement.
+    # keep eta, restart the velocity estimate from the measurement. (Selects on constant
+    # masks, not `.at[].set`: under the rollout's vmap those became batch-first
+    # dynamic-update-slices, transposing the whole covariance every period.)
     live = st.started & (meas[4] > prm.z_gate) & (st.meas_prev[4] > prm.z_gate)
-    P_hold = st.P.at[:N_V, :].set(0.0).at[:, :N_V].set(0.0).at[:N_V, :N_V].set(R)
+    vel = np.arange(8) < N_V
+    P_hold = jnp.where(np.eye(8, dtype=bool) & vel, jnp.concatenate([r, jnp.zeros(4, dtype)]),
+                       jnp.where(vel[:, None] | vel[None, :], jnp.zeros((), dtype), st.P))
     x_hold = jnp.concatenate([y, st.xhat[N_V:]])
     xhat = jnp.where(live, x_new, x_hold)
     P = jnp.where(live, P_new, P_hold)
