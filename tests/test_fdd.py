@@ -92,6 +92,45 @@ def test_update_is_the_textbook_kalman_step():
     np.testing.assert_allclose(P_got, (np.eye(8) - K @ C) @ P_pred, rtol=0, atol=1e-12)
 
 
+def test_covariance_as_entries_runs_the_same_filter_as_the_matrix():
+    """`FDDState.P` as its 36 upper entries (what `init` gives the rollout) or as the (8, 8)
+    matrix: the same update, number for number, in the form it was given; and the
+    gradient through the entries is the matrix form's (summed over the mirrored pair)."""
+    rng = np.random.default_rng(5)
+    prm = fdd.default_params()
+    Lc = rng.normal(size=(8, 8)) * 0.02
+    P0 = jnp.asarray(Lc @ Lc.T + np.diag(np.full(8, 1e-4)), jnp.float32)
+    meas_prev = rng.normal(size=12) * 0.05
+    meas = meas_prev + rng.normal(size=12) * 0.01
+    meas_prev[4], meas[4] = 1.0, 1.01
+    base = fdd.init(prm, P)._replace(
+        xhat=jnp.asarray(np.r_[rng.normal(size=4) * 0.1, 1.0 - 0.1 * rng.random(4)],
+                         jnp.float32),
+        F_lag=jnp.asarray(3.0 + rng.random(4), jnp.float32),
+        F_prev=jnp.asarray(3.0 + rng.random(4), jnp.float32),
+        meas_prev=jnp.asarray(meas_prev, jnp.float32), started=jnp.asarray(True))
+    assert isinstance(base.P, tuple) and len(base.P) == len(fdd.UPPER) == 36
+    entries = tuple(P0[i, j] for i, j in fdd.UPPER)
+    m = jnp.asarray(meas, jnp.float32)
+    as_matrix = fdd.update(prm, P, base._replace(P=P0), m, 0.3, 0.005)
+    as_entries = fdd.update(prm, P, base._replace(P=entries), m, 0.3, 0.005)
+    assert isinstance(as_entries.P, tuple) and as_matrix.P.shape == (8, 8)
+    np.testing.assert_array_equal(np.asarray(fdd.covariance(as_entries)),
+                                  np.asarray(as_matrix.P))
+    np.testing.assert_array_equal(np.asarray(as_entries.xhat), np.asarray(as_matrix.xhat))
+    assert float(as_matrix.P[5, 1]) != float(P0[5, 1])  # the filter ran
+
+    def loss(P_in):
+        st = fdd.update(prm, P, base._replace(P=P_in), m, 0.3, 0.005)
+        return jnp.sum(fdd.covariance(st) ** 2) + jnp.sum(st.xhat ** 2)
+
+    g_mat = np.asarray(jax.grad(loss)(P0))
+    g_ent = jax.grad(loss)(entries)
+    for (i, j), g in zip(fdd.UPPER, g_ent, strict=True):
+        want = g_mat[i, j] + (g_mat[j, i] if i != j else 0.0)
+        np.testing.assert_allclose(float(g), want, rtol=1e-5, atol=1e-9)
+
+
 def test_input_matrix_is_gamma_up_to_row_scales():
     M = np.asarray(fdd.input_matrix(P, jnp.zeros(12)))
     expect = np.array([

@@ -133,8 +133,9 @@ def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndar
         (4,) rotor force commands [N], in [0, F_max].
     """
     p = nominal
-    eta = 1.0 - jnp.clip(k, 0.0, k_max)
-    hi = eta * p.F_max
+    # Entry by entry (as `smc_inputs`): vmapped, (4,) vectors became batch-first arrays.
+    eta = [1.0 - jnp.clip(k[i], 0.0, k_max) for i in range(4)]
+    hi = [e * p.F_max for e in eta]
     u1, u2, u3, u4 = U[0], U[1], U[2], U[3]
     h12, h34 = 0.5 * p.Jx * u2, 0.5 * p.Jy * u3  # attitude forces (+h, -h) per pair
     c = p.m * u1 / 4.0
@@ -148,7 +149,7 @@ def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndar
 
     beta = jnp.clip(jnp.minimum(pair_limit(h12, hi[0], hi[1]), pair_limit(h34, hi[2], hi[3])),
                     0.0, 1.0)
-    att = beta * jnp.stack([h12, -h12, h34, -h34])
+    att = [beta * h12, beta * -h12, beta * h34, beta * -h34]
 
     # 2. Collective, with p = c + y on rotors 1, 2 and q = c - y on rotors 3, 4.
     P_lo, P_hi = jnp.maximum(-att[0], -att[1]), jnp.minimum(hi[0] - att[0], hi[1] - att[1])
@@ -161,9 +162,8 @@ def allocate(nominal: Params, U: jnp.ndarray, k: jnp.ndarray, k_max) -> jnp.ndar
     y_hi = jnp.maximum(jnp.minimum(P_hi - c, c - Q_lo), y_lo)
     y = jnp.clip(y, y_lo, y_hi)
 
-    sigma = jnp.array([1.0, 1.0, -1.0, -1.0], U.dtype)
-    Fd = att + c + y * sigma
-    return jnp.clip(Fd / eta, 0.0, p.F_max)
+    Fd = [att[0] + c + y, att[1] + c + y, att[2] + c - y, att[3] + c - y]  # y sigma
+    return jnp.stack([jnp.clip(Fd[i] / eta[i], 0.0, p.F_max) for i in range(4)])
 
 
 def init_state(gains: AFTCGains, nominal: Params) -> AFTCState:
@@ -190,8 +190,8 @@ def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, 
     F_n = mixer_inv(nominal, U_n)
     F_r = allocate(nominal, U_r, k.astype(U_r.dtype), gains.k_max)
 
-    F = jnp.where(known, F_r, F_n)
-    int_e = jnp.where(known, int_r, int_n)
+    F = jnp.stack([jnp.where(known, F_r[i], F_n[i]) for i in range(4)])  # entry by entry
+    int_e = jnp.stack([jnp.where(known, int_r[i], int_n[i]) for i in range(6)])
     switch_time = jnp.where(known & ~jnp.isfinite(state.switch_time),
                             jnp.asarray(t, state.switch_time.dtype), state.switch_time)
     fdd_state = fdd.record_command(nominal, fdd_state, F)

@@ -53,7 +53,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from qbjax.core.controllers.base import gyro_coupling
 from qbjax.core.params import Params
@@ -106,7 +105,10 @@ class FDDState(NamedTuple):
 
     Attributes:
         xhat: (8,) estimate [zd, thetad, phid, psid, eta1..eta4].
-        P: (8, 8) its covariance.
+        P: its covariance: an (8, 8) array, or its upper triangle as a tuple of 36 scalars
+            (row by row, `UPPER`), the form `init` gives and `update` keeps (`covariance`
+            gives the matrix). As one array, the rollout assembled it from its entries
+            each period in one slow kernel; as entries each is one vector of the batch.
         F_lag: (4,) the estimator's copy of the rotor lag states [N].
         F_prev: (4,) the saturated command sent in the last control period [N].
         meas_prev: (12,) the last measurement (for the model's known part and tilt).
@@ -135,8 +137,9 @@ class FDDState(NamedTuple):
 
 def init(prm: FDDParams, nominal: Params, dtype=jnp.float32) -> FDDState:
     """Healthy prior (eta = 1) on a vehicle at rest on the ground with its rotors off."""
-    P0 = jnp.diag(jnp.concatenate([jnp.asarray(prm.sigma_v, dtype) ** 2,
-                                   jnp.full(4, 0.05**2, dtype)]))
+    var0 = [jnp.asarray(prm.sigma_v[i], dtype) ** 2 for i in range(N_V)]
+    var0 += [jnp.asarray(0.05**2, dtype)] * 4
+    P0 = tuple(var0[i] if i == j else jnp.zeros((), dtype) for i, j in UPPER)
     return FDDState(
         xhat=jnp.concatenate([jnp.zeros(4, dtype), jnp.ones(4, dtype)]),
         P=P0,
@@ -151,6 +154,25 @@ def init(prm: FDDParams, nominal: Params, dtype=jnp.float32) -> FDDState:
         k_at_det=jnp.asarray(jnp.nan, dtype),
         t=jnp.asarray(0.0, dtype),
     )
+
+
+UPPER = tuple((i, j) for i in range(2 * N_V) for j in range(i, 2 * N_V))
+"""(row, column) of the 36 entries of the covariance's upper triangle, row by row."""
+
+
+def _entries(P) -> list[list]:
+    """The covariance (either form of `FDDState.P`) as 8 rows of 8 scalars."""
+    if isinstance(P, (tuple, list)):
+        rows = [[None] * (2 * N_V) for _ in range(2 * N_V)]
+        for (i, j), v in zip(UPPER, P, strict=True):
+            rows[i][j] = rows[j][i] = v
+        return rows
+    return [[P[i, j] for j in range(2 * N_V)] for i in range(2 * N_V)]
+
+
+def covariance(st: FDDState) -> jnp.ndarray:
+    """The estimate's covariance (8, 8), whichever form the state holds (`FDDState.P`)."""
+    return jnp.stack([jnp.stack(row) for row in _entries(st.P)])
 
 
 def input_matrix(nominal: Params, meas: jnp.ndarray) -> jnp.ndarray:
@@ -222,6 +244,11 @@ def _cholesky_solve4(S, rhs):
 def _kalman_step(x, P, G, b, y, q, r):
     """`_kalman_matrix` written out entry by entry: the same numbers to rounding.
 
+    x (8,) is an array; P the 36 entries of the covariance's upper triangle (`UPPER`), G
+    (4 rows of 4), b, y (4), q (8) and r (4) lists of scalars (`update` builds them entry
+    by entry: stacked into small vectors, each became a batch-first array under the
+    rollout's vmap, read back transposed). Returns x (8,) and the 36 entries of P.
+
     Under the rollout's vmap the matrix form's 8x8 products and `jnp.linalg.solve` become
     batch transposes, batched dots and one LAPACK LU call per vehicle, which on the CPU
     cost several times the arithmetic. Here the covariance is 36 distinct scalars and the
@@ -233,8 +260,8 @@ def _kalman_step(x, P, G, b, y, q, r):
     """
     n = x.shape[0]
     X = [x[i] for i in range(n)]
-    Pm = [[P[i, j] for j in range(n)] for i in range(n)]
-    Gm = [[G[i, j] for j in range(n - N_V)] for i in range(N_V)]
+    Pm = _entries(tuple(P))
+    Gm = G
     eta = X[N_V:]
     x_pred = [X[i] + b[i] + sum(Gm[i][k] * eta[k] for k in range(n - N_V))
               for i in range(N_V)] + eta
@@ -253,13 +280,9 @@ def _kalman_step(x, P, G, b, y, q, r):
     K = _cholesky_solve4(S, [row[:N_V] for row in P_pred])  # row i of K: S^-1 P[i, :4]'
     innov = [y[i] - x_pred[i] for i in range(N_V)]
     x_new = [x_pred[i] + sum(K[i][c] * innov[c] for c in range(N_V)) for i in range(n)]
-    P_new = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i, n):
-            P_new[i][j] = P_new[j][i] = P_pred[i][j] - sum(K[i][c] * P_pred[j][c]
-                                                            for c in range(N_V))
-    return (jnp.stack(x_new).astype(x.dtype),
-            jnp.stack([jnp.stack(row) for row in P_new]).astype(P.dtype))
+    P_new = [(P_pred[i][j] - sum(K[i][c] * P_pred[j][c] for c in range(N_V))).astype(x.dtype)
+             for i, j in UPPER]
+    return jnp.stack(x_new).astype(x.dtype), P_new
 
 
 def _kalman_step_fwd(*args):
@@ -267,7 +290,14 @@ def _kalman_step_fwd(*args):
 
 
 def _kalman_step_bwd(args, cotangents):
-    return jax.vjp(_kalman_matrix, *args)[1](cotangents)
+    def matrix(x, P, G, b, y, q, r):
+        x_new, P_new = _kalman_matrix(
+            x, jnp.stack([jnp.stack(row) for row in _entries(P)]),
+            jnp.stack([jnp.stack(g) for g in G]), jnp.stack(b), jnp.stack(y), jnp.stack(q),
+            jnp.stack(r))
+        return x_new, [P_new[i, j] for i, j in UPPER]
+
+    return jax.vjp(matrix, *args)[1](cotangents)
 
 
 _kalman_step.defvjp(_kalman_step_fwd, _kalman_step_bwd)
@@ -290,59 +320,100 @@ def update(prm: FDDParams, nominal: Params, st: FDDState, meas: jnp.ndarray, t, 
     dtype = st.xhat.dtype
     p = nominal
     dt = jnp.asarray(dt, dtype)
-    y = jnp.stack([meas[i] for i in VEL_IDX])
+    # Written on scalars, entry by entry, as the SMC law is (`smc_inputs`): vmapped over the
+    # batch each is then one vector of the batch, where (4,) vectors became batch-first
+    # arrays read back through transposes. The arithmetic is that of `input_matrix`,
+    # `known_accel` and `relative_loss`, entry by entry.
+    y = [meas[i] for i in VEL_IDX]
 
     # Rotor lag over the period for the held command (closed form, eq. 3-7).
     wdt = p.omega_act * dt
     decay = jnp.exp(-wdt)
-    F_bar = st.F_prev + (st.F_lag - st.F_prev) * (1.0 - decay) / wdt
-    F_lag = st.F_prev + (st.F_lag - st.F_prev) * decay
+    F_prev = [st.F_prev[i] for i in range(4)]
+    F_lag0 = [st.F_lag[i] for i in range(4)]
+    F_bar = [F_prev[i] + (F_lag0[i] - F_prev[i]) * (1.0 - decay) / wdt for i in range(4)]
+    F_lag = [F_prev[i] + (F_lag0[i] - F_prev[i]) * decay for i in range(4)]
 
     # Model terms at the middle of the period; G = dt H (H = M diag(F_bar), module docstring).
-    mid = 0.5 * (st.meas_prev + meas)
-    G = dt * input_matrix(p, mid) * F_bar[None, :]
-    b = dt * known_accel(p, mid)
-    q = jnp.concatenate([(prm.q_acc * dt) ** 2 * jnp.ones(N_V, dtype),
-                         prm.q_eta**2 * dt * jnp.ones(N_V, dtype)]).astype(dtype)
-    r = (prm.sigma_v**2).astype(dtype)
-    x_new, P_new = _kalman_step(st.xhat, st.P, G, b, y, q, r)
+    mid = {i: 0.5 * (st.meas_prev[i] + meas[i]) for i in (5, 6, 7, 8, 9, 11)}
+    tilt = jnp.cos(mid[8]) * jnp.cos(mid[6])
+    ax, ay, az = p.l / p.Jx, p.l / p.Jy, p.c / p.Jz
+    zero = jnp.zeros((), dtype)
+    M = [[tilt / p.m] * 4, [ax, -ax, zero, zero], [zero, zero, ay, -ay], [az, az, -az, -az]]
+    G = [[dt * M[i][k] * F_bar[k] for k in range(4)] for i in range(N_V)]
+    coup = _gyro_coupling(p, mid[7], mid[9], mid[11])
+    known = [-p.g - p.dz * mid[5]] + [coup[i] - d * mid[j] for i, (d, j) in
+                                      enumerate(((p.dtheta, 7), (p.dphi, 9), (p.dpsi, 11)))]
+    b = [dt * v for v in known]
+    q = [(prm.q_acc[i] * dt) ** 2 for i in range(N_V)] + [prm.q_eta**2 * dt] * N_V
+    q = [jnp.asarray(v, dtype) for v in q]
+    r = [jnp.asarray(prm.sigma_v[i] ** 2, dtype) for i in range(N_V)]
+    Pm = _entries(st.P)
+    x_new, P_new = _kalman_step(st.xhat, [Pm[i][j] for i, j in UPPER], G, b, y, q, r)
 
     # On the ground (or before the first measurement) the free-flight model does not hold:
-    # keep eta, restart the velocity estimate from the measurement. (Selects on constant
-    # masks, not `.at[].set`: under the rollout's vmap those became batch-first
-    # dynamic-update-slices, transposing the whole covariance every period.)
+    # keep eta, restart the velocity estimate from the measurement (entry by entry: under
+    # the rollout's vmap `.at[].set` on the matrix became batch-first dynamic-update-slices).
     live = st.started & (meas[4] > prm.z_gate) & (st.meas_prev[4] > prm.z_gate)
-    vel = np.arange(8) < N_V
-    P_hold = jnp.where(np.eye(8, dtype=bool) & vel, jnp.concatenate([r, jnp.zeros(4, dtype)]),
-                       jnp.where(vel[:, None] | vel[None, :], jnp.zeros((), dtype), st.P))
-    x_hold = jnp.concatenate([y, st.xhat[N_V:]])
-    xhat = jnp.where(live, x_new, x_hold)
-    P = jnp.where(live, P_new, P_hold)
+    zero = jnp.zeros((), dtype)
+    P_hold = [Pm[i][j] if i >= N_V else r[i] if i == j else zero for i, j in UPPER]
+    P = tuple(jnp.where(live, new, hold) for new, hold in zip(P_new, P_hold, strict=True))
+    if not isinstance(st.P, (tuple, list)):  # the state's form (`FDDState.P`)
+        P = jnp.stack([jnp.stack(row) for row in _entries(P)])
+    x_hold = y + [st.xhat[i] for i in range(N_V, 2 * N_V)]
+    xhat = [jnp.where(live, x_new[i], x_hold[i]) for i in range(2 * N_V)]
 
     # Detection: threshold with persistence, latched per rotor, on the loss relative to the
     # healthiest rotor (a mass or thrust-constant error scales all four alike).
-    k_hat = relative_loss(xhat[N_V:])
-    over = live & (k_hat > prm.threshold)
-    count = jnp.where(over, st.count + 1, 0)
-    # A flag clears again once the estimate falls under half the threshold (hysteresis): an
-    # intermittent fault that has gone, or a healthy rotor that the transient of another
-    # rotor's abrupt loss dragged over the threshold.
-    flags = (st.flags & ~(live & (k_hat < 0.5 * prm.threshold))) | (count >= prm.persist)
-    first = jnp.any(flags) & ~jnp.isfinite(st.det_time)
-    worst = jnp.argmax(jnp.where(flags, k_hat, -jnp.inf))
+    k_hat = _relative_loss(xhat[N_V:])
+    count, flags = [], []
+    for i in range(4):
+        over = live & (k_hat[i] > prm.threshold)
+        count.append(jnp.where(over, st.count[i] + 1, 0))
+        # A flag clears again once the estimate falls under half the threshold
+        # (hysteresis): an intermittent fault that has gone, or a healthy rotor that the
+        # transient of another rotor's abrupt loss dragged over the threshold.
+        flags.append((st.flags[i] & ~(live & (k_hat[i] < 0.5 * prm.threshold)))
+                     | (count[i] >= prm.persist))
+    first = (flags[0] | flags[1] | flags[2] | flags[3]) & ~jnp.isfinite(st.det_time)
+    # The first of the flagged rotors with the largest estimated loss (`jnp.argmax`).
+    cand = [jnp.where(flags[i], k_hat[i], -jnp.inf) for i in range(4)]
+    worst, k_worst = jnp.asarray(0, jnp.int32), cand[0]
+    for i in range(1, 4):
+        better = (cand[i] > k_worst) | (jnp.isnan(cand[i]) & ~jnp.isnan(k_worst))
+        worst = jnp.where(better, i, worst)
+        k_worst = jnp.where(better, cand[i], k_worst)
+    k_at_worst = k_hat[0]
+    for i in range(1, 4):
+        k_at_worst = jnp.where(worst == i, k_hat[i], k_at_worst)
     return st._replace(
-        xhat=xhat, P=P, F_lag=F_lag, meas_prev=meas, started=jnp.asarray(True),
-        count=count, flags=flags,
+        xhat=jnp.stack(xhat), P=P, F_lag=jnp.stack(F_lag), meas_prev=meas,
+        started=jnp.asarray(True), count=jnp.stack(count).astype(st.count.dtype),
+        flags=jnp.stack(flags),
         det_time=jnp.where(first, jnp.asarray(t, dtype), st.det_time),
         det_rotor=jnp.where(first, (worst + 1).astype(jnp.int32), st.det_rotor),
-        k_at_det=jnp.where(first, k_hat[worst], st.k_at_det),
+        k_at_det=jnp.where(first, k_at_worst, st.k_at_det),
         t=jnp.asarray(t, dtype),
     )
 
 
+def _gyro_coupling(p: Params, thd, phd, psd):
+    """`qbjax.core.controllers.base.gyro_coupling` on scalar rates (3 scalars)."""
+    return [(p.Jy - p.Jz) / p.Jx * phd * psd, (p.Jz - p.Jx) / p.Jy * thd * psd,
+            (p.Jx - p.Jy) / p.Jz * thd * phd]
+
+
+def _relative_loss(eta):
+    """`relative_loss` on a list of four scalars."""
+    top = jnp.maximum(jnp.maximum(jnp.maximum(jnp.maximum(eta[0], eta[1]), eta[2]), eta[3]),
+                      0.1)
+    return [1.0 - e / top for e in eta]
+
+
 def record_command(nominal: Params, st: FDDState, F_cmd: jnp.ndarray) -> FDDState:
     """Remember the command sent this period, saturated as the rotors will saturate it."""
-    return st._replace(F_prev=jnp.clip(F_cmd, 0.0, nominal.F_max).astype(st.F_prev.dtype))
+    return st._replace(F_prev=jnp.stack([jnp.clip(F_cmd[i], 0.0, nominal.F_max) for i in
+                                         range(4)]).astype(st.F_prev.dtype))
 
 
 def relative_loss(eta: jnp.ndarray) -> jnp.ndarray:
@@ -362,7 +433,9 @@ def detected(st: FDDState) -> jnp.ndarray:
 
 def known_loss(st: FDDState) -> jnp.ndarray:
     """(4,) the loss the controller should compensate: estimated on flagged rotors, else 0."""
-    return jnp.where(st.flags, jnp.clip(loss_estimate(st), 0.0, 1.0), 0.0)
+    k = _relative_loss([st.xhat[N_V + i] for i in range(4)])  # entry by entry (`update`)
+    return jnp.stack([jnp.where(st.flags[i], jnp.clip(k[i], 0.0, 1.0), 0.0)
+                      for i in range(4)])
 
 
 def diagnostics(st: FDDState) -> dict[str, jnp.ndarray]:
