@@ -532,10 +532,11 @@ def plan(args) -> list[dict]:
         if not args.no_numpy:
             specs.append({"impl": "numpy-loop", "batch": args.loop_rollouts, "noise": noise,
                           "duration": args.loop_duration})
-    for name in REGISTRY:
+    for name in args.controllers or REGISTRY:
         for B in args.controller_batches:
             specs.append({**base, "impl": "jax", "tag": "controllers", "controller": name,
-                          "batch": B, "noise": True, "devices": args.devices, "reps": 1})
+                          "batch": B, "noise": True, "devices": args.devices,
+                          "reps": args.reps if B * args.duration <= 2e5 else 1})
     if args.variants:
         B = 1000
         v = {**base, "impl": "jax", "tag": "variant", "controller": "smc", "batch": B,
@@ -586,6 +587,8 @@ def main(argv=None) -> int:
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--batches", default="1,100,1000,10000")
     ap.add_argument("--controller-batches", default="1000,10000")
+    ap.add_argument("--controllers", default="",
+                    help="controllers of the controller table (default: every registered one)")
     ap.add_argument("--duration", type=float, default=84.0, help="JAX flight [s]")
     ap.add_argument("--numpy-duration", type=float, default=4.0)
     ap.add_argument("--loop-duration", type=float, default=2.0)
@@ -622,7 +625,8 @@ def main(argv=None) -> int:
         args.duration, args.numpy_duration, args.loop_duration, args.reps = 4.0, 1.0, 0.5, 1
         args.variant_duration = 4.0
     args.xla_flags = args.xla_flags.split()
-    args.batches = [int(b) for b in args.batches.split(",")]
+    args.batches = [int(b) for b in args.batches.split(",") if b]
+    args.controllers = [c for c in args.controllers.split(",") if c]
     args.controller_batches = [int(b) for b in args.controller_batches.split(",") if b]
     args.peer_batches = [int(b) for b in args.peer_batches.split(",")]
     args.noise_modes = [m.strip() == "on" for m in args.noise.split(",")]
