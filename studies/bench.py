@@ -317,6 +317,59 @@ def _work_rough(a: dict) -> dict:
             "crashed_rough": int(jnp.sum(outs["rough"]["crashed"]))}
 
 
+def _work_paired(a: dict) -> dict:
+    """Several controllers at one batch, compiled, then flown alternately in one process,
+    `reps` times each, best of each kept: their ratios are measured under the same load."""
+    import jax
+    import jax.numpy as jnp
+
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.reference import Square
+    from qbjax.core.rollout import SimConfig, make_rollout
+
+    cfg = SimConfig(square=Square(duration=a["duration"]), noise=True)
+    nominal = nominal_params().astype(jnp.float32)
+    scs = _scenarios(a["batch"], True)
+    comp, compile_s = {}, {}
+    for name in a["controllers"]:
+        gains = get_controller(name).default_gains()
+        t0 = time.perf_counter()
+        comp[name] = (make_rollout(cfg, name).lower(gains, nominal, scs).compile(), gains)
+        compile_s[name] = time.perf_counter() - t0
+    walls = {name: [] for name in comp}
+    for _ in range(a["reps"]):
+        for name, (f, gains) in comp.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(gains, nominal, scs))
+            walls[name].append(time.perf_counter() - t0)
+    steps = a["batch"] * cfg.n_physics
+    rates = {name: steps / min(w) for name, w in walls.items()}
+    return {"rates": rates, "walls": walls, "compile": compile_s, "steps": steps,
+            "rate": rates[a["controllers"][0]], "compile_s": compile_s[a["controllers"][0]],
+            "devices": len(jax.devices())}
+
+
+def paired_report(res: list[dict], args) -> str:
+    """The controller ratios measured in one process (`--paired`)."""
+    L = [f"## Controllers flown alternately in one process ({time.strftime('%Y-%m-%d %H:%M')})",
+         "", f"`python studies/bench.py --paired {','.join(args.controllers)}` (noise on, "
+         f"{args.duration:g} s flights, best of {args.reps} alternating runs each; load "
+         f"average at start {args.load_start}).", "",
+         "| batch | devices | controller | drone-steps/s | vs first | compile |",
+         "|---|---|---|---|---|---|"]
+    for r in res:
+        if "rates" not in r:
+            L.append(f"| {r['batch']} | {r['devices']} | failed | | | |")
+            continue
+        first = r["controllers"][0]
+        for name in r["controllers"]:
+            L.append(f"| {r['batch']} | {r['devices']} | {name} | {_fmt_rate(r['rates'][name])} "
+                     f"| {r['rates'][name] / r['rates'][first]:.2f} | "
+                     f"{r['compile'][name]:.1f} s |")
+    return "\n".join(L) + "\n"
+
+
 def disturbance_report(res: list[dict], args) -> str:
     """results/bench/disturbance.md: the cost of the whole disturbance set."""
     L = [f"# Cost of the disturbances of a real flight ({time.strftime('%Y-%m-%d %H:%M')})", "",
@@ -349,7 +402,7 @@ def worker(spec: str) -> int:
         sys.path.insert(0, a["before"])
     fn = {"jax": _work_jax, "numpy": _work_numpy, "numpy-loop": _work_numpy,
           "grad": _work_grad, "plain": _work_plain, "crazyflow": _work_crazyflow,
-          "rough": _work_rough}[a["impl"]]
+          "rough": _work_rough, "paired": _work_paired}[a["impl"]]
     res = fn(a)
     res["maxrss_mib"] = _rss_mib()
     if a["impl"] != "crazyflow":
@@ -607,6 +660,10 @@ def main(argv=None) -> int:
     ap.add_argument("--xla-flags", default="",
                     help="XLA flags for every JAX measurement, e.g. "
                          "--xla_cpu_multi_thread_eigen=false")
+    ap.add_argument("--paired", default="",
+                    help="only these controllers (the first is the reference), compiled and "
+                         "flown alternately in one process per --controller-batches batch: "
+                         "ratios under the same load (--out's paired.md)")
     ap.add_argument("--timeout", type=float, default=1800.0)
     ap.add_argument("--no-numpy", action="store_true", help="skip the NumPy baselines")
     ap.add_argument("--noise", default="on,off", help="sensor noise settings to measure")
@@ -640,6 +697,15 @@ def main(argv=None) -> int:
     jsonl = out.with_suffix(".jsonl")
     res = []
     specs = plan(args)
+    report_fn = disturbance_report if args.disturbance else report
+    if args.paired:
+        args.controllers = args.paired.split(",")
+        specs = [{"impl": "paired", "batch": B, "devices": args.devices,
+                  "duration": args.duration, "reps": args.reps, "controllers": args.controllers,
+                  "xla_flags_all": args.xla_flags} for B in args.controller_batches]
+        out = out.with_name("paired.md")
+        jsonl = out.with_suffix(".jsonl")
+        report_fn = paired_report
     if args.disturbance:
         specs = [{"impl": "rough", "batch": B, "devices": dv, "duration": args.duration,
                   "reps": args.reps, "xla_flags_all": args.xla_flags}
@@ -656,9 +722,8 @@ def main(argv=None) -> int:
                      f"peak {r['maxrss_mib']:.0f} MiB" if "rate" in r else
                      f"FAILED {r.get('error', '')[-300:]}")
             print(f"[{i + 1}/{len(specs)}] {json.dumps(spec)}: {brief}", flush=True)
-            out.write_text(disturbance_report(res, args) if args.disturbance
-                           else report(res, args))
-    print(disturbance_report(res, args) if args.disturbance else report(res, args))
+            out.write_text(report_fn(res, args))
+    print(report_fn(res, args))
     return 0
 
 
