@@ -370,6 +370,56 @@ def paired_report(res: list[dict], args) -> str:
     return "\n".join(L) + "\n"
 
 
+def loop_kernels(hlo: str) -> dict[str, int]:
+    """Kernels of the costliest while-loop body (one control period) of compiled HLO text:
+    how many of each op run there, and how many fusions contain a transpose or copy."""
+    import re
+
+    comps, cur = {}, None
+    for line in hlo.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?(\S+) .*\{$", line)
+        if m and "(" in line:
+            cur = m.group(1)
+            comps[cur] = []
+        elif line.startswith("}"):
+            cur = None
+        elif cur:
+            comps[cur].append(line)
+    skip = ("parameter", "get-tuple-element", "tuple", "constant", "bitcast")
+    best: dict[str, int] = {}
+    for body in set(re.findall(r"body=%?([\w.\-]+)", hlo)):
+        ops: dict[str, int] = {}
+        for line in comps.get(body, []):
+            m = re.search(r"= \S+ ([\w\-]+)\(", line)
+            if not m or m.group(1) in skip:
+                continue
+            ops[m.group(1)] = ops.get(m.group(1), 0) + 1
+            sub = re.search(r"calls=%?([\w.\-]+)", line)
+            if m.group(1) == "fusion" and sub and any(
+                    re.search(r"= \S+ (transpose|copy)\(", f) for f in comps.get(sub.group(1), [])):
+                ops["fusions with a transpose"] = ops.get("fusions with a transpose", 0) + 1
+        ops["kernels"] = sum(v for k, v in ops.items() if k != "fusions with a transpose")
+        if ops["kernels"] > best.get("kernels", -1):
+            best = ops
+    return best
+
+
+def _work_kernels(a: dict) -> dict:
+    """The kernel census (`loop_kernels`) of one controller's compiled rollout."""
+    import jax.numpy as jnp
+
+    from qbjax.core.controllers import get_controller
+    from qbjax.core.params import nominal_params
+    from qbjax.core.reference import Square
+    from qbjax.core.rollout import SimConfig, make_rollout
+
+    cfg = SimConfig(square=Square(duration=a["duration"]), noise=True)
+    gains = get_controller(a["controller"]).default_gains()
+    hlo = make_rollout(cfg, a["controller"]).lower(
+        gains, nominal_params().astype(jnp.float32), _scenarios(a["batch"], True)).compile()
+    return {"kernels": loop_kernels(hlo.as_text())}
+
+
 def disturbance_report(res: list[dict], args) -> str:
     """results/bench/disturbance.md: the cost of the whole disturbance set."""
     L = [f"# Cost of the disturbances of a real flight ({time.strftime('%Y-%m-%d %H:%M')})", "",
@@ -402,7 +452,7 @@ def worker(spec: str) -> int:
         sys.path.insert(0, a["before"])
     fn = {"jax": _work_jax, "numpy": _work_numpy, "numpy-loop": _work_numpy,
           "grad": _work_grad, "plain": _work_plain, "crazyflow": _work_crazyflow,
-          "rough": _work_rough, "paired": _work_paired}[a["impl"]]
+          "rough": _work_rough, "paired": _work_paired, "kernels": _work_kernels}[a["impl"]]
     res = fn(a)
     res["maxrss_mib"] = _rss_mib()
     if a["impl"] != "crazyflow":
@@ -664,6 +714,9 @@ def main(argv=None) -> int:
                     help="only these controllers (the first is the reference), compiled and "
                          "flown alternately in one process per --controller-batches batch: "
                          "ratios under the same load (--out's paired.md)")
+    ap.add_argument("--kernels", default="",
+                    help="only count the kernels of a control period in the compiled HLO of "
+                         "these controllers' rollouts at each --controller-batches batch")
     ap.add_argument("--timeout", type=float, default=1800.0)
     ap.add_argument("--no-numpy", action="store_true", help="skip the NumPy baselines")
     ap.add_argument("--noise", default="on,off", help="sensor noise settings to measure")
@@ -698,6 +751,14 @@ def main(argv=None) -> int:
     res = []
     specs = plan(args)
     report_fn = disturbance_report if args.disturbance else report
+    if args.kernels:
+        for name in args.kernels.split(","):
+            for B in args.controller_batches:
+                r = measure({"impl": "kernels", "controller": name, "batch": B,
+                             "devices": args.devices, "duration": 4.0,
+                             "xla_flags_all": args.xla_flags}, args.timeout)
+                print(f"{name} batch {B}: {json.dumps(r.get('kernels', r.get('error')))}")
+        return 0
     if args.paired:
         args.controllers = args.paired.split(",")
         specs = [{"impl": "paired", "batch": B, "devices": args.devices,
