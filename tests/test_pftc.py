@@ -111,8 +111,9 @@ def test_linearised_attitude_loop_with_rotor_lag():
 
     def f(v):
         I, th, thd, F1, F2 = v
-        x = x_h.at[plant.TH].set(th).at[plant.THD].set(thd).at[12].set(F1).at[13].set(F2)
-        st = PFTC.init_state(g, p)._replace(int_e=jnp.zeros(6).at[3].set(I))
+        x = (jnp.asarray(x_h, v.dtype).at[plant.TH].set(th).at[plant.THD].set(thd)
+             .at[12].set(F1).at[13].set(F2))
+        st = PFTC.init_state(g, p)._replace(int_e=jnp.zeros(6, v.dtype).at[3].set(I))
         F, _ = PFTC.control(g, p, x[:12], ref, st, 0.0, 1e-9)
         dx = plant.vector_field(x, F, p, jnp.ones(4))
         return jnp.stack([-th, dx[plant.TH], dx[plant.THD], dx[12], dx[13]])
