@@ -1,8 +1,8 @@
 """The error envelope: |position error| of every rollout, recorded in the program that flies it.
 
-The studies are tiny (20 rollouts of 20 s flights, Euler at 200 Hz, chunks of 7, as in
-test_sweep.py); the first 9 rollouts are also recorded whole, so that their trajectories span
-two chunks.
+The study is test_sweep.py's tiny one (20 rollouts of 20 s flights, Euler at 200 Hz, chunks
+of 7); its first 9 rollouts are also recorded whole, so that their trajectories span two
+chunks.
 """
 
 import types
@@ -11,26 +11,14 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from test_sweep import STUDY as TINY
 
 from qbjax.report.analysis import envelope_errors, matrix_envelope_table
 from qbjax.sweep import SweepResult
 from qbjax.sweep import run as sweep
 
-SIM = {"duration": 20.0, "integrator": "euler", "physics_rate": 200.0, "control_rate": 200.0}
-STUDY = {
-    "name": "env",
-    "seed": 5,
-    "rollouts": 20,
-    "controllers": ["smc"],
-    "sim": SIM,
-    "uncertainty": {"m": {"dist": "uniform", "pct": 10}},
-    "noise": {"preset": "default"},
-    "fault": {"rotor": "random", "magnitude": {"dist": "uniform", "low": 0.0, "high": 0.6},
-              "onset": {"dist": "uniform", "low": 0.5, "high": 1.5}},
-    "stats": {"bootstrap": 200},
-    "record": {"rollouts": 9, "every": 1.0},
-    "execution": {"chunk": 7},
-}
+# test_sweep.py's tiny study, its first 9 rollouts also recorded whole, every second
+STUDY = {**TINY, "name": "env", "record": {"rollouts": 9, "every": 1.0}}
 
 
 @pytest.fixture(scope="module")

@@ -130,15 +130,20 @@ def _envelopes(c: _Sweep, w: Writer) -> None:
             few_on = per_rollout(errs_on, r, labels)
             crashed_f = {lab: int(rec_f.loc[rec_f["controller"] == lab, "crashed"].sum())
                          for lab in labels}
-            w.data("envelope_onset", env_on)
-            w.figure("error_envelope_onset",
-                     "Norm of the position error against time since each rollout's own fault onset "
-                     "(at 0, red line): median and 5–95 % band of the recorded faulty "
-                     "rollouts, from 5 s before the onset; late onsets leave little flight "
-                     "after them, so the band ends where under a quarter of the rollouts fly.",
-                     lambda: rf.envelope_figure(env_on, labels, names, (0.0, 0.0), crashed_f,
-                                                few_on, x_label="time since fault onset [s]",
-                                                title_suffix=" (aligned on fault onset)"))
+            _onset_figure(w, c, env_on, crashed_f, few_on, "of the recorded faulty rollouts")
+
+
+def _onset_figure(w: Writer, c: _Sweep, env_on, crashed_f, few_on, over: str) -> None:
+    """The envelope against time since each rollout's own fault onset."""
+    w.data("envelope_onset", env_on)
+    w.figure("error_envelope_onset",
+             "Norm of the position error against time since each rollout's own fault onset "
+             f"(at 0, red line): median and 5–95 % band {over}, from 5 s before the onset; "
+             "late onsets leave little flight after them, so the band ends where under a "
+             "quarter of the rollouts fly.",
+             lambda: rf.envelope_figure(env_on, c.labels, c.names, (0.0, 0.0), crashed_f,
+                                        few_on, x_label="time since fault onset [s]",
+                                        title_suffix=" (aligned on fault onset)"))
 
 
 def _onset_mark(onset, which: str) -> str:
@@ -179,16 +184,8 @@ def _envelopes_of_every_rollout(c: _Sweep, w: Writer) -> None:
         env_on = matrix_envelope_table(mats_on)
         crashed_f = {lab: int(faults.loc[faults["controller"] == lab, "crashed"].sum())
                      for lab in labels}
-        w.data("envelope_onset", env_on)
-        w.figure("error_envelope_onset",
-                 "Norm of the position error against time since each rollout's own fault onset "
-                 "(at 0, red line): median and 5–95 % band over every faulty rollout still "
-                 "flying, from 5 s before the onset; late onsets leave little flight after "
-                 "them, so the band ends where under a quarter of the rollouts fly.",
-                 lambda: rf.envelope_figure(env_on, labels, names, (0.0, 0.0), crashed_f,
-                                            _few(mats_on, r),
-                                            x_label="time since fault onset [s]",
-                                            title_suffix=" (aligned on fault onset)"))
+        _onset_figure(w, c, env_on, crashed_f, _few(mats_on, r),
+                      "over every faulty rollout still flying")
 
 
 def _overall(c: _Sweep, w: Writer) -> None:
