@@ -164,6 +164,9 @@ def _envelopes_of_every_rollout(c: _Sweep, w: Writer) -> None:
     s, r, labels, names, faults = c.s, c.r, c.labels, c.names, c.faults
     every = s.study.record.every
     mats = envelope_errors(s, labels)
+    if not mats:
+        w.note("error_envelope", "the envelope table has no rows of the study's controllers")
+        return
     env = matrix_envelope_table(mats)
     on = faults["fault_onset"].to_numpy(float)
     onset = (float(on.min()), float(on.max())) if on.size else None
