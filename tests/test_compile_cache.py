@@ -28,8 +28,21 @@ STUDY1 = {**copy.deepcopy(STUDY), "rollouts": 6, "execution": {"chunk": 1000},
           "record": {"rollouts": 0}}  # two programs: the sampler and the SMC rollout
 
 
-def entries(folder):
-    return sorted(p.name for p in folder.glob("*.xla")) if folder.is_dir() else []
+def entries(folder, suffix="xla"):
+    return sorted(p.name for p in folder.glob(f"*.{suffix}")) if folder.is_dir() else []
+
+
+def copied(cache, folder, index=True):
+    """A copy of the cache folder (its index entries too, with `index`)."""
+    folder.mkdir()
+    for name in entries(cache) + (entries(cache, "idx") if index else []):
+        (folder / name).write_bytes((cache / name).read_bytes())
+    return folder
+
+
+def counts(result):
+    cc = result.manifest["runs"][-1]["compile_cache"]
+    return cc["hits"], cc["misses"], cc["writes"], cc["lowered"]
 
 
 def forget_compiled():
@@ -73,14 +86,15 @@ def test_on_by_default_and_reused_across_seed_and_n(first):
     cc = r1.manifest["runs"][-1]["compile_cache"]
     # Two programs, the sampler and the SMC rollout: both compiled and written.
     assert cc["folder"] == str(cache) and cc["misses"] == 2 and cc["writes"] == 2
-    assert len(entries(cache)) == 2
-    # Another seed and another size in a fresh start: both programs load, none is written.
+    assert cc["lowered"] == 2
+    assert len(entries(cache)) == 2 and len(entries(cache, "idx")) == 2
+    # Another seed and another size in a fresh start: both programs load by their
+    # fingerprints, without lowering, and nothing is written.
     forget_compiled()
     st = {**STUDY1, "seed": 99, "rollouts": 5}
     r2 = sweep(st, out=base / "other", compile_cache=cache)
-    cc2 = r2.manifest["runs"][-1]["compile_cache"]
-    assert (cc2["hits"], cc2["misses"], cc2["writes"]) == (2, 0, 0)
-    assert len(entries(cache)) == 2
+    assert counts(r2) == (2, 0, 0, 0)
+    assert len(entries(cache)) == 2 and len(entries(cache, "idx")) == 2
     assert not r2.rollouts["p_m"].isin(r1.rollouts["p_m"]).any()  # really another seed
 
 
@@ -88,8 +102,99 @@ def test_loaded_programs_fly_the_same_rows(first):
     base, _, cache, r1 = first
     forget_compiled()
     r = sweep(STUDY1, out=base / "again", compile_cache=cache)
-    assert r.manifest["runs"][-1]["compile_cache"]["hits"] == 2
+    assert counts(r) == (2, 0, 0, 0)  # found by fingerprint, not lowered
     pd.testing.assert_frame_equal(r.rollouts, r1.rollouts)
+
+
+def test_changed_sources_lower_and_find_the_same_programs(first, tmp_path, monkeypatch):
+    """Another qbjax source (here: its digest) misses the index: the programs are lowered,
+    found by their StableHLO text, flown to the same rows, and indexed anew."""
+    base, _, cache, r1 = first
+    mine = copied(cache, tmp_path / "cache")
+    monkeypatch.setattr(compile_cache, "qbjax_sources", lambda: "another source")
+    forget_compiled()
+    r = sweep(STUDY1, out=base / "changed", compile_cache=mine)
+    assert counts(r) == (2, 0, 0, 2)
+    pd.testing.assert_frame_equal(r.rollouts, r1.rollouts)
+    assert entries(mine) == entries(cache) and len(entries(mine, "idx")) == 4
+
+
+def test_changed_setting_misses_the_fingerprint(first, tmp_path):
+    """A static setting of the rollout (a constant of its program) changes its fingerprint:
+    the rollout is compiled, not loaded under the old fingerprint; the sampler, which does
+    not see it, is found by its StableHLO text."""
+    base, _, cache, r1 = first
+    forget_compiled()
+    st = copy.deepcopy(STUDY1)
+    st["sim"] = {**st["sim"], "tilt_crash": 30.0}
+    r = sweep(st, out=base / "setting", compile_cache=copied(cache, tmp_path / "cache"))
+    assert counts(r) == (1, 1, 1, 2)
+
+
+def test_corrupt_index_entry_warns_and_lowers(first, tmp_path):
+    base, _, cache, r1 = first
+    mine = copied(cache, tmp_path / "cache", index=False)
+    for name in entries(cache, "idx"):
+        (mine / name).write_bytes(b"\x00garbage")
+    forget_compiled()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = sweep(STUDY1, out=base / "badindex", compile_cache=mine)
+    msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert sum("unreadable entry" in m and "lowering" in m for m in msgs) == 2, msgs
+    assert counts(r) == (2, 0, 0, 2)
+    pd.testing.assert_frame_equal(r.rollouts, r1.rollouts)
+    assert entries(mine, "idx") == entries(cache, "idx")  # rewritten, readable again
+    forget_compiled()
+    assert counts(sweep(STUDY1, out=base / "badindex2", compile_cache=mine)) == (2, 0, 0, 0)
+
+
+def test_user_sources_follow_the_user_code(tmp_path, monkeypatch):
+    """A controller of the user's own is in the fingerprint through its source: editing
+    its package changes it; code without a source file gives no fingerprint at all."""
+    import sys
+    import types
+
+    pkg = tmp_path / "mylabx"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "law.py").write_text("K = 1.0\n")
+    (pkg / "helper.py").write_text("H = 2.0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import importlib
+
+    importlib.import_module("mylabx.law")
+    importlib.import_module("mylabx.helper")
+    try:
+        a = compile_cache.fingerprint("x", user="mylabx.law")
+        assert a is not None and a == compile_cache.fingerprint("x", user="mylabx.law")
+        assert a != compile_cache.fingerprint("y", user="mylabx.law")
+        (pkg / "helper.py").write_text("H = 3.0\n")  # another module of the package
+        b = compile_cache.fingerprint("x", user="mylabx.law")
+        assert b != a
+        (pkg / "law.py").write_text("K = 1.5\n")
+        assert compile_cache.fingerprint("x", user="mylabx.law") not in (a, b)
+        monkeypatch.setitem(sys.modules, "nofile", types.ModuleType("nofile"))
+        assert compile_cache.fingerprint("x", user="nofile") is None
+        assert compile_cache.fingerprint("x", user="__main__") is None
+    finally:
+        for name in ("mylabx", "mylabx.law", "mylabx.helper"):
+            sys.modules.pop(name, None)
+
+
+def test_fingerprint_follows_the_environment(monkeypatch):
+    import os
+
+    a = compile_cache.fingerprint("x")
+    flags = os.environ.get("XLA_FLAGS", "")
+    monkeypatch.setenv("XLA_FLAGS", flags + " --xla_cpu_enable_fast_math=true")
+    assert compile_cache.fingerprint("x") != a
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    assert compile_cache.fingerprint("x") == a
+    assert compile_cache.signature(np.zeros(3, np.float32)) != compile_cache.signature(
+        np.zeros(4, np.float32))
+    assert compile_cache.signature(np.zeros(3, np.float32)) != compile_cache.signature(
+        np.zeros(3, np.float64))
 
 
 def test_no_compile_cache_writes_nothing(first, monkeypatch):

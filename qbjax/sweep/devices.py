@@ -80,6 +80,21 @@ def with_envelope(fn, keep: int):
     return jax.jit(run)
 
 
+def _controller_module(name: str) -> str | bool:
+    """The module a controller of another package comes from (False: a built-in one, all
+    of whose code lies in qbjax), for `compile_cache.fingerprint`'s `user`."""
+    from qbjax.core.controllers import ENTRY_POINT_GROUP, REGISTRY
+
+    if name in REGISTRY:
+        return False
+    if ":" in name:
+        return name.partition(":")[0]
+    from importlib import metadata
+
+    eps = {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+    return eps[name].module if name in eps else True
+
+
 class DeviceRunner:
     """One controller's rollout over the local devices: each device flies its slice.
 
@@ -151,7 +166,16 @@ class DeviceRunner:
         def lower(i):
             return self.fn.lower(self.gains[i], self.nominal[i], shards[i])
 
-        first = compile_cache.compiled(key(0), lambda: lower(0), self.disk, self.devices[0])
+        # Everything the program depends on, so that a warm run loads it without lowering:
+        # the rollout's static config (its repr holds every field, a CSV path's spline
+        # coefficients included), the controller and the code outside qbjax it may trace,
+        # the record kept, and the arguments' tree, shapes and dtypes.
+        fast = compile_cache.fingerprint(
+            "rollout", repr(self.cfg), self.name, self.keep,
+            compile_cache.signature(self.gains[0], self.nominal[0], shards[0]),
+            user=_controller_module(self.name))
+        first = compile_cache.compiled(key(0), lambda: lower(0), self.disk, self.devices[0],
+                                       fast=fast)
         self.compiled = [first]
         for i in range(1, len(self.devices)):
             compile_cache.on_device_entry(key(i), key(0), self.devices[i])

@@ -41,6 +41,7 @@ from qbjax.study import (
     study_to_dict,
 )
 from qbjax.study.sampling import factor_table
+from qbjax.sweep import compile_cache
 from qbjax.sweep import folder as F
 from qbjax.sweep import parts as P
 from qbjax.sweep.columns import envelope_frame, metric_table, trace_table
@@ -82,8 +83,14 @@ def _sampler(study: Study, batch: int, disk: DiskCache | None):
 
     # As jax.random.key(seed) takes a Python int (int64, narrowed without x64).
     seed = jax.numpy.asarray(np.int64(study.seed))
-    compiled = compiled_program(
-        key, lambda: jax.jit(sample).lower(seed, np.zeros(batch, np.int32)), disk)
+    idx = np.zeros(batch, np.int32)
+    # The whole resolved study but what the program takes as input (the seed) or does not
+    # see (the number of rollouts, the output folder): a rerun loads it without lowering.
+    settled = {k: v for k, v in r.items() if k not in ("seed", "rollouts", "output")}
+    fast = compile_cache.fingerprint(
+        "sampler", json.dumps(settled, sort_keys=True, default=repr), batch, study.sim.dtype,
+        compile_cache.signature(seed, idx), user=True)
+    compiled = compiled_program(key, lambda: jax.jit(sample).lower(seed, idx), disk, fast=fast)
     return lambda idx: compiled(seed, idx)
 
 
