@@ -30,17 +30,34 @@ PART_FORMAT = 1
 _PART_KEY = b"qbjax"
 
 
-def table_digest(table) -> str:
-    """SHA-256 of a pyarrow table's column names, types and values (not its metadata)."""
+DIGEST = 2
+"""The checksum `write_part` writes (`table_digest`); a part names its own, 1 when it does not."""
+
+
+def table_digest(table, version: int = DIGEST) -> str:
+    """SHA-256 of a pyarrow table's column names, types and values (not its metadata).
+
+    Version 2 hashes a numeric or boolean column with missing values (Arrow nulls, e.g. the
+    NaN of an envelope's samples after a crash) as its validity mask and its values with the
+    nulls filled in, rather than as the text of every value (seconds per envelope part);
+    version 1 (parts written before it) is still checked as it was written.
+    """
     import pyarrow as pa
 
     h = hashlib.sha256()
     for name, col in zip(table.column_names, table.columns, strict=True):
         h.update(f"{name}\x00{col.type}\x00{len(col)}\x00".encode())
         t = col.type
-        if col.null_count == 0 and (pa.types.is_integer(t) or pa.types.is_floating(t)
-                                    or pa.types.is_boolean(t)):
+        numeric = pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t)
+        if numeric and col.null_count == 0:
             h.update(np.ascontiguousarray(col.to_numpy(zero_copy_only=False)).tobytes())
+        elif numeric and version >= 2:
+            h.update(b"\x00nulls\x00")
+            h.update(np.ascontiguousarray(col.is_null().to_numpy(zero_copy_only=False))
+                     .tobytes())
+            fill = False if pa.types.is_boolean(t) else 0
+            h.update(np.ascontiguousarray(col.fill_null(fill).to_numpy(zero_copy_only=False))
+                     .tobytes())
         else:  # strings, and anything with nulls
             h.update("\x1f".join(map(repr, col.to_pylist())).encode())
     return h.hexdigest()
@@ -52,7 +69,7 @@ def write_part(df: pd.DataFrame, path: str | os.PathLike, meta: Mapping[str, Any
     import pyarrow.parquet as pq
 
     table = pa.Table.from_pandas(df, preserve_index=False)
-    info = {"format": PART_FORMAT, **meta, "rows": table.num_rows,
+    info = {"format": PART_FORMAT, **meta, "rows": table.num_rows, "digest": DIGEST,
             "sha256": table_digest(table)}
     table = table.replace_schema_metadata(
         {**(table.schema.metadata or {}), _PART_KEY: json.dumps(info).encode()})
@@ -105,7 +122,7 @@ def read_part_table(path: str | os.PathLike, expect: Mapping[str, Any]):
         if info.get(key) != want:
             raise PartError(f"{key} is {info.get(key)!r}, expected {want!r}")
     try:
-        digest = table_digest(table)
+        digest = table_digest(table, int(info.get("digest", 1)))
     except Exception as exc:  # noqa: BLE001
         raise PartError(f"damaged ({_one_line(exc)})") from exc
     if digest != info.get("sha256"):
