@@ -12,11 +12,12 @@ Prints a table and writes ``bench.json`` beside the sweep's results. Peak memory
 process' maximum resident set (it includes JAX, the compiled programs and the merge).
 
 ``--quickstart`` times the quick start instead, ``qbjax sweep configs/fault15.yaml`` as a new
-user runs it, each run a fresh process on both cores (two JAX CPU devices) from start to
-exit: cold (empty compile cache), then warm (the same study with another seed, and with
-another ``--n``), for this checkout and, with ``--before DIR``, for another checkout of
-qbjax (e.g. ``git archive <commit> | tar -x -C DIR``) in the same run, the two alternating,
-so that a loaded machine skews both alike; the ratios are what to read::
+user runs it (the CLI, in a fresh process on both cores, two JAX CPU devices, from start to
+exit): cold (empty compile cache), then warm (the same study with another seed,
+``--warm-reps`` times, and with another ``--n``), for this checkout and, with
+``--before DIR``, for another checkout of qbjax (e.g. ``git archive <commit> | tar -x -C
+DIR``) in the same run, each with a compile cache of its own, the two alternating, so that
+a loaded machine skews both alike; the ratios are what to read::
 
     python studies/bench_sweep.py --quickstart --before /tmp/qbjax-before
 """
@@ -61,24 +62,23 @@ def hardware() -> dict:
 _WORKER = r"""
 import json, os, sys, time
 t0 = time.perf_counter()
-import jax
-jax.config.update("jax_num_cpu_devices", min(os.cpu_count() or 1, 8))
-import inspect
-from qbjax.study import load_study
-from qbjax.sweep import run as sweep
 a = json.loads(sys.argv[1])
-study = load_study(a["config"], rollouts=a["n"], output=a["out"]).replace(seed=a["seed"])
-kw = {}
-if "compile_cache" in inspect.signature(sweep).parameters:
-    kw["compile_cache"] = a["cache"] or False
-r = sweep(study, force=True, **kw)
-run = r.manifest["runs"][-1]
-print("RESULT " + json.dumps({"wall_in_process_s": time.perf_counter() - t0,
+from qbjax.cli.main import main
+argv = ["sweep", a["config"], "--n", str(a["n"]), "--out", a["out"], "--set",
+        f"seed={a['seed']}", "--force", "--quiet"]
+argv += ["--compile-cache", a["cache"]] if a["cache"] else ["--no-compile-cache"]
+rc = main(argv)
+t_main = time.perf_counter() - t0
+m = json.load(open(os.path.join(a["out"], "manifest.json")))
+run = m["runs"][-1]
+import pandas as pd
+s = pd.read_parquet(os.path.join(a["out"], "summary.parquet"))
+s = s[s["group"] == "all"]
+print("RESULT " + json.dumps({"rc": rc, "wall_in_process_s": t_main,
       "compile_s": run["compile_s"], "fly_s": run["fly_s"], "traces_s": run["traces_s"],
-      "merge_s": r.manifest["merge_s"], "batch": run["batch"],
-      "compile_cache": run.get("compile_cache"), "peak_rss_mib": r.manifest["peak_rss_mib"],
-      "success": {c: float(r.summary.query("group == 'all' and controller == @c")
-                           ["success_rate"].iloc[0]) for c in r.summary["controller"].unique()}}))
+      "sweep_wall_s": run["wall_s"], "merge_s": m["merge_s"], "batch": run["batch"],
+      "compile_cache": run.get("compile_cache"), "peak_rss_mib": m["peak_rss_mib"],
+      "success": dict(zip(s["controller"], map(float, s["success_rate"])))}))
 """
 
 
@@ -113,40 +113,38 @@ def quickstart(args) -> int:
     if args.before:
         codes["before"] = str(Path(args.before).resolve())
     n, seed = args.n, 2011
-    steps = [("cold", n, seed), ("warm, another seed", n, seed + 1),
-             ("warm, another --n", max(2, (7 * n) // 10), seed + 2)]
+    steps = [("cold", n, seed)]
+    steps += [("warm, another seed", n, seed + 1 + 2 * k) for k in range(args.warm_reps)]
+    steps += [("warm, another --n", max(2, (7 * n) // 10), seed + 2)]
     res = []
     out = Path(args.record) if args.record else None
     for step, nn, sd in steps:
         for name, code in codes.items():
-            if name == "before" and step == "warm, another --n" and not args.before_all:
-                continue  # the code before cached nothing by default: as another seed
+            # Each checkout its own compile cache (its own folder for JAX's, with
+            # --before-jax-cache), emptied before the first run.
             cache = scratch / f"cache-{name}"
+            jax_cache = name == "before" and args.before_jax_cache
             spec = {"code": name, "step": step, "config": str(Path(code) / "configs"
                                                               / "fault15.yaml"),
                     "n": nn, "seed": sd, "out": str(scratch / f"out-{name}"),
-                    "cache": str(cache) if name == "this" else None,
-                    "jax_cache": str(cache) if name == "before" and args.before_jax_cache
-                    else None}
+                    "cache": None if jax_cache else str(cache),
+                    "jax_cache": str(cache) if jax_cache else None}
             r = _quick_run(code, spec)
             res.append(r)
             nan = float("nan")
             print(f"{name:6s} {step:20s} n={nn:5d}: wall {r['wall_s']:.1f} s, compile "
                   f"{r.get('compile_s', nan):.1f} s, fly {r.get('fly_s', nan):.1f} s, "
-                  f"merge {r.get('merge_s', nan):.1f} s "
+                  f"merge {r.get('merge_s', nan):.1f} s, load {r['load_before']:.1f} "
                   f"{r.get('compile_cache') or ''} {r.get('error', '')[-400:]}", flush=True)
             if out:
                 with out.open("a") as fh:
                     fh.write(json.dumps(r) + "\n")
     if "before" in codes:
-        print("\nratios this / before (wall):")
-        for step, _, _ in steps:
-            a = next(r for r in res if r["code"] == "this" and r["step"] == step)
-            b = next((r for r in res if r["code"] == "before" and r["step"] == step), None)
-            if b is None:
-                continue
-            print(f"  {step:20s} {a['wall_s'] / b['wall_s']:.2f}  (this {a['wall_s']:.1f} s, "
-                  f"before {b['wall_s']:.1f} s)")
+        print("\nratios this / before (wall, best of the runs of each step):")
+        for step in dict.fromkeys(st for st, _, _ in steps):
+            a = min(r["wall_s"] for r in res if r["code"] == "this" and r["step"] == step)
+            b = min(r["wall_s"] for r in res if r["code"] == "before" and r["step"] == step)
+            print(f"  {step:20s} {a / b:.2f}  (this {a:.1f} s, before {b:.1f} s)")
     return 0
 
 
@@ -168,8 +166,8 @@ def main(argv=None) -> int:
     ap.add_argument("--before-jax-cache", action="store_true",
                     help="--quickstart: give the other checkout JAX's persistent cache")
     ap.add_argument("--record", default=None, help="--quickstart: append results to this JSONL")
-    ap.add_argument("--before-all", action="store_true",
-                    help="--quickstart: the other checkout also for the run with another --n")
+    ap.add_argument("--warm-reps", type=int, default=1,
+                    help="--quickstart: warm runs with another seed (each its own seed)")
     args = ap.parse_args(argv)
     if args.quickstart:
         args.n = args.n or 1000
