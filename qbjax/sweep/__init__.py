@@ -46,9 +46,12 @@ devices load the same executable (`compile_cache.on_device`). Compiled programs 
 kept on disk (`compile_cache`: ``~/.cache/qbjax/jax`` by default, ``--compile-cache
 DIR`` or ``$QBJAX_COMPILE_CACHE`` to choose, ``--no-compile-cache`` to opt out), so that a
 rerun, a resumed sweep or another study with the same settings loads them instead of
-compiling. Neither the seed nor the number of rollouts is part of a program: the seed is an
-input of the sampler, every chunk has the same shape (the last one padded), and a study
-smaller than one chunk is padded to a power of two per device. ``--host-devices K`` splits
+compiling; a second index, keyed by a fingerprint of everything a program depends on (the
+qbjax sources, the settings and shapes, a user controller's code, versions, CPU, flags),
+finds them without tracing and lowering them first. Neither the seed nor the number of
+rollouts is part of a program: the seed is an input of the sampler, every chunk has the
+same shape (the last one padded), and a study smaller than one chunk is padded to a power
+of two per device. ``--host-devices K`` splits
 a CPU into K JAX devices, each flying its share of the chunk.
 
 Results folder: ``config.resolved.yaml``, ``gains/``, ``manifest.json``, ``rollouts.parquet``,

@@ -172,7 +172,7 @@ def signature(*args) -> str:
                                  for x in leaves)
 
 
-def fingerprint(*parts, user: str | None | bool = False) -> str | None:
+def fingerprint(*parts, user: str | bool = False) -> str | None:
     """The `fast` key of a program from the `parts` it depends on (strings, or objects
     whose repr says all of them: static settings, `signature` of its arguments), with the
     qbjax sources and the environment. `user`: also the code outside qbjax it traces
