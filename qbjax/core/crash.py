@@ -55,7 +55,12 @@ def cause(cmd_ok, x_new, tipped, hard, away):
 
 def record(acc, code, t_end):
     """The accumulators `acc` (`qbjax.core.metrics.Acc`) with a crash of this period, ending
-    at `t_end`, recorded for the vehicles that were still flying."""
+    at `t_end`, recorded for the vehicles that were still flying.
+
+    The code is computed once, into a buffer the three updates read: left to XLA, each of
+    them re-derived it (and the impact checks of every substep, from the RK4 stages).
+    """
+    code, _ = plant.computed_once(code, acc.crash_cause)
     crash_now = ~acc.crashed & (code > 0)
     return acc._replace(
         crashed=acc.crashed | crash_now,
