@@ -77,7 +77,9 @@ def sensor_noise(key: jnp.ndarray, k: jnp.ndarray, rng: str, dtype) -> jnp.ndarr
     ku = jnp.broadcast_to(k.astype(jnp.uint32), shape)
     zero = jnp.zeros(shape, jnp.uint32)
     if rng == "threefry":
-        f1, f2 = _threefry2x32(k0, k1, zero, ku)  # fold_in(key, k)
+        # fold_in(key, k), computed once per rollout and period: fused into its consumer,
+        # it was re-hashed for each of the 12 normals (two hashes per normal instead of one).
+        f1, f2 = plant.computed_once(*_threefry2x32(k0, k1, zero, ku))
         j = jnp.arange(plant.N_RIGID, dtype=jnp.uint32).reshape((-1,) + (1,) * len(shape))
         b1, b2 = _threefry2x32(f1[None], f2[None], jnp.zeros_like(j), j)
         bits = b1 ^ b2
