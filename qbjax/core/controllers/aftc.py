@@ -50,7 +50,7 @@ from qbjax.core.controllers import fdd, pftc, smc
 from qbjax.core.controllers.base import Controller
 from qbjax.core.controllers.smc import SMCGains, smc_inputs
 from qbjax.core.params import Params
-from qbjax.core.plant import mixer_inv
+from qbjax.core.plant import computed_once, mixer_inv
 from qbjax.core.scenario import FaultKnowledge
 
 KNOWLEDGE = ("fdd", "oracle")
@@ -183,7 +183,11 @@ def _control(gains: AFTCGains, nominal: Params, meas, ref, state: AFTCState, t, 
     if fault is None:
         known, k = fdd.detected(fdd_state), fdd.known_loss(fdd_state)
     else:
-        known, k = fault.known, fault.loss
+        # The told fault has many readers (the allocation reads each k_i in several
+        # kernels): computed once into one buffer, not re-derived from the fault profile
+        # in each of them. Values are unchanged.
+        told = computed_once(fault.known.astype(fault.loss.dtype), fault.loss)
+        known, k = told[0] > 0.5, told[1]
 
     U_n, int_n = smc_inputs(gains.nominal, nominal, meas, ref, state.int_e, dt, smooth)
     U_r, int_r = smc_inputs(gains.reconf, nominal, meas, ref, state.int_e, dt, smooth)
