@@ -177,6 +177,7 @@ def test_check_prints_the_gains_each_controller_flies(capsys):
     assert resolved["reference"]["kind"] == "circle" and resolved["rollouts"] == 2
 
 
+@pytest.mark.slow
 def test_tune_one_gain_of_the_own_controller_without_installing(tmp_path):
     import pandas as pd
 

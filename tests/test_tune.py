@@ -151,6 +151,7 @@ def test_rollout_cost_terms():
 # --- Gradients ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", TUNED)
 def test_gradient_matches_central_differences(name):
     """jax.grad of the tuning loss against central differences, float64, smooth = 1.
@@ -175,10 +176,15 @@ def test_gradient_matches_central_differences(name):
         loss = tune.make_loss(cfg, name, space, tune.Objective(rate_weight=1.0))
         rng = np.random.default_rng(11)
         z = space.unflatten(0.3 * rng.standard_normal(space.n_free()), f64)
-        # XLA's backend optimisations off: halves the compile time, same arithmetic.
-        vg = jax.jit(jax.value_and_grad(lambda z: loss(z, nom, scs)[0])).lower(z).compile(
+        f = lambda z: loss(z, nom, scs)[0]  # noqa: E731
+        # XLA's backend optimisations off: halves the compile time, same arithmetic. The
+        # differences need only the loss: its own program compiles and flies in a fraction
+        # of the gradient's time.
+        vg = jax.jit(jax.value_and_grad(f)).lower(z).compile(
             {"xla_backend_optimization_level": 0})
+        value = jax.jit(f).lower(z).compile()
         v, g = vg(z)
+        assert float(value(z)) == pytest.approx(float(v), rel=1e-12)
         gv = space.flatten(g)
         assert np.all(np.isfinite(gv)) and np.linalg.norm(gv) > 0
         r = rng.standard_normal(gv.size)
@@ -186,7 +192,7 @@ def test_gradient_matches_central_differences(name):
         h = 1e-5
         zp = space.unflatten(space.flatten(z) + h * d, f64)
         zm = space.unflatten(space.flatten(z) - h * d, f64)
-        fd = (float(vg(zp)[0]) - float(vg(zm)[0])) / (2 * h)
+        fd = (float(value(zp)) - float(value(zm))) / (2 * h)
         ad = float(gv @ d)
         print(f"{name}: central difference {fd:.10e}, grad {ad:.10e}, "
               f"relative error {abs(fd - ad) / abs(ad):.2e}")
@@ -202,8 +208,8 @@ def test_gradient_matches_central_differences(name):
             i = lo + int(np.argmax(np.abs(gv[lo:hi])))
             e = np.zeros_like(x0)
             e[i] = h
-            fd_i = (float(vg(space.unflatten(x0 + e, f64))[0])
-                    - float(vg(space.unflatten(x0 - e, f64))[0])) / (2 * h)
+            fd_i = (float(value(space.unflatten(x0 + e, f64)))
+                    - float(value(space.unflatten(x0 - e, f64)))) / (2 * h)
             assert abs(fd_i - gv[i]) <= 1e-3 * abs(fd_i) + 1e-6 * np.linalg.norm(gv), (
                 i, fd_i, gv[i])
 
