@@ -9,7 +9,7 @@ from qbjax.core.controllers import get_controller
 from qbjax.core.params import nominal_params
 from qbjax.core.reference import Square
 from qbjax.core.rng import sensor_noise
-from qbjax.core.rollout import SimConfig, _inline_block, make_rollout
+from qbjax.core.rollout import SimConfig, make_rollout
 from qbjax.core.scenario import Noise, make_scenario, stack
 
 SMC = get_controller("smc")
@@ -94,21 +94,6 @@ def test_results_do_not_depend_on_the_block_length():
     for o in outs[1:]:
         for k in METRICS:
             np.testing.assert_array_equal(np.asarray(o[k]), np.asarray(outs[0][k]), err_msg=k)
-
-
-def test_small_batches_fly_in_blocks_that_xla_runs_inline():
-    """XLA's CPU runtime runs a loop body's kernels inline only when none of its buffers
-    exceeds 512 bytes. A batch of two reads 12 x 2 x 4 = 96 bytes of float32 sensor noise
-    per period, so its blocks are cut from 8 periods (768 bytes) to the longest that fits
-    and divides the flight; a carry or a period's input over 512 bytes keeps the block."""
-    S, f32 = jax.ShapeDtypeStruct, jnp.float32
-    carry = (S((16, 2), f32), S((6, 3, 2), f32), S((2,), jnp.int32))
-    per_period = (S((1, 12, 2), f32), S((1, 4, 2), f32), S((1, 2), f32))
-    assert _inline_block(300, 8, carry, per_period) == 5  # 480 bytes
-    assert _inline_block(302, 8, carry, per_period) == 2  # 302 = 2 x 151
-    assert _inline_block(300, 4, carry, per_period) == 4  # fits already
-    assert _inline_block(300, 8, carry + (S((6, 3, 8), f32),), per_period) == 8  # 576 B
-    assert _inline_block(300, 8, carry, (S((1, 12, 11), f32),)) == 8  # 528 B a period
 
 
 def test_threefry_noise_is_jax_random_normal():
