@@ -467,7 +467,7 @@ def crazyflow_python(args) -> tuple[str | None, str]:
     """The crazyflow virtual environment's python (made here if missing), or None and why."""
     if args.crazyflow_python:
         return args.crazyflow_python, "given"
-    venv = Path(args.crazyflow_venv)
+    venv = Path(args.crazyflow_venv).resolve()  # the workers run in another folder
     py = venv / "bin" / "python"
     if not py.is_file():
         try:
