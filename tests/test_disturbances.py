@@ -263,7 +263,9 @@ def test_gradient_of_window_variance_matches_central_differences():
             return jnp.mean(jnp.log(out["win_var"][:, 5, :]))  # the overall window
 
         th = jnp.asarray([0.05, 0.04, 0.02, 0.5, 0.3, 0.1, 0.03, 0.05, 0.02, 0.127, 1.0], f64)
-        g = np.asarray(jax.grad(loss)(th))
+        # XLA's backend optimisations off: a fraction of the compile time, same arithmetic.
+        g = np.asarray(jax.jit(jax.grad(loss)).lower(th).compile(
+            {"xla_backend_optimization_level": 0})(th))
         assert np.all(np.isfinite(g))
         fl = loss  # the rollout inside is jitted (compiled once for all evaluations)
         for i in range(th.size):

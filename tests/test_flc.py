@@ -223,7 +223,10 @@ def test_flc_gradient_wrt_gains_is_finite():
     def loss(gains):
         return jnp.mean(rollout(gains, p, batch)["rmse"])
 
-    grads = jax.grad(loss)(FLC.default_gains())
+    g0 = FLC.default_gains()
+    # XLA's backend optimisations off: a fraction of the compile time, same arithmetic.
+    grads = jax.jit(jax.grad(loss)).lower(g0).compile(
+        {"xla_backend_optimization_level": 0})(g0)
     leaves = jax.tree.leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     assert any(np.any(np.asarray(x) != 0.0) for x in leaves)

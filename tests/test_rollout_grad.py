@@ -72,8 +72,11 @@ def test_remat_gives_the_same_values_and_gradients():
     for remat in (False, True):
         cfg = SimConfig(square=Square(duration=1.5), smooth=1.0, remat=remat)
         f = make_rollout(cfg, "smc")
+        # XLA's backend optimisations off for both: a fraction of the compile time.
+        g0 = SMC.default_gains()
         res[remat] = jax.jit(jax.value_and_grad(
-            lambda g, f=f: jnp.sum(_per_rollout_loss(f(g, p, scs)))))(SMC.default_gains())
+            lambda g, f=f: jnp.sum(_per_rollout_loss(f(g, p, scs))))).lower(g0).compile(
+                {"xla_backend_optimization_level": 0})(g0)
         res[remat, "out"] = f(SMC.default_gains(), p, scs)
     assert SimConfig(square=Square(duration=1.5), remat=True).block_length == 15  # ~sqrt(300)
     for k in METRICS:
