@@ -245,11 +245,7 @@ class DiskCache:
             lowered: a single-device program (`jax.stages.Lowered`).
             device: the device `lowered` runs on (default: the first device).
         """
-        return self.compile_payload(lowered, device)[0]
-
-    def compile_payload(self, lowered, device=None):
-        """`compile`, and the executable's serialized form for `on_device` (or None)."""
-        return self._compile(lowered, device)[:2]
+        return self._compile(lowered, device)[0]
 
     def _compile(self, lowered, device=None):
         """(executable, serialized or None, StableHLO key or None) of `lowered`."""
@@ -381,7 +377,7 @@ def _load(payload: bytes, in_tree, out_tree, device):
 
 def on_device(payload: bytes | None, trees, device):
     """The compiled single-device program with the serialized executable `payload`
-    (`DiskCache.compile_payload`) and the argument and result `trees` (``(in_tree,
+    (as `compiled_entry` returns it) and the argument and result `trees` (``(in_tree,
     out_tree)``, as a `jax.stages.Lowered` has them), loaded to run on `device`.
 
     None where the executable cannot be moved (the caller then compiles for `device`).
