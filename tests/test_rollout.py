@@ -80,6 +80,46 @@ def test_batch_equals_the_same_rollouts_one_by_one():
     assert len({round(float(r), 6) for r in batch["rmse"]}) == 3
 
 
+def test_per_vehicle_sums_do_not_depend_on_the_batch_size():
+    """The metrics' sums and FLC's control law give the same columns in a batch of 64 and of
+    2,048, bit for bit. Above about a thousand columns XLA:CPU hands a reduction over the
+    leading axis to a library kernel of other rounding, which moved a rollout's error norm,
+    effort and, through FLC's input matrix, its trajectory with the size of its batch."""
+    from qbjax.core import metrics
+
+    cfg = SimConfig(square=Square(duration=2.0))
+    rng = np.random.default_rng(0)
+    B = 2048
+    x = jnp.asarray(rng.normal(0.0, 0.3, (16, B)), jnp.float32).at[4].add(0.5)
+    F = jnp.asarray(rng.uniform(0.5, 4.0, (4, B)), jnp.float32)
+    acc0 = jax.tree.map(lambda v: jnp.broadcast_to(v[..., None], (*v.shape, B)),
+                        metrics.init_acc(jnp.float32))
+    shift = jnp.zeros((6, 3), jnp.float32)
+
+    def acc_step(acc, x, F):
+        n = x.shape[-1]
+        acc, en = metrics.accumulate(acc, cfg, jnp.float32(1.0), x, jnp.array([0.1, 0.2, 0.5]),
+                                     F, F, jnp.ones((n,), bool), jnp.full((n,), 0.5),
+                                     jnp.full((n,), 4.0), shift)
+        return acc.err_sq, acc.effort, en
+
+    flc = get_controller("flc")
+    p = nominal_params()
+    ref = Ref(jnp.array([0.1, 0.2, 0.5]), jnp.zeros(3), jnp.zeros(3), jnp.zeros(3),
+              jnp.zeros(3), jnp.zeros(()))
+    cstate = flc.init_state(flc.default_gains(), p)
+
+    def control(meas):
+        return jax.vmap(lambda m: flc.control(flc.default_gains(), p, m, ref, cstate, 1.0,
+                                              0.005)[0], in_axes=-1, out_axes=-1)(meas)
+
+    n = 64
+    cut = lambda tree: jax.tree.map(lambda v: v[..., :n], tree)  # noqa: E731
+    large = jax.jit(acc_step)(acc0, x, F) + (jax.jit(control)(x[:12]),)
+    small = jax.jit(acc_step)(cut(acc0), x[:, :n], F[:, :n]) + (jax.jit(control)(x[:12, :n]),)
+    for name, a, b in zip(("err_sq", "effort", "|e|", "flc"), large, small, strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[..., :n], np.asarray(b), err_msg=name)
+
 def test_float32_agrees_with_float64():
     """Noise-free square, first 40 s: positions within 1e-4 m, RMSE within 0.1 %."""
     outs = {}

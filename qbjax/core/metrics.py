@@ -88,7 +88,7 @@ def accumulate(acc: Acc, cfg: SimConfig, t, x, ref_pos, F_cmd, F_sat, cmd_ok, on
     alive = ~acc.crashed
     pos = x[plant.POS]  # (3, B) x, y, z (a strided slice)
     e = ref_pos[:, None] - pos
-    e2 = jnp.sum(e * e, axis=0)
+    e2 = plant.row_sum(e * e)
     en = sqrt0(e2)  # |e|; e = 0 at t = 0, where sqrt' would be infinite
     tilt_now = jnp.maximum(jnp.abs(x[plant.TH]), jnp.abs(x[plant.PH]))
     a = alive.astype(dtype)
@@ -107,7 +107,7 @@ def accumulate(acc: Acc, cfg: SimConfig, t, x, ref_pos, F_cmd, F_sat, cmd_ok, on
         err_max=jnp.where(alive, jnp.maximum(acc.err_max, en), acc.err_max),
         tilt_max=jnp.where(alive, jnp.maximum(acc.tilt_max, tilt_now), acc.tilt_max),
         rate_sq=acc.rate_sq + a * (x[plant.THD] ** 2 + x[plant.PHD] ** 2),
-        effort=acc.effort + jnp.where(cmd_ok, a * jnp.sum(F_sat * F_sat, axis=0), 0.0),
+        effort=acc.effort + jnp.where(cmd_ok, a * plant.row_sum(F_sat * F_sat), 0.0),
         sat=acc.sat + (a * cmd_ok) * at_limit.astype(dtype),
         pf_n=acc.pf_n + af,
         pf_err_sq=acc.pf_err_sq + af * e2,

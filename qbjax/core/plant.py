@@ -123,6 +123,21 @@ def computed_once(*arrays):
     return tuple(out)
 
 
+def row_sum(x: jnp.ndarray) -> jnp.ndarray:
+    """``x.sum(axis=0)``, written as adds in row order: the same in every column at every
+    batch size.
+
+    Above about a thousand columns XLA's CPU backend hands a reduction over the leading axis
+    of a batch-last array to a library kernel (a ``ynn_fusion``) whose rounding differs from
+    its own loop's, so a rollout's error norm and effort moved by an ulp with the size of the
+    batch it flew in. Elementwise adds are never handed over.
+    """
+    total = x[0]
+    for i in range(1, x.shape[0]):
+        total = total + x[i]
+    return total
+
+
 GROUND_RHO_MAX = 0.5
 """Cap of R / (4 z_r) in `ground_effect`: z_r >= R / 2, so the factor stays <= 4/3."""
 GROUND_Z_MIN = 1e-3  # m: floor of the rotor height (finite even for a zero offset)

@@ -75,7 +75,7 @@ import jax.numpy as jnp
 
 from qbjax.core.controllers.base import Controller, gyro_coupling
 from qbjax.core.params import Params
-from qbjax.core.plant import mixer_inv
+from qbjax.core.plant import mixer_inv, row_sum
 
 U1_FLOOR_G = 0.25  # u1 floor of the guarded inversion, as a fraction of g
 
@@ -199,7 +199,7 @@ def guarded_solve(Gp: jnp.ndarray, r: jnp.ndarray, n_floor):
     Returns:
         ``(U', guarded)``: the solution (3,) and whether any floor bound.
     """
-    n = jnp.sum(Gp * Gp, axis=0)  # (1, (l u1 c phi)^2, (l u1)^2)
+    n = row_sum(Gp * Gp)  # (1, (l u1 c phi)^2, (l u1)^2)
     floor = jnp.stack([jnp.zeros_like(n_floor), n_floor, n_floor])
     n_safe = jnp.maximum(n, floor)
     return (Gp.T @ r) / n_safe, jnp.any(n < floor)
