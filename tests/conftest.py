@@ -9,6 +9,12 @@ test at the end while the other idles. With ``-n 0`` the marks are inert.
 
 import pytest
 
+QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+"""Compiler options of the gradient checks' programs: no LLVM optimisation and XLA:CPU's
+older elemental emitters, which compile a reverse pass in about two thirds of the time of
+the fusion emitters. A check compares such a program with differences of another program,
+so it holds under either lowering."""
+
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(session, config, items):

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import QUICK_COMPILE
 
 from qbjax.core import plant
 from qbjax.core.controllers import bsc, get_controller
@@ -163,9 +164,9 @@ def test_bsc_gradient_wrt_gains_is_finite():
         return jnp.mean(rollout(gains, p, batch)["rmse"])
 
     g0 = BSC.default_gains()
-    # XLA's backend optimisations off: a fraction of the compile time, same arithmetic.
+    # Compiled with QUICK_COMPILE (conftest): a fraction of the compile time.
     grads = jax.jit(jax.grad(loss)).lower(g0).compile(
-        {"xla_backend_optimization_level": 0})(g0)
+        QUICK_COMPILE)(g0)
     leaves = jax.tree.leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     assert any(np.any(np.asarray(x) != 0.0) for x in leaves)

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import QUICK_COMPILE
 
 from qbjax.core import plant
 from qbjax.core.controllers import get_controller
@@ -263,9 +264,9 @@ def test_gradient_of_window_variance_matches_central_differences():
             return jnp.mean(jnp.log(out["win_var"][:, 5, :]))  # the overall window
 
         th = jnp.asarray([0.05, 0.04, 0.02, 0.5, 0.3, 0.1, 0.03, 0.05, 0.02, 0.127, 1.0], f64)
-        # XLA's backend optimisations off: a fraction of the compile time, same arithmetic.
+        # Compiled with QUICK_COMPILE (conftest): a fraction of the compile time.
         g = np.asarray(jax.jit(jax.grad(loss)).lower(th).compile(
-            {"xla_backend_optimization_level": 0})(th))
+            QUICK_COMPILE)(th))
         assert np.all(np.isfinite(g))
         fl = loss  # the rollout inside is jitted (compiled once for all evaluations)
         for i in range(th.size):

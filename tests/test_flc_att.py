@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import QUICK_COMPILE
 from scipy.linalg import expm
 from scipy.optimize import least_squares
 
@@ -215,9 +216,9 @@ def test_gradient_finite_and_tuning_space_holds_att_ff():
         return jnp.mean(rollout(gains, p, batch)["rmse"])
 
     g0 = CTRL.default_gains()
-    # XLA's backend optimisations off: a fraction of the compile time, same arithmetic.
+    # Compiled with QUICK_COMPILE (conftest): a fraction of the compile time.
     grads = jax.jit(jax.grad(loss)).lower(g0).compile(
-        {"xla_backend_optimization_level": 0})(g0)
+        QUICK_COMPILE)(g0)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
     assert np.any(np.asarray(grads.k_pos) != 0.0) and np.any(np.asarray(grads.k_att) != 0.0)
 

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import QUICK_COMPILE
 
 from qbjax.core.controllers import get_controller
 from qbjax.core.params import nominal_params
@@ -48,8 +49,10 @@ def test_gradient_is_finite_when_a_vehicle_blows_up():
     assert float(out["crash_time"][1]) == pytest.approx(cfg.dt_control)
     assert np.all(np.isfinite(np.asarray(_per_rollout_loss(out))))
 
-    grad = jax.jit(jax.grad(loss))
     g = SMC.default_gains()
+    # One program for the three calls, compiled with QUICK_COMPILE (conftest).
+    grad = jax.jit(jax.grad(loss)).lower(g, stack([healthy, blown]), jnp.ones(2)).compile(
+        QUICK_COMPILE)
     both = grad(g, stack([healthy, blown]), jnp.array([1.0, 1.0]))
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(both))
     alone = grad(g, stack([healthy, healthy]), jnp.array([1.0, 0.0]))
@@ -72,11 +75,11 @@ def test_remat_gives_the_same_values_and_gradients():
     for remat in (False, True):
         cfg = SimConfig(square=Square(duration=1.5), smooth=1.0, remat=remat)
         f = make_rollout(cfg, "smc")
-        # XLA's backend optimisations off for both: a fraction of the compile time.
+        # Both gradients compiled with QUICK_COMPILE (conftest): a fraction of the compile time.
         g0 = SMC.default_gains()
         res[remat] = jax.jit(jax.value_and_grad(
             lambda g, f=f: jnp.sum(_per_rollout_loss(f(g, p, scs))))).lower(g0).compile(
-                {"xla_backend_optimization_level": 0})(g0)
+                QUICK_COMPILE)(g0)
         res[remat, "out"] = f(SMC.default_gains(), p, scs)
     assert SimConfig(square=Square(duration=1.5), remat=True).block_length == 15  # ~sqrt(300)
     for k in METRICS:

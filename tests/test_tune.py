@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import QUICK_COMPILE
 
 from qbjax import tune
 from qbjax.core.controllers import REGISTRY, get_controller
@@ -177,11 +178,10 @@ def test_gradient_matches_central_differences(name):
         rng = np.random.default_rng(11)
         z = space.unflatten(0.3 * rng.standard_normal(space.n_free()), f64)
         f = lambda z: loss(z, nom, scs)[0]  # noqa: E731
-        # XLA's backend optimisations off: halves the compile time, same arithmetic. The
-        # differences need only the loss: its own program compiles and flies in a fraction
-        # of the gradient's time.
-        vg = jax.jit(jax.value_and_grad(f)).lower(z).compile(
-            {"xla_backend_optimization_level": 0})
+        # The gradient's program compiled with QUICK_COMPILE (conftest). The differences
+        # need only the loss: its own program compiles and flies in a fraction of the
+        # gradient's time.
+        vg = jax.jit(jax.value_and_grad(f)).lower(z).compile(QUICK_COMPILE)
         value = jax.jit(f).lower(z).compile()
         v, g = vg(z)
         assert float(value(z)) == pytest.approx(float(v), rel=1e-12)
@@ -224,7 +224,7 @@ def test_gradient_finite_on_a_crashing_scenario():
     loss = tune.make_loss(cfg, "smc", space, tune.Objective(rate_weight=1.0))
     z = space.zeros()
     vg = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(z, nom, scs).compile(
-        {"xla_backend_optimization_level": 0})
+        QUICK_COMPILE)
     (v, aux), g = vg(z, nom, scs)
     assert float(aux["crash"]) == 0.5
     assert np.isfinite(float(v))
