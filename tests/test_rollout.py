@@ -120,6 +120,7 @@ def test_per_vehicle_sums_do_not_depend_on_the_batch_size():
     for name, a, b in zip(("err_sq", "effort", "|e|", "flc"), large, small, strict=True):
         np.testing.assert_array_equal(np.asarray(a)[..., :n], np.asarray(b), err_msg=name)
 
+
 def test_float32_agrees_with_float64():
     """Noise-free square, first 40 s: positions within 1e-4 m, RMSE within 0.1 %."""
     outs = {}
