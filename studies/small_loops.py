@@ -3,10 +3,10 @@
 XLA:CPU runs a while loop whose body moves fewer bytes per iteration than
 ``xla_cpu_small_while_loop_byte_threshold`` (an ``--xla_backend_extra_options`` entry of
 ``XLA_FLAGS``; it cannot be set per compiled program) as one kernel, without a dispatch per
-fused operation. A rollout's time loop at batch 1 or 2 is far over the default threshold.
-Raising it makes small batches fly the whole loop as one kernel; large batches are not
-hoisted at any threshold. Whether qbjax could use it depends on both halves of a promise:
-speed, and rows that do not depend on the batch a rollout flies in.
+fused operation. A rollout's time loop is over the default threshold even at batch 1.
+Raised far enough, the whole loop runs as one kernel at every batch size measured (the
+report's "loop hoisted" column). Whether qbjax could use it depends on both halves of a
+promise: speed, and rows that do not depend on the batch a rollout flies in.
 
 Each worker process runs with or without the raised threshold (the two alternate, best of
 `--reps` timed calls each) and flies the same scenarios at `--batches` (SMC, float32, noise
