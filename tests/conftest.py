@@ -10,10 +10,10 @@ test at the end while the other idles. With ``-n 0`` the marks are inert.
 import pytest
 
 QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
-"""Compiler options of the gradient checks' programs: no LLVM optimisation and XLA:CPU's
-older elemental emitters, which compile a reverse pass in about two thirds of the time of
-the fusion emitters. A check compares such a program with differences of another program,
-so it holds under either lowering."""
+"""Compiler options of the gradient tests' programs: no LLVM optimisation and XLA:CPU's
+older elemental emitters, which compiled the AFTC's float64 reverse pass in 19 s instead of
+30 s. The tests compare such a gradient with central differences of another program, with a
+gradient compiled alike, or check it finite, so none relies on one lowering's rounding."""
 
 
 @pytest.hookimpl(tryfirst=True)

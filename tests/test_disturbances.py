@@ -265,8 +265,7 @@ def test_gradient_of_window_variance_matches_central_differences():
 
         th = jnp.asarray([0.05, 0.04, 0.02, 0.5, 0.3, 0.1, 0.03, 0.05, 0.02, 0.127, 1.0], f64)
         # Compiled with QUICK_COMPILE (conftest): a fraction of the compile time.
-        g = np.asarray(jax.jit(jax.grad(loss)).lower(th).compile(
-            QUICK_COMPILE)(th))
+        g = np.asarray(jax.jit(jax.grad(loss)).lower(th).compile(QUICK_COMPILE)(th))
         assert np.all(np.isfinite(g))
         fl = loss  # the rollout inside is jitted (compiled once for all evaluations)
         for i in range(th.size):

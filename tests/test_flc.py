@@ -226,8 +226,7 @@ def test_flc_gradient_wrt_gains_is_finite():
 
     g0 = FLC.default_gains()
     # Compiled with QUICK_COMPILE (conftest): a fraction of the compile time.
-    grads = jax.jit(jax.grad(loss)).lower(g0).compile(
-        QUICK_COMPILE)(g0)
+    grads = jax.jit(jax.grad(loss)).lower(g0).compile(QUICK_COMPILE)(g0)
     leaves = jax.tree.leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     assert any(np.any(np.asarray(x) != 0.0) for x in leaves)

@@ -217,8 +217,7 @@ def test_gradient_finite_and_tuning_space_holds_att_ff():
 
     g0 = CTRL.default_gains()
     # Compiled with QUICK_COMPILE (conftest): a fraction of the compile time.
-    grads = jax.jit(jax.grad(loss)).lower(g0).compile(
-        QUICK_COMPILE)(g0)
+    grads = jax.jit(jax.grad(loss)).lower(g0).compile(QUICK_COMPILE)(g0)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
     assert np.any(np.asarray(grads.k_pos) != 0.0) and np.any(np.asarray(grads.k_att) != 0.0)
 
