@@ -10,7 +10,7 @@ from qbjax.core.controllers import get_controller
 from qbjax.core.params import nominal_params
 from qbjax.core.reference import Square
 from qbjax.core.rng import sensor_noise
-from qbjax.core.rollout import SimConfig, make_rollout
+from qbjax.core.rollout import SimConfig, _inline_block, make_rollout
 from qbjax.core.scenario import Noise, make_scenario, stack
 
 SMC = get_controller("smc")
@@ -100,6 +100,53 @@ def test_results_do_not_depend_on_the_block_length():
     for o in outs[1:]:
         for k in METRICS:
             np.testing.assert_array_equal(np.asarray(o[k]), np.asarray(outs[0][k]), err_msg=k)
+
+
+def test_small_batches_fly_in_blocks_that_xla_runs_inline():
+    """XLA's CPU runtime runs a loop body's kernels inline only when none of its buffers
+    exceeds 512 bytes. A batch of two reads 12 x 2 x 4 = 96 bytes of float32 sensor noise
+    per period, so its blocks are cut from 8 periods (768 bytes) to the longest that fits
+    and divides the flight; a carry or a period's input over 512 bytes keeps the block."""
+    S, f32 = jax.ShapeDtypeStruct, jnp.float32
+    carry = (S((16, 2), f32), S((6, 3, 2), f32), S((2,), jnp.int32))
+    per_period = (S((1, 12, 2), f32), S((1, 4, 2), f32), S((1, 2), f32))
+    assert _inline_block(300, 8, carry, per_period) == 5  # 480 bytes
+    assert _inline_block(302, 8, carry, per_period) == 2  # 302 = 2 x 151
+    assert _inline_block(300, 4, carry, per_period) == 4  # fits already
+    assert _inline_block(300, 8, carry + (S((6, 3, 8), f32),), per_period) == 8  # 576 B
+    assert _inline_block(300, 8, carry, (S((1, 12, 11), f32),)) == 8  # 528 B a period
+
+
+def _time_loop_lengths(jaxpr) -> list[int]:
+    """The lengths of every scan in a jaxpr, nested ones included (outermost first)."""
+    out = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "scan":
+            out.append(e.params["length"])
+        for v in e.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None and hasattr(inner, "eqns"):
+                    out += _time_loop_lengths(inner)
+                elif hasattr(sub, "eqns"):
+                    out += _time_loop_lengths(sub)
+    return out
+
+
+@pytest.mark.parametrize("dtype, blocks", [("float32", 80), ("float64", 50)])
+def test_only_float32_small_batches_fly_short_blocks(dtype, blocks):
+    """A float32 batch of two flies 2 s (400 periods) in 80 blocks of 5; float64 keeps the
+    usual 50 blocks of 8: its reverse pass with short blocks crashed inside XLA:CPU."""
+    with jax.enable_x64(dtype == "float64"):
+        p = nominal_params().astype(jnp.dtype(dtype))
+        sig = jnp.asarray(SIGMA, dtype)
+        scs = stack([make_scenario(p, noise=Noise(sig, jnp.zeros(12, dtype),
+                                                  jnp.asarray(0, jnp.int32)),
+                                   seed=s, dtype=jnp.dtype(dtype)) for s in (1, 2)])
+        gains = jax.tree.map(lambda v: jnp.asarray(v, dtype), SMC.default_gains())
+        f = make_rollout(SimConfig(square=Square(duration=2.0), dtype=dtype), "smc")
+        lengths = _time_loop_lengths(jax.make_jaxpr(f)(gains, p, scs).jaxpr)
+    assert lengths[:2] == [blocks, 400 // blocks]
 
 
 def test_threefry_noise_is_jax_random_normal():

@@ -21,7 +21,9 @@ beside the controller's own diagnostics.
 Speed (see `studies/bench.py`): the whole batch advances as arrays with the batch as the
 last, contiguous axis (the plant written on (16, B) states, the controller vmapped with
 batch-last axes), sin/cos are SIMD polynomials (`plant.sincos`), the sensor noise of a block
-is hashed at the block start, and large batches are split across local devices. A
+is hashed at the block start, a small batch's blocks are short enough that XLA runs the
+time loop's kernels inline (`_inline_block`), and large batches are split across local
+devices. A
 rollout's results do not depend on the batch it flies in. Gradients stay finite when a
 vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
 
@@ -106,8 +108,9 @@ class SimConfig:
             ``jax.grad`` of a full flight needs memory ~ sqrt(n_control) steps instead of all.
             Results are unchanged.
         block: control periods per block of the time loop (0: chosen; `record_every` when
-            recording, about sqrt(n_control) with `remat`, else a few). Must divide
-            n_control. Results do not depend on it.
+            recording, about sqrt(n_control) with `remat`, else a few, fewer for a float32
+            batch of a few rollouts, see `_inline_block`). Must divide n_control. Results do not
+            depend on it.
     """
 
     square: Square = Square()
@@ -182,6 +185,36 @@ class SimConfig:
 
 
 _NOISE_BLOCK = 8  # default block length: noise of 8 periods is 8 * 48 bytes per rollout
+_SEQUENTIAL_BYTES = 512  # XLA CPU runs a loop body inline when no buffer of it is larger
+
+
+def _nbytes(v) -> int:
+    return math.prod(v.shape) * jnp.dtype(v.dtype).itemsize
+
+
+def _inline_block(n: int, L: int, carry, per_period) -> int:
+    """The block length for a small batch: at most L, and short enough that XLA runs the
+    time loop's kernels inline.
+
+    XLA's CPU runtime runs the kernels of a loop body one after another on the calling
+    thread only if none of their buffers exceeds 512 bytes; otherwise each kernel is
+    dispatched through its thread pool, which costs more than the arithmetic of a batch of
+    one or two (a flight with the sensor noise on flew 4x slower than with it off, all
+    because a block's (8, 12, 2) noise is 768 bytes). So when the carry's buffers are that
+    small, the block is cut until its inputs are too. The results do not depend on it.
+
+    Args:
+        n: control periods of the flight.
+        L: the block length otherwise.
+        carry: the time loop's carry (arrays or shapes).
+        per_period: shapes of one period's block inputs (leading axis 1).
+    """
+    if max(_nbytes(v) for v in jax.tree.leaves(carry)) > _SEQUENTIAL_BYTES:
+        return L
+    fit = _SEQUENTIAL_BYTES // max(_nbytes(v) for v in jax.tree.leaves(per_period))
+    if fit < 1 or fit >= L:
+        return L
+    return max(d for d in range(1, fit + 1) if n % d == 0)
 
 
 def _divisor_near(n: int, target: int) -> int:
@@ -403,18 +436,12 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
             }
         return Carry(x_next, cstate_next, acc, buf, ou), sample
 
-    # Time advances in blocks of L control periods: the sensor noise of a whole block is
-    # drawn at its start (one fused kernel instead of the hash being re-derived inside every
-    # consumer of the measurement), a recorded sample is taken at its start, and with
-    # `remat` each block is one checkpoint of reverse-mode differentiation.
-    L = cfg.block_length
-    blocks = jnp.arange(cfg.n_control, dtype=jnp.int32).reshape(-1, L)
-
-    def block(carry, kb):
+    def inputs(kb):
+        """What the periods kb (L,) read that depends on (key, k) and t alone."""
         if cfg.noise:
             W = jax.vmap(lambda k: sensor_noise(sc.key, k, cfg.noise_rng, dtype))(kb)
         else:
-            W = jnp.zeros((L, 0), dtype)
+            W = jnp.zeros((kb.shape[0], 0), dtype)
         # The plant's inputs that depend on t alone (fault profile, gyroscopic speed, wind)
         # are also computed for the whole block: inside the step XLA re-derived them in the
         # kernel of every RK4 stage that reads them (24 libm sin per vehicle and period).
@@ -424,7 +451,23 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         # sensor noise is.
         W_ou = (jax.vmap(lambda k: rough_noise(sc.key, k + 1, ou_slots, dtype))(kb)
                 if ou_terms else None)
-        carry, samples = jax.lax.scan(control_step, carry, (kb, W, held, W_ou),
+        return W, held, W_ou
+
+    # Time advances in blocks of L control periods: the sensor noise of a whole block is
+    # drawn at its start (one fused kernel instead of the hash being re-derived inside every
+    # consumer of the measurement), a recorded sample is taken at its start, and with
+    # `remat` each block is one checkpoint of reverse-mode differentiation.
+    L = cfg.block_length
+    # float32 only: in float64 the compiled reverse pass of the short blocks (batches 1 and
+    # 2, XLA's default options) crashes the process inside an XLA:CPU kernel (a `pad` fusion
+    # of the backward loop body), so float64 rollouts keep the usual blocks.
+    if not (cfg.block or cfg.record_every or cfg.remat) and cfg.dtype == "float32":
+        L = _inline_block(cfg.n_control, L, carry0, jax.eval_shape(
+            inputs, jax.ShapeDtypeStruct((1,), jnp.int32)))
+    blocks = jnp.arange(cfg.n_control, dtype=jnp.int32).reshape(-1, L)
+
+    def block(carry, kb):
+        carry, samples = jax.lax.scan(control_step, carry, (kb, *inputs(kb)),
                                       unroll=min(_UNROLL_SCAN, L))
         return carry, (jax.tree.map(lambda s: s[0], samples) if cfg.record_every else None)
 
