@@ -76,7 +76,7 @@ def _work(a: dict) -> dict:
 def run_worker(hoist: bool, a: dict) -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "small_while_loop" not in f]
-    env["XLA_FLAGS"] = " ".join(flags + ([HOIST] if hoist else []))
+    env["XLA_FLAGS"] = " ".join(flags + a.get("base_flags", []) + ([HOIST] if hoist else []))
     p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(a)], env=env,
                        capture_output=True, text=True, timeout=1800, check=False)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -92,13 +92,16 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--rounds", type=int, default=2, help="alternations of the two settings")
+    ap.add_argument("--base-flags", default="",
+                    help="XLA flags of both settings' workers, e.g. --xla_cpu_max_isa=AVX (no "
+                         "FMA instructions: the check that contraction is what rounds apart)")
     ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "small_loops.md"))
     args = ap.parse_args(argv)
     if args.worker:
         print("RESULT " + json.dumps(_work(json.loads(args.worker))), flush=True)
         return 0
     a = {"batches": [int(b) for b in args.batches.split(",")], "duration": args.duration,
-         "reps": args.reps}
+         "reps": args.reps, "base_flags": args.base_flags.split()}
     load0 = os.getloadavg()
     runs = {False: [], True: []}
     for _ in range(args.rounds):
@@ -114,7 +117,9 @@ def main(argv=None) -> int:
         "# Small batches and XLA:CPU's small-loop hoisting",
         "",
         f"`python studies/small_loops.py --batches {args.batches} --duration {args.duration}"
-        f" --reps {args.reps} --rounds {args.rounds}` ({time.strftime('%Y-%m-%d %H:%M')}):"
+        f" --reps {args.reps} --rounds {args.rounds}"
+        + (f" --base-flags={args.base_flags}" if args.base_flags else "")
+        + f"` ({time.strftime('%Y-%m-%d %H:%M')}):"
         f" SMC, float32, noise on, one device, {args.duration:g} s flights; worker processes"
         f" with the default threshold and with `{HOIST.split('=', 1)[1]}` alternate, best of"
         f" {args.reps} calls each. Load average {load0[0]:.1f} at the start, {load1[0]:.1f}"
