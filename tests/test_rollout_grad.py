@@ -19,9 +19,9 @@ METRICS = ("rmse", "rmse_xyz", "max_err", "effort", "sat_time", "win_mean", "win
            "crash_time", "crash_cause", "flight_time")
 
 
-def _noisy(p, seed):
-    return make_scenario(p, noise=Noise(SIGMA, jnp.zeros(12), jnp.asarray(0, jnp.int32)),
-                         seed=seed)
+def _noisy(p, seed, dtype="float32"):
+    noise = Noise(SIGMA.astype(dtype), jnp.zeros(12, dtype), jnp.asarray(0, jnp.int32))
+    return make_scenario(p, noise=noise, seed=seed, dtype=jnp.dtype(dtype))
 
 
 def _per_rollout_loss(out):
@@ -139,10 +139,7 @@ def test_only_float32_small_batches_fly_short_blocks(dtype, blocks):
     usual 50 blocks of 8: its reverse pass with short blocks crashed inside XLA:CPU."""
     with jax.enable_x64(dtype == "float64"):
         p = nominal_params().astype(jnp.dtype(dtype))
-        sig = jnp.asarray(SIGMA, dtype)
-        scs = stack([make_scenario(p, noise=Noise(sig, jnp.zeros(12, dtype),
-                                                  jnp.asarray(0, jnp.int32)),
-                                   seed=s, dtype=jnp.dtype(dtype)) for s in (1, 2)])
+        scs = stack([_noisy(p, s, dtype) for s in (1, 2)])
         gains = jax.tree.map(lambda v: jnp.asarray(v, dtype), SMC.default_gains())
         f = make_rollout(SimConfig(square=Square(duration=2.0), dtype=dtype), "smc")
         lengths = _time_loop_lengths(jax.make_jaxpr(f)(gains, p, scs).jaxpr)
