@@ -191,6 +191,11 @@ def _nbytes(v) -> int:
     return math.prod(v.shape) * jnp.dtype(v.dtype).itemsize
 
 
+def _fits_inline(tree) -> bool:
+    """Whether no array of `tree` exceeds XLA:CPU's limit for running kernels inline."""
+    return max(_nbytes(v) for v in jax.tree.leaves(tree)) <= _SEQUENTIAL_BYTES
+
+
 def _inline_block(n: int, L: int, carry, per_period) -> int:
     """The block length for a small batch: at most L, and short enough that XLA runs the
     time loop's kernels inline.
@@ -208,7 +213,7 @@ def _inline_block(n: int, L: int, carry, per_period) -> int:
         carry: the time loop's carry (arrays or shapes).
         per_period: shapes of one period's block inputs (leading axis 1).
     """
-    if max(_nbytes(v) for v in jax.tree.leaves(carry)) > _SEQUENTIAL_BYTES:
+    if not _fits_inline(carry):
         return L
     fit = _SEQUENTIAL_BYTES // max(_nbytes(v) for v in jax.tree.leaves(per_period))
     if fit < 1 or fit >= L:
@@ -351,13 +356,19 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         if ou_terms else None
     carry0 = Carry(x0, cstate0, acc0, buf0, ou0)
     delay = jnp.clip(sc.noise.delay, 0, cfg.max_delay)
+    # A float32 batch of a few vehicles, whose time loop XLA runs inline: there the number
+    # of kernels of a control period, not their arithmetic, sets the pace, so each RK4
+    # stage builds its inputs in one kernel (`plant.vector_field`). Values are unchanged.
+    # (float32 only, as the short blocks below.)
+    few = cfg.dtype == "float32" and _fits_inline(carry0)
+    field = functools.partial(plant.vector_field, one_kernel_inputs=few)
 
     @functools.partial(_finite_or_no_gradient, batch_last=True)
     def physics(x, F_cmd, p, eff, Omega, wind, extra):
         torque, gr = extra.get("torque"), extra.get("ground")
 
         def sub(x, hit, tip):
-            x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind, torque, gr)
+            x_new = step(field, x, dt, F_cmd, p, eff, Omega, wind, torque, gr)
             hard, tipped = crash.impact(x_new, cfg.tilt_crash, cfg.touchdown_crash)
             return plant.ground_contact(x_new), hit | hard, tip | tipped
 
