@@ -22,8 +22,9 @@ Speed (see `studies/bench.py`): the whole batch advances as arrays with the batc
 last, contiguous axis (the plant written on (16, B) states, the controller vmapped with
 batch-last axes), sin/cos are SIMD polynomials (`plant.sincos`), the sensor noise of a block
 is hashed at the block start, a small float32 batch's blocks are short enough that XLA runs
-the time loop's kernels inline (`_inline_block`), and large batches are split across local
-devices. A rollout's results do not depend on the batch it flies in. Gradients stay finite when a
+the time loop's kernels inline (`_inline_block`) and its RK4 stages build their inputs in
+one kernel each (`plant.vector_field`'s ``one_kernel_inputs``), and large batches are split
+across local devices. A rollout's results do not depend on the batch it flies in. Gradients stay finite when a
 vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
 
 A scenario's `rough` terms (turbulence, rotor thrust noise and gain errors, ground effect;
