@@ -24,8 +24,9 @@ batch-last axes), sin/cos are SIMD polynomials (`plant.sincos`), the sensor nois
 is hashed at the block start, a small float32 batch's blocks are short enough that XLA runs
 the time loop's kernels inline (`_inline_block`) and its RK4 stages build their inputs in
 one kernel each (`plant.vector_field`'s ``one_kernel_inputs``), and large batches are split
-across local devices. A rollout's results do not depend on the batch it flies in. Gradients stay finite when a
-vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
+across local devices. A rollout's results do not depend on the batch it flies in. Gradients
+stay finite when a vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds
+reverse-mode memory.
 
 A scenario's `rough` terms (turbulence, rotor thrust noise and gain errors, ground effect;
 `qbjax.core.scenario.Rough`) exist in the compiled rollout only when the scenario pytree has
@@ -359,8 +360,9 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
     delay = jnp.clip(sc.noise.delay, 0, cfg.max_delay)
     # A float32 batch of a few vehicles, whose time loop XLA runs inline: there the number
     # of kernels of a control period, not their arithmetic, sets the pace, so each RK4
-    # stage builds its inputs in one kernel (`plant.vector_field`). Values are unchanged.
-    # (float32 only, as the short blocks below.)
+    # stage builds its inputs in one kernel (`plant.vector_field`). Values are unchanged; the
+    # larger kernels take LLVM longer to compile (SMC at batch 2: 16 % in the median,
+    # results/bench/small.md). float32 only, as the short blocks below.
     few = cfg.dtype == "float32" and _fits_inline(carry0)
     field = functools.partial(plant.vector_field, one_kernel_inputs=few)
 
