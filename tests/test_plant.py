@@ -190,4 +190,3 @@ def test_plant_matches_independent_solve_ivp():
     assert err < 1e-7, err
     # The motion is not trivial: the vehicle tilts and moves by centimetres or more.
     assert np.abs(ref.y[:12, -1] - s0[:12]).max() > 0.05
-

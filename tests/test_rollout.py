@@ -1,9 +1,5 @@
 """The closed-loop rollout with SMC: the square, batching, precision, metrics, crashes."""
 
-import dataclasses
-import functools
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,8 +12,6 @@ from qbjax.core.reference import Ref, Square
 from qbjax.core.rollout import SimConfig, make_rollout, reference_rows, rollout_one
 from qbjax.core.scenario import Noise, make_scenario, rotor_fault, stack
 from qbjax.errors import ConfigError
-from qbjax.study.sampling import sample_scenarios
-from qbjax.study.study import load_study
 
 SMC = get_controller("smc")
 SIGMA = jnp.array([2e-3, 1e-2, 2e-3, 1e-2, 2e-3, 1e-2, 5e-3, 2e-2, 5e-3, 2e-2, 5e-3, 2e-2])
@@ -85,33 +79,6 @@ def test_batch_equals_the_same_rollouts_one_by_one():
     # The scenarios really differ.
     assert len({round(float(r), 6) for r in batch["rmse"]}) == 3
 
-
-
-@pytest.mark.parametrize("name", ["smc", "aftc"])
-def test_a_few_vehicles_fly_the_bits_of_a_larger_batch_on_the_rough_world(name):
-    """A float32 batch of up to seven builds each RK4 stage's inputs in one kernel
-    (`plant.vector_field`'s ``one_kernel_inputs``), a batch of eight in the usual four. On
-    the calibrated world (turbulence, rotor noise and gain errors, ground effect:
-    configs/fault15_flight.yaml), through the rotor fault, every output is the same bit for
-    bit in a batch of two as in a batch of eight."""
-    study = load_study(Path(__file__).parents[1] / "configs" / "fault15_flight.yaml")
-    cfg = study.sim_config()
-    cfg = cfg.replace(square=dataclasses.replace(cfg.square, duration=22.0))
-    scs, _ = sample_scenarios(study, jnp.arange(8))
-    two = jax.tree.map(lambda v: v[:2], scs)
-    assert scs.rough is not None and scs.rough.ground is not None
-    g, p = get_controller(name).default_gains(), study.nominal().astype(jnp.float32)
-    run = make_rollout(cfg, name)
-    # The layouts differ: only the batch of two joins a stage's 16 states, 6 sines and
-    # cosines and its thrust into one (23, B) buffer.
-    assert "f32[23,2]" in str(jax.make_jaxpr(run)(g, p, two))
-    assert "f32[23,8]" not in str(jax.make_jaxpr(run)(g, p, scs))
-    big, small = run(g, p, scs), run(g, p, two)
-    leaves = jax.tree_util.tree_leaves_with_path(small)
-    for path, v in leaves:
-        want = np.asarray(functools.reduce(lambda t, k: t[k.key], path, big))[:2]
-        np.testing.assert_array_equal(np.asarray(v), want, err_msg=jax.tree_util.keystr(path))
-    assert len(leaves) >= 19 and not bool(np.asarray(big["crashed"]).all())
 
 def test_per_vehicle_sums_do_not_depend_on_the_batch_size():
     """The metrics' sums and FLC's control law give the same columns in a batch of 64 and of

@@ -173,8 +173,6 @@ def vector_field(
     wind: jnp.ndarray | float = 0.0,
     torque: jnp.ndarray | None = None,
     ground: tuple[jnp.ndarray, jnp.ndarray] | None = None,
-    *,
-    one_kernel_inputs: bool = False,
 ) -> jnp.ndarray:
     """Time derivative of the 16-state plant (thesis eq. 4-13 with eq. 3-7 actuators).
 
@@ -194,49 +192,29 @@ def vector_field(
         torque: (3, ...) external angular acceleration on pitch, roll and yaw [rad/s^2]
             (turbulence), or None for none (the same program as before the term existed).
         ground: ``(radius, height)`` of `ground_effect` [m], or None for no ground effect.
-        one_kernel_inputs: compute the state, the sines and cosines of the attitude and the
-            specific thrust u1 in one kernel, which the derivative's kernel reads (for
-            batches of a few vehicles, where a kernel's fixed cost outweighs its
-            arithmetic: an RK4 stage is then two kernels instead of five). Inside the
-            rollout's time loop the values are the same bits either way
-            (tests/test_rollout.py); an RK4 step compiled on its own can round apart in
-            the last bit, since XLA then fuses its arithmetic differently.
 
     Returns:
         (16, ...) d state / dt.
     """
+    xd, yd, zd = state[XD], state[YD], state[ZD]
+    th, thd = state[TH], state[THD]
+    ph, phd = state[PH], state[PHD]
+    ps, psd = state[PS], state[PSD]
+    F_lag = state[F_SLICE]
     batch = state.shape[1:]
     eff = _columns(eff, batch)
     F_cmd = _columns(F_cmd, batch)
 
-    def thrust(state):
-        F = eff * state[F_SLICE]  # forces actually delivered
-        if ground is not None:
-            F = F * ground_effect(state[Z], *ground)
-        return F, (F[0] + F[1] + F[2] + F[3]) / p.m
-
+    F = eff * F_lag  # forces actually delivered
+    if ground is not None:
+        F = F * ground_effect(state[Z], *ground)
+    u1 = (F[0] + F[1] + F[2] + F[3]) / p.m
+    s, c = sincos(jnp.stack([th, ph, ps]))
     # XLA counts the sin/cos polynomials as cheap and re-derives them inside the kernel of
     # each translational row that uses them (three times per RK4 stage); the barrier has
     # them computed once. Values are unchanged. (`computed_once` does the same through a
     # flattened buffer; here that measured 5-7 % slower at batch 1,000.)
-    if one_kernel_inputs:
-        # Each angle's sin/cos read straight from the state (a stack of the three angles
-        # first is a kernel of its own), and the state itself (an RK4 stage's x + h k)
-        # joined in: one kernel instead of four (the stage's state, the stack, the sin/cos
-        # and u1, which XLA keeps apart as a division with three readers).
-        s, c = (jnp.stack(v) for v in zip(*(sincos(state[i]) for i in (TH, PH, PS)),
-                                          strict=True))
-        u1 = jnp.broadcast_to(thrust(state)[1], s.shape[1:])
-        joined = jax.lax.optimization_barrier(jnp.concatenate([state, s, c, u1[None]]))
-        state, (sth, sph, sps, cth, cph, cps, u1) = joined[:N_STATE], joined[N_STATE:]
-        F = thrust(state)[0]
-    else:
-        F, u1 = thrust(state)
-        s, c = sincos(jnp.stack([state[TH], state[PH], state[PS]]))
-        sth, sph, sps, cth, cph, cps = jax.lax.optimization_barrier(jnp.concatenate([s, c]))
-    xd, yd, zd = state[XD], state[YD], state[ZD]
-    thd, phd, psd = state[THD], state[PHD], state[PSD]
-    F_lag = state[F_SLICE]
+    sth, sph, sps, cth, cph, cps = jax.lax.optimization_barrier(jnp.concatenate([s, c]))
     wind = jnp.broadcast_to(_columns(jnp.asarray(wind, state.dtype), batch), (3, *batch))
 
     xdd = u1 * (cph * sth * cps + sph * sps) - p.dx * xd + wind[0]

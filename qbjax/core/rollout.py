@@ -22,11 +22,9 @@ Speed (see `studies/bench.py`): the whole batch advances as arrays with the batc
 last, contiguous axis (the plant written on (16, B) states, the controller vmapped with
 batch-last axes), sin/cos are SIMD polynomials (`plant.sincos`), the sensor noise of a block
 is hashed at the block start, a small float32 batch's blocks are short enough that XLA runs
-the time loop's kernels inline (`_inline_block`) and its RK4 stages build their inputs in
-one kernel each (`plant.vector_field`'s ``one_kernel_inputs``), and large batches are split
-across local devices. A rollout's results do not depend on the batch it flies in. Gradients
-stay finite when a vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds
-reverse-mode memory.
+the time loop's kernels inline (`_inline_block`), and large batches are split across local
+devices. A rollout's results do not depend on the batch it flies in. Gradients stay finite when a
+vehicle blows up (`_finite_or_no_gradient`), and `remat` bounds reverse-mode memory.
 
 A scenario's `rough` terms (turbulence, rotor thrust noise and gain errors, ground effect;
 `qbjax.core.scenario.Rough`) exist in the compiled rollout only when the scenario pytree has
@@ -193,11 +191,6 @@ def _nbytes(v) -> int:
     return math.prod(v.shape) * jnp.dtype(v.dtype).itemsize
 
 
-def _fits_inline(tree) -> bool:
-    """Whether no array of `tree` exceeds XLA:CPU's limit for running kernels inline."""
-    return max(_nbytes(v) for v in jax.tree.leaves(tree)) <= _SEQUENTIAL_BYTES
-
-
 def _inline_block(n: int, L: int, carry, per_period) -> int:
     """The block length for a small batch: at most L, and short enough that XLA runs the
     time loop's kernels inline.
@@ -215,7 +208,7 @@ def _inline_block(n: int, L: int, carry, per_period) -> int:
         carry: the time loop's carry (arrays or shapes).
         per_period: shapes of one period's block inputs (leading axis 1).
     """
-    if not _fits_inline(carry):
+    if max(_nbytes(v) for v in jax.tree.leaves(carry)) > _SEQUENTIAL_BYTES:
         return L
     fit = _SEQUENTIAL_BYTES // max(_nbytes(v) for v in jax.tree.leaves(per_period))
     if fit < 1 or fit >= L:
@@ -358,20 +351,13 @@ def _batched_rollout(cfg: SimConfig, ctrl, gains, nominal: Params, scenarios: Sc
         if ou_terms else None
     carry0 = Carry(x0, cstate0, acc0, buf0, ou0)
     delay = jnp.clip(sc.noise.delay, 0, cfg.max_delay)
-    # A float32 batch of a few vehicles, whose time loop XLA runs inline: there the number
-    # of kernels of a control period, not their arithmetic, sets the pace, so each RK4
-    # stage builds its inputs in one kernel (`plant.vector_field`). Values are unchanged; the
-    # larger kernels take LLVM longer to compile (SMC at batch 2: 16 % in the median,
-    # results/bench/small.md). float32 only, as the short blocks below.
-    few = cfg.dtype == "float32" and _fits_inline(carry0)
-    field = functools.partial(plant.vector_field, one_kernel_inputs=few)
 
     @functools.partial(_finite_or_no_gradient, batch_last=True)
     def physics(x, F_cmd, p, eff, Omega, wind, extra):
         torque, gr = extra.get("torque"), extra.get("ground")
 
         def sub(x, hit, tip):
-            x_new = step(field, x, dt, F_cmd, p, eff, Omega, wind, torque, gr)
+            x_new = step(plant.vector_field, x, dt, F_cmd, p, eff, Omega, wind, torque, gr)
             hard, tipped = crash.impact(x_new, cfg.tilt_crash, cfg.touchdown_crash)
             return plant.ground_contact(x_new), hit | hard, tip | tipped
 
