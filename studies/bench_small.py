@@ -44,6 +44,12 @@ def specs(args, B: int) -> list[tuple[str, dict]]:
     return out
 
 
+def _found(res: list[dict], variant: str, B: int, r: int) -> dict | None:
+    """The measurement of `variant` at batch B in round r, if it gave a rate."""
+    return next((x for x in res if x["variant"] == variant and x["batch"] == B
+                 and x["round"] == r and "rate" in x), None)
+
+
 def report(res: list[dict], args, when: str) -> str:
     names = [n for n, _ in specs(args, 1)
              if not n.startswith("qbjax") or n in ("qbjax", "qbjax before")]
@@ -60,8 +66,7 @@ def report(res: list[dict], args, when: str) -> str:
     ratios: dict = {}
     for B in args.batches:
         for r in range(args.rounds):
-            row = {n: next((x for x in res if x["variant"] == n and x["batch"] == B
-                            and x["round"] == r and "rate" in x), None) for n in names}
+            row = {n: _found(res, n, B, r) for n in names}
             rates = [bench._fmt_rate(row[n] and row[n]["rate"]) for n in names]
             rel = []
             for n in ref:
@@ -83,9 +88,7 @@ def report(res: list[dict], args, when: str) -> str:
         for c in others:
             for B in args.batches:
                 for r in range(args.rounds):
-                    a, b = (next((x for x in res if x["variant"] == f"{n} {c}"
-                                  and x["batch"] == B and x["round"] == r and "rate" in x),
-                                 None) for n in ("qbjax", "qbjax before"))
+                    a, b = (_found(res, f"{n} {c}", B, r) for n in ("qbjax", "qbjax before"))
                     q = f"{a['rate'] / b['rate']:.2f}x" if a and b else "—"
                     L.append(f"| {c} | {B} | {r + 1} | {bench._fmt_rate(a and a['rate'])} | "
                              f"{bench._fmt_rate(b and b['rate'])} | {q} |")
@@ -121,12 +124,14 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     res = []
-    with out.with_suffix(".jsonl").open("w") as fh:
+    # The raw records are appended (each tagged with its run), so that a rerun keeps those
+    # of the runs before it, which the committed report may still cite.
+    with out.with_suffix(".jsonl").open("a") as fh:
         for r in range(args.rounds):
             for B in args.batches:
                 for name, spec in specs(args, B):
                     m = bench.measure(spec, args.timeout)
-                    m.update(variant=name, round=r)
+                    m.update(variant=name, round=r, run=when)
                     res.append(m)
                     fh.write(json.dumps(m) + "\n")
                     fh.flush()
